@@ -1,0 +1,236 @@
+"""``sde``: the command line. Thin: options map onto config dataclasses and
+library calls; all logic lives in ``stereo_data_engine`` and ``train``."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+from typing import List, Optional
+
+import typer
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.table import Table
+
+app = typer.Typer(
+    name="sde",
+    help="The stereo data engine: curate stereo video into pseudo-labelled WebDataset shards.",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+console = Console(stderr=True)
+out_console = Console()
+
+
+def _fail(message: str, code: int = 2) -> None:
+    console.print(f"[bold red]error:[/] {message}", highlight=False)
+    raise typer.Exit(code)
+
+
+@app.command()
+def curate(
+    sources: List[str] = typer.Argument(..., help="Video files, image-pair folders (with left/ and right/), or manifests (.csv, .txt, .parquet)."),
+    out: Path = typer.Option(..., "--out", "-o", help="Output folder for shards, sidecars and index.json."),
+    layout: str = typer.Option("sbs", help="Packed video layout: sbs, sbs-half, tb, tb-half (half layouts are stretched back to full size)."),
+    swap_eyes: bool = typer.Option(False, "--swap-eyes", help="The file holds the right eye first."),
+    right: Optional[str] = typer.Option(None, "--right", help="Right-eye video for a single SOURCE holding the left eye."),
+    calib: Optional[str] = typer.Option(None, "--calib", help="Stereo calibration (OpenCV YAML/XML or JSON with K1, D1, K2, D2, R, T, image size); rectifies with OpenCV."),
+    fov_deg: float = typer.Option(60.0, "--fov-deg", help="Assumed horizontal field of view (degrees) for intrinsics when there is no calibration; recorded per sample."),
+    stride: int = typer.Option(10, help="Take every N-th frame (the paper uses 10)."),
+    max_frames: Optional[int] = typer.Option(None, "--max-frames", help="At most this many sampled frames per source."),
+    start: Optional[float] = typer.Option(None, "--start", help="Start time in seconds (videos)."),
+    end: Optional[float] = typer.Option(None, "--end", help="End time in seconds (videos)."),
+    teacher: str = typer.Option("sgbm", help="Teacher stereo backend SPEC: sgbm | files:DIR."),
+    mono: str = typer.Option("none", help="Monocular depth backend SPEC: none | files:DIR. none skips the normal check (recorded as skipped)."),
+    mono_output: str = typer.Option("depth", "--mono-output", help="What files: mono maps hold: depth, or inverse (affine-invariant inverse depth, aligned by a scale-and-shift fit)."),
+    sky: str = typer.Option("heuristic", help="Sky backend SPEC: heuristic | files:DIR | none."),
+    normal_threshold: float = typer.Option(30.0, "--normal-threshold", help="Max angle (degrees) between teacher and monocular normals for a pixel to be consistent."),
+    normal_smoothing: float = typer.Option(1.0, "--normal-smoothing", help="Gaussian sigma (px) applied to depth before normals; tames quantised disparities."),
+    min_consistent: float = typer.Option(0.6, "--min-consistent", help="Keep a frame only if at least this fraction of its non-sky pixels is consistent (the paper's 0.6)."),
+    min_valid: float = typer.Option(0.3, "--min-valid", help="Reject frames where the teacher labels less than this fraction of non-sky pixels."),
+    max_sky: float = typer.Option(0.9, "--max-sky", help="Reject frames with more than this fraction of sky."),
+    min_sharpness: float = typer.Option(15.0, "--min-sharpness", help="Blur gate: minimum variance of the Laplacian at 480 px width."),
+    min_frame_change: float = typer.Option(0.75, "--min-frame-change", help="Duplicate gate: minimum mean grey change (0-255) to the previous sampled frame."),
+    max_vertical_error: float = typer.Option(1.0, "--max-vertical-error", help="Reject frames whose residual vertical disparity exceeds this (px)."),
+    min_matches: int = typer.Option(30, "--min-matches", help="Reject frames with fewer sparse matches for the rectification check."),
+    negative_disparity: str = typer.Option("shift", "--negative-disparity", help="Converged footage with negative disparities: shift (the right view, recorded) or reject."),
+    max_disparity: int = typer.Option(256, "--max-disparity", help="Upper bound of the teacher's search range (px)."),
+    image_format: str = typer.Option("jpg", "--image-format", help="Format of left/right members: jpg or png."),
+    jpeg_quality: int = typer.Option(95, "--jpeg-quality", help="JPEG quality of left/right members."),
+    disp_scale: float = typer.Option(64.0, "--disp-scale", help="disp.png stores round(disparity * scale) in 16 bits."),
+    samples_per_shard: int = typer.Option(1000, "--samples-per-shard", help="Frames planned per shard (a shard holds at most this many samples)."),
+    workers: int = typer.Option(1, "--workers", "-j", help="Local worker processes; each loads its backends once."),
+    threads_per_worker: Optional[int] = typer.Option(None, "--threads-per-worker", help="OpenCV/torch threads per worker (default: cores / workers)."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Delete this tool's files in OUT and start afresh."),
+    as_json: bool = typer.Option(False, "--json", help="Print the run summary as JSON on stdout."),
+) -> None:
+    """Curate stereo sources into pseudo-labelled WebDataset shards in OUT.
+
+    Re-running the same command resumes: finished shards are skipped. Exits 0
+    only when every source could be read, 1 otherwise (after finishing the
+    rest), 2 for unusable options."""
+    from stereo_data_engine.backends import BackendConfigError
+    from stereo_data_engine.config import CurateConfig
+    from stereo_data_engine.executor import run_curation
+    from stereo_data_engine.plan import PlanMismatchError
+    from stereo_data_engine.sources import SourceError, resolve_sources
+
+    try:
+        cfg = CurateConfig(
+            stride=stride, max_frames=max_frames, start_s=start, end_s=end, layout=layout, swap_eyes=swap_eyes,
+            right=right, calib=calib, fov_deg=fov_deg, min_sharpness=min_sharpness, min_frame_change=min_frame_change,
+            max_vertical_error=max_vertical_error, min_matches=min_matches, negative_disparity=negative_disparity,
+            max_disparity=max_disparity, teacher=teacher, mono=mono, mono_output=mono_output, sky=sky,
+            normal_threshold_deg=normal_threshold, normal_smoothing=normal_smoothing, min_consistent=min_consistent,
+            min_valid=min_valid, max_sky=max_sky, image_format=image_format, jpeg_quality=jpeg_quality,
+            disp_scale=disp_scale, samples_per_shard=samples_per_shard, workers=workers, overwrite=overwrite,
+        )
+        specs = list(resolve_sources(sources, layout=layout, right=right, swap_eyes=swap_eyes, calib=calib))
+    except (ValueError, SourceError) as exc:
+        _fail(str(exc))
+
+    progress = Progress(TextColumn("[bold]curate"), BarColumn(), MofNCompleteColumn(), TextColumn("shards"),
+                        TextColumn("{task.fields[kept]} kept / {task.fields[seen]} frames"), TimeElapsedColumn(),
+                        console=console, transient=False, disable=not console.is_terminal)
+    task = None
+    seen = kept = 0
+
+    def on_plan(plan, todo):
+        nonlocal task
+        skipped = len(plan.shards) - todo
+        console.print(f"plan: {len(plan.sources)} source(s), {len(plan.shards)} shard(s)"
+                      + (f", {skipped} already done (resuming)" if skipped else ""))
+        task = progress.add_task("curate", total=todo, kept=0, seen=0)
+
+    def on_shard_done(stats):
+        nonlocal seen, kept
+        seen += stats["frames_total"]
+        kept += stats["samples"]
+        progress.update(task, advance=1, kept=kept, seen=seen)
+        for err in stats.get("source_errors", []):
+            console.print(f"[yellow]source error:[/] {err['reason']}", highlight=False)
+
+    try:
+        with progress:
+            summary = run_curation(specs, cfg, out, threads_per_worker=threads_per_worker,
+                                   on_plan=on_plan, on_shard_done=on_shard_done)
+    except (BackendConfigError, PlanMismatchError, SourceError) as exc:
+        _fail(str(exc))
+    result = {
+        "out": str(summary.out_dir), "shards_total": summary.shards_total, "shards_run": summary.shards_run,
+        "shards_skipped": summary.shards_skipped, "frames_total": summary.frames_total,
+        "frames_kept": summary.frames_kept, "source_errors": summary.source_errors,
+    }
+    if as_json:
+        out_console.print_json(json.dumps(result))
+    else:
+        console.print(f"done: {summary.frames_kept} of {summary.frames_total} frames kept in "
+                      f"{summary.shards_total} shard(s) → {summary.out_dir}")
+        if summary.source_errors:
+            console.print(f"[red]{len(summary.source_errors)} source(s) could not be fully read[/]; see `sde stats {out}`")
+    raise typer.Exit(summary.exit_code)
+
+
+def _print_stats(s: dict) -> None:
+    t = Table(title="frames", show_header=False)
+    for k in ("frames_total", "frames_kept", "frames_rejected", "frames_error", "shards"):
+        t.add_row(k, str(s[k]))
+    if s["keep_rate"] is not None:
+        t.add_row("keep_rate", f"{s['keep_rate']:.1%}")
+    out_console.print(t)
+    for title, key in (("rejected by reason", "rejected_by_reason"), ("errors by reason", "errors_by_reason")):
+        if s[key]:
+            t = Table(title=title)
+            t.add_column("reason")
+            t.add_column("frames", justify="right")
+            for r, n in s[key].items():
+                t.add_row(str(r), str(n))
+            out_console.print(t)
+    t = Table(title="distributions (frames that reached the masks)")
+    for col in ("metric", "unit", "n", "mean", "p05", "p25", "p50", "p75", "p95"):
+        t.add_column(col, justify="right" if col not in ("metric", "unit") else "left")
+    for name, d in s["distributions"].items():
+        t.add_row(name, d["unit"], str(d["count"]), *(f"{d[k]:.3g}" for k in ("mean", "p05", "p25", "p50", "p75", "p95")))
+    out_console.print(t)
+    t = Table(title="per source")
+    for col in ("source", "frames", "kept", "rejected", "error"):
+        t.add_column(col, justify="left" if col == "source" else "right")
+    for src, d in s["sources"].items():
+        t.add_row(src, str(d["frames"]), str(d["kept"]), str(d["rejected"]), str(d["error"]))
+    out_console.print(t)
+
+
+@app.command()
+def stats(
+    out: Path = typer.Argument(..., help="A curation output folder."),
+    as_json: bool = typer.Option(False, "--json", help="Print one JSON object instead of tables."),
+) -> None:
+    """Summarise a curation output: frames seen, kept, rejected by reason,
+    distributions of the consistency statistics, per source."""
+    from stereo_data_engine.stats import summarize
+
+    try:
+        s = summarize(out)
+    except FileNotFoundError as exc:
+        _fail(str(exc))
+    if as_json:
+        sys.stdout.write(json.dumps(s, indent=1) + "\n")
+    else:
+        _print_stats(s)
+
+
+@app.command()
+def validate(
+    out: Path = typer.Argument(..., help="A curation output folder."),
+    decode_images: bool = typer.Option(True, "--decode/--no-decode", help="Decode every image member (slower, thorough)."),
+    as_json: bool = typer.Option(False, "--json", help="Print the report as JSON."),
+) -> None:
+    """Check every shard and sidecar against schemas/ and the index; exit 1 if any is bad."""
+    from stereo_data_engine.validate import validate_output
+
+    report = validate_output(out, decode_images=decode_images)
+    if as_json:
+        sys.stdout.write(json.dumps(report, indent=1) + "\n")
+    else:
+        for problem in report["problems"]:
+            out_console.print(f"[red]BAD[/] {problem}", highlight=False)
+        colour = "green" if report["ok"] else "red"
+        out_console.print(f"[{colour}]{report['shards_checked']} shard(s), {report['samples_checked']} sample(s) checked, "
+                          f"{len(report['problems'])} problem(s)[/]")
+    raise typer.Exit(0 if report["ok"] else 1)
+
+
+@app.command("inspect")
+def inspect_sample(
+    out: Path = typer.Argument(..., help="A curation output folder."),
+    key: str = typer.Argument(..., help="Sample key, e.g. clip_000120."),
+    output: Path = typer.Option(..., "-o", "--output", help="PNG to write the panel to."),
+) -> None:
+    """Draw one sample: left, right, disparity, both normal maps, the mask over the image."""
+    from stereo_data_engine.panel import PanelError, write_panel
+
+    try:
+        write_panel(out, key, output)
+    except PanelError as exc:
+        _fail(str(exc), 1)
+    console.print(f"wrote {output}")
+
+
+@app.command()
+def demo(
+    out: Path = typer.Argument(Path("demo-out"), help="Folder for the synthetic clip and its curation."),
+    frames: int = typer.Option(48, help="Frames in the synthetic clip."),
+    workers: int = typer.Option(1, "--workers", "-j", help="Worker processes for the curation."),
+) -> None:
+    """Make a synthetic stereo clip with exact ground truth, curate it with the
+    embedded defaults, print the stats and the label accuracy."""
+    from stereo_data_engine.demo import run_demo
+
+    report = run_demo(out, num_frames=frames, workers=workers, console=out_console)
+    raise typer.Exit(0 if report["ok"] else 1)
+
+
+if __name__ == "__main__":
+    app()

@@ -1,0 +1,93 @@
+"""Backend interfaces: the teacher (stereo disparity), the monocular depth
+model and the sky segmenter.
+
+A backend is built once per worker from its SPEC string (``sgbm``,
+``files:DIR``, later ``onnx:PATH``/``torch:PATH``/``hf:DIR``) and then called
+once per frame. Backends never see file paths of the output; they get arrays
+following :mod:`stereo_data_engine.conventions` and a :class:`FrameRef` naming
+the frame, which the ``files:`` backends use to find precomputed maps.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal, Protocol
+
+import numpy as np
+
+
+class BackendError(RuntimeError):
+    """A backend could not produce an output for one frame (a data problem,
+    recorded as an ``error`` row with this message as the reason)."""
+
+
+class BackendConfigError(ValueError):
+    """A SPEC or backend option is unusable (raised when the backend is built,
+    before any frame is processed)."""
+
+
+@dataclass(frozen=True)
+class FrameRef:
+    """What a backend may know about the frame besides its pixels."""
+
+    key: str  # the sample key, e.g. ``clip-a_000120``
+    stem: str | None = None  # left image file stem for image-pair folders
+
+
+@dataclass(frozen=True)
+class BackendIdentity:
+    """Recorded in every sample's metadata and in the index."""
+
+    kind: str  # "sgbm", "files", "heuristic", "none", ...
+    spec: str  # the SPEC string as given
+    path: str | None = None
+    content_hash: str | None = None  # sha256 of the weights, when there are any
+    params: dict | None = None
+
+    def to_json(self) -> dict:
+        return {k: v for k, v in self.__dict__.items()}
+
+
+@dataclass(frozen=True)
+class TeacherOutput:
+    """disparity: float32 (H, W), NaN where the teacher has no answer.
+    lr_consistent: bool (H, W) where the teacher checked left-right
+    consistency, else None (then flag 8 is not set anywhere)."""
+
+    disparity: np.ndarray
+    lr_consistent: np.ndarray | None = None
+
+
+@dataclass(frozen=True)
+class MonoOutput:
+    """values: float32 (H, W); NaN, inf or <= 0 is unknown.
+    kind: "depth" (metric or up-to-scale depth) or "inverse" (affine-invariant
+    inverse depth, aligned to the teacher disparity before use)."""
+
+    values: np.ndarray
+    kind: Literal["depth", "inverse"]
+
+
+class Teacher(Protocol):
+    identity: BackendIdentity
+
+    def __call__(
+        self, left: np.ndarray, right: np.ndarray, *, min_disparity: int, num_disparities: int, ref: FrameRef
+    ) -> TeacherOutput:
+        """left, right: uint8 (H, W, 3) RGB, rectified. The search range is
+        [min_disparity, min_disparity + num_disparities) px, estimated from
+        sparse matches; a backend may ignore it."""
+
+
+class MonoDepth(Protocol):
+    identity: BackendIdentity
+
+    def __call__(self, left: np.ndarray, *, ref: FrameRef) -> MonoOutput: ...
+
+
+class SkySegmenter(Protocol):
+    identity: BackendIdentity
+
+    def __call__(self, left: np.ndarray, disparity: np.ndarray, *, ref: FrameRef) -> np.ndarray:
+        """Returns bool (H, W), True for sky. ``disparity`` is the teacher's
+        output (NaN unknown); classical detectors use it, models ignore it."""

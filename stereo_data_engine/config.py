@@ -1,0 +1,97 @@
+"""Typed, frozen configuration of a curation run.
+
+The CLI maps its options onto :class:`CurateConfig`; everything below the CLI
+takes this object, never an argparse/typer namespace. ``output_fingerprint``
+covers exactly the fields that change what is written, so resuming with a
+different ``--workers`` is fine while a different threshold is refused.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import asdict, dataclass, field, fields
+
+from .conventions import DEFAULT_DISP_SCALE
+
+
+@dataclass(frozen=True)
+class CurateConfig:
+    # sampling
+    stride: int = 10
+    max_frames: int | None = None  # per source, after striding
+    start_s: float | None = None
+    end_s: float | None = None
+    # sources
+    layout: str = "sbs"
+    swap_eyes: bool = False
+    right: str | None = None
+    calib: str | None = None
+    fov_deg: float = 60.0
+    # gates
+    min_sharpness: float = 15.0
+    min_frame_change: float = 0.75
+    max_vertical_error: float = 1.0
+    min_matches: int = 30
+    negative_disparity: str = "shift"  # or "reject"
+    max_disparity: int = 256
+    # backends
+    teacher: str = "sgbm"
+    mono: str = "none"
+    mono_output: str = "depth"  # files: mono maps are "depth" or "inverse"
+    sky: str = "heuristic"
+    # masks and keep decision
+    normal_threshold_deg: float = 30.0
+    normal_smoothing: float = 1.0
+    min_consistent: float = 0.6
+    min_valid: float = 0.3
+    max_sky: float = 0.9
+    # output
+    image_format: str = "jpg"
+    jpeg_quality: int = 95
+    disp_scale: float = DEFAULT_DISP_SCALE
+    samples_per_shard: int = 1000
+    # execution (not part of the fingerprint)
+    workers: int = 1
+    overwrite: bool = False
+
+    _NOT_OUTPUT = ("workers", "overwrite")
+
+    def __post_init__(self) -> None:
+        checks = [
+            (self.stride >= 1, f"--stride must be >= 1, got {self.stride}"),
+            (self.max_frames is None or self.max_frames >= 1, f"--max-frames must be >= 1, got {self.max_frames}"),
+            (self.start_s is None or self.start_s >= 0, f"--start must be >= 0, got {self.start_s}"),
+            (
+                self.start_s is None or self.end_s is None or self.end_s > self.start_s,
+                f"--end ({self.end_s}) must be after --start ({self.start_s})",
+            ),
+            (1.0 <= self.fov_deg < 179.0, f"--fov-deg must be in [1, 179), got {self.fov_deg}"),
+            (0.0 < self.normal_threshold_deg < 180.0, f"--normal-threshold must be in (0, 180), got {self.normal_threshold_deg}"),
+            (0.0 <= self.min_consistent <= 1.0, f"--min-consistent must be in [0, 1], got {self.min_consistent}"),
+            (0.0 <= self.min_valid <= 1.0, f"--min-valid must be in [0, 1], got {self.min_valid}"),
+            (0.0 <= self.max_sky <= 1.0, f"--max-sky must be in [0, 1], got {self.max_sky}"),
+            (self.max_vertical_error > 0, f"--max-vertical-error must be > 0, got {self.max_vertical_error}"),
+            (self.negative_disparity in ("shift", "reject"), f"--negative-disparity must be shift or reject, got {self.negative_disparity!r}"),
+            (16 <= self.max_disparity <= 1024, f"--max-disparity must be in [16, 1024], got {self.max_disparity}"),
+            (self.mono_output in ("depth", "inverse"), f"--mono-output must be depth or inverse, got {self.mono_output!r}"),
+            (self.image_format in ("jpg", "png"), f"--image-format must be jpg or png, got {self.image_format!r}"),
+            (1 <= self.jpeg_quality <= 100, f"--jpeg-quality must be in [1, 100], got {self.jpeg_quality}"),
+            (self.disp_scale > 0, f"--disp-scale must be > 0, got {self.disp_scale}"),
+            (self.samples_per_shard >= 1, f"--samples-per-shard must be >= 1, got {self.samples_per_shard}"),
+            (self.workers >= 1, f"--workers must be >= 1, got {self.workers}"),
+            (self.normal_smoothing >= 0, f"--normal-smoothing must be >= 0, got {self.normal_smoothing}"),
+        ]
+        for ok, message in checks:
+            if not ok:
+                raise ValueError(message)
+
+    def output_options(self) -> dict:
+        return {f.name: getattr(self, f.name) for f in fields(self) if f.name not in self._NOT_OUTPUT}
+
+    def output_fingerprint(self) -> str:
+        blob = json.dumps(self.output_options(), sort_keys=True).encode()
+        return hashlib.sha256(blob).hexdigest()[:16]
+
+    def to_json(self) -> dict:
+        return asdict(self)

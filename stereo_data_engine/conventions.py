@@ -1,0 +1,112 @@
+"""The data conventions of the whole project, fixed once.
+
+Every array that crosses a module boundary follows these rules; conversions
+happen only at the edges (decoding, encoding, model adapters).
+
+- Images: ``uint8`` arrays ``(H, W, 3)`` in **RGB** order, 0–255. OpenCV's BGR
+  appears only inside the functions that call ``cv2.imread``/``imencode``.
+- Disparity: ``float32`` ``(H, W)``, positive, in pixels of the left image it
+  belongs to (``x_left - x_right``). Unknown pixels are ``NaN`` in memory; the
+  value 0 means "no label" only in the encoded 16-bit PNG.
+- Depth: ``float32`` ``(H, W)``, distance along the optical axis (camera z),
+  any consistent unit; unknown is ``NaN``.
+- Normals: ``float32`` ``(H, W, 3)`` unit vectors in the camera frame (x right,
+  y down, z forward), oriented towards the camera (``n_z <= 0``); unknown is
+  ``NaN`` in all three channels.
+- Intrinsics ``K``: ``float64`` ``(3, 3)``, pixel units of the image it
+  describes.
+- Masks: ``bool`` ``(H, W)`` in memory; on disk the flags of :class:`MaskFlag`.
+"""
+
+from __future__ import annotations
+
+import enum
+import re
+
+import numpy as np
+
+SCHEMA_VERSION = "1.0"
+
+# Default fixed-point scale of disp.png: 1/64 px precision, up to 1023.98 px
+# (KITTI's 256 would cap disparity at 256 px, too small for 4K side-by-side).
+DEFAULT_DISP_SCALE = 64.0
+# webdataset builds the sample key from everything before the first dot, and
+# keys become file names: keep them to this alphabet.
+_NAME_UNSAFE = re.compile(r"[^A-Za-z0-9-]+")
+
+
+class MaskFlag(enum.IntFlag):
+    """Bits of ``mask.png`` (8-bit)."""
+
+    TEACHER_VALID = 1
+    NORMAL_CONSISTENT = 2
+    SKY = 4
+    LR_CONSISTENT = 8
+
+
+class FrameStatus(str, enum.Enum):
+    KEPT = "kept"
+    REJECTED = "rejected"
+    ERROR = "error"
+
+
+def sanitize_name(name: str, max_len: int = 64) -> str:
+    """Map any string onto ``[A-Za-z0-9-]`` for keys and file names.
+
+    Runs of other characters (dots, slashes, spaces, ``..``) become a single
+    ``-``; leading/trailing dashes are dropped. Never returns an empty string.
+
+    >>> sanitize_name("../My clip.v2.mp4")
+    'My-clip-v2-mp4'
+    """
+    cleaned = _NAME_UNSAFE.sub("-", name).strip("-")[:max_len].strip("-")
+    return cleaned or "source"
+
+
+def sample_key(source_name: str, frame_index: int) -> str:
+    """``<source-name>_<frame-index, 6 digits>``; dot-free by construction."""
+    if frame_index < 0:
+        raise ValueError(f"frame_index must be >= 0, got {frame_index}")
+    return f"{sanitize_name(source_name)}_{frame_index:06d}"
+
+
+def encode_disparity(disparity: np.ndarray, disp_scale: float = DEFAULT_DISP_SCALE) -> np.ndarray:
+    """Float disparity ``(H, W)`` → ``uint16`` ``(H, W)`` for ``disp.png``.
+
+    NaN, non-positive and values that do not fit in 16 bits encode as 0
+    ("no label"); callers that need to count clipped pixels use
+    :func:`max_encodable_disparity`.
+    """
+    if disparity.ndim != 2:
+        raise ValueError(f"disparity must be (H, W), got shape {disparity.shape}")
+    d = np.asarray(disparity, dtype=np.float64)
+    code = np.rint(d * disp_scale)
+    ok = np.isfinite(code) & (code >= 1) & (code <= 65535)
+    out = np.zeros(d.shape, dtype=np.uint16)
+    out[ok] = code[ok].astype(np.uint16)
+    return out
+
+
+def decode_disparity(code: np.ndarray, disp_scale: float = DEFAULT_DISP_SCALE) -> np.ndarray:
+    """``uint16`` ``(H, W)`` → float32 disparity with NaN where the code is 0."""
+    if code.dtype != np.uint16:
+        raise ValueError(f"disp.png must be 16-bit, got {code.dtype}")
+    d = code.astype(np.float32) / np.float32(disp_scale)
+    d[code == 0] = np.nan
+    return d
+
+
+def max_encodable_disparity(disp_scale: float = DEFAULT_DISP_SCALE) -> float:
+    return 65535.0 / disp_scale
+
+
+def intrinsics_from_fov(width: int, height: int, fov_deg: float) -> np.ndarray:
+    """Pinhole ``K`` for an assumed horizontal field of view, square pixels,
+    principal point at the image centre."""
+    if not 1.0 <= fov_deg < 179.0:
+        raise ValueError(f"fov_deg must be in [1, 179), got {fov_deg}")
+    fx = (width / 2.0) / np.tan(np.deg2rad(fov_deg) / 2.0)
+    return np.array(
+        [[fx, 0.0, (width - 1) / 2.0], [0.0, fx, (height - 1) / 2.0], [0.0, 0.0, 1.0]],
+        dtype=np.float64,
+    )

@@ -1,0 +1,188 @@
+"""The work plan: sources cut into (source, frame range) segments, packed
+into shards, made up front and deterministically.
+
+A shard is the unit of work: it is a pure function of its segments and the
+run's options, so any worker, on any attempt, writes the same bytes. The plan
+is stored as ``OUT/plan.json``; a re-run with the same sources and options
+reuses it (resume), a re-run with different ones is refused unless
+``--overwrite``.
+
+Packing: sampled frames (after ``--stride``, ``--start``/``--end`` and
+``--max-frames``) fill shards of ``--samples-per-shard`` frames in source
+order; a long source spans several shards, short ones share a shard. A
+source whose frame count is unknown gets one open-ended segment. A source
+that cannot be read gets a zero-length segment carrying the error, so it
+still appears as an ``error`` row and is never silently lost.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Iterable
+
+from .config import CurateConfig
+from .frames import SourceReadError, frame_range_for_times, probe_source
+from .sources import SourceSpec
+
+PLAN_FILE = "plan.json"
+PLAN_VERSION = 1
+
+
+class PlanMismatchError(RuntimeError):
+    """OUT already holds a run made with other sources or options."""
+
+
+@dataclass(frozen=True)
+class Segment:
+    """Frames ``range(start, stop, stride)`` of source ``source_index``.
+
+    ``stop`` None means "until the source ends". ``expected_end`` is the frame
+    count probed when planning (None if unknown): decoding that stops before
+    it is reported as truncation. ``error`` is a source-level failure found
+    when planning (then the segment is empty)."""
+
+    source_index: int
+    start: int
+    stop: int | None
+    stride: int
+    expected_end: int | None = None
+    error: str | None = None
+
+    def frame_range(self, hard_limit: int = 2**62) -> range:
+        return range(self.start, self.stop if self.stop is not None else hard_limit, self.stride)
+
+
+@dataclass(frozen=True)
+class ShardUnit:
+    shard_id: int
+    segments: tuple[Segment, ...]
+
+
+@dataclass(frozen=True)
+class WorkPlan:
+    sources: tuple[SourceSpec, ...]
+    shards: tuple[ShardUnit, ...]
+    fingerprint: str  # of the options that change the output
+    sources_digest: str
+
+    def to_json(self) -> dict:
+        return {
+            "plan_version": PLAN_VERSION,
+            "fingerprint": self.fingerprint,
+            "sources_digest": self.sources_digest,
+            "sources": [s.to_json() for s in self.sources],
+            "shards": [
+                {"shard_id": u.shard_id, "segments": [asdict(seg) for seg in u.segments]} for u in self.shards
+            ],
+        }
+
+    @classmethod
+    def from_json(cls, obj: dict) -> "WorkPlan":
+        if obj.get("plan_version") != PLAN_VERSION:
+            raise PlanMismatchError(f"plan.json has version {obj.get('plan_version')}, this sde writes {PLAN_VERSION}")
+        return cls(
+            sources=tuple(SourceSpec(**s) for s in obj["sources"]),
+            shards=tuple(
+                ShardUnit(u["shard_id"], tuple(Segment(**seg) for seg in u["segments"])) for u in obj["shards"]
+            ),
+            fingerprint=obj["fingerprint"],
+            sources_digest=obj["sources_digest"],
+        )
+
+
+def sources_digest(sources: Iterable[SourceSpec]) -> str:
+    h = hashlib.sha256()
+    for s in sources:
+        h.update(json.dumps(s.to_json(), sort_keys=True).encode())
+        h.update(b"\n")
+    return h.hexdigest()[:16]
+
+
+def _source_segments(index: int, spec: SourceSpec, cfg: CurateConfig) -> tuple[int | None, Segment]:
+    """(number of sampled frames or None if unknown, the whole-source segment)."""
+    try:
+        info = probe_source(spec)
+        first, end = frame_range_for_times(info, cfg.start_s, cfg.end_s, spec.path)
+        if spec.calib is not None and not Path(spec.calib).is_file():
+            raise SourceReadError(f"{spec.calib}: calibration file not found")
+    except SourceReadError as exc:
+        return 0, Segment(index, 0, 0, cfg.stride, None, error=f"source_unreadable: {exc}")
+    if end is None:
+        stop = None if cfg.max_frames is None else first + cfg.max_frames * cfg.stride
+        return (cfg.max_frames, Segment(index, first, stop, cfg.stride, None))
+    n = len(range(first, end, cfg.stride))
+    if cfg.max_frames is not None:
+        n = min(n, cfg.max_frames)
+    stop = first + n * cfg.stride
+    return n, Segment(index, first, min(stop, end) if n else first, cfg.stride, info.num_frames)
+
+
+def make_plan(sources: Iterable[SourceSpec], cfg: CurateConfig) -> WorkPlan:
+    """Probe every source (headers only) and pack its sampled frames into shards."""
+    sources = tuple(sources)
+    capacity = cfg.samples_per_shard
+    shards: list[ShardUnit] = []
+    current: list[Segment] = []
+    used = 0
+
+    def close() -> None:
+        nonlocal current, used
+        if current:
+            shards.append(ShardUnit(len(shards), tuple(current)))
+        current, used = [], 0
+
+    for index, spec in enumerate(sources):
+        n, seg = _source_segments(index, spec, cfg)
+        if seg.error is not None or n == 0:
+            current.append(seg)  # takes no capacity; still yields its row
+            continue
+        if n is None:  # unknown length: a shard of its own
+            close()
+            current.append(seg)
+            close()
+            continue
+        start = seg.start
+        remaining = n
+        while remaining > 0:
+            take = min(remaining, capacity - used)
+            stop = start + take * cfg.stride
+            # The last piece of a source keeps the exact end of its range.
+            current.append(Segment(index, start, stop if remaining > take else seg.stop, cfg.stride, seg.expected_end))
+            used += take
+            remaining -= take
+            start = stop
+            if used >= capacity:
+                close()
+    close()
+    if not shards:  # no sources at all
+        raise ValueError("no sources to curate")
+    return WorkPlan(sources, tuple(shards), cfg.output_fingerprint(), sources_digest(sources))
+
+
+def load_or_make_plan(out_dir: Path, sources: list[SourceSpec], cfg: CurateConfig) -> tuple[WorkPlan, bool]:
+    """Reuse ``OUT/plan.json`` when it matches these sources and options.
+
+    Returns (plan, resumed). Raises :class:`PlanMismatchError` when OUT holds
+    a different run (the caller suggests ``--overwrite``)."""
+    path = out_dir / PLAN_FILE
+    if path.exists():
+        stored = WorkPlan.from_json(json.loads(path.read_text(encoding="utf-8")))
+        if stored.fingerprint != cfg.output_fingerprint():
+            raise PlanMismatchError(
+                f"{out_dir} holds a run made with other options (fingerprint {stored.fingerprint}, "
+                f"now {cfg.output_fingerprint()}); use --overwrite to start afresh or choose another --out"
+            )
+        if stored.sources_digest != sources_digest(sources):
+            raise PlanMismatchError(
+                f"{out_dir} holds a run over other sources; use --overwrite to start afresh or choose another --out"
+            )
+        return stored, True
+    from .writer import write_json_atomic
+
+    plan = make_plan(sources, cfg)
+    # The options are stored for people reading the plan; resume compares the fingerprint.
+    write_json_atomic(path, {**plan.to_json(), "options": cfg.output_options()})
+    return plan, False

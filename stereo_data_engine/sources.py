@@ -1,0 +1,242 @@
+"""Sources: what the user points ``sde curate`` at, turned into
+:class:`SourceSpec` rows.
+
+A source is one of
+- a stereo video file in a packed layout (``sbs``, ``sbs-half``, ``tb``, ``tb-half``);
+- two separate eye files (``right`` given);
+- an image-pair folder (``left/`` and ``right/`` with matching file names);
+- or, indirectly, a manifest (CSV, TXT or Parquet) with one source per row.
+
+Nothing here decodes pixels; :mod:`stereo_data_engine.frames` does.
+"""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Iterable, Iterator, Literal
+
+from .conventions import sanitize_name
+
+Layout = Literal["sbs", "sbs-half", "tb", "tb-half"]
+LAYOUTS: tuple[str, ...] = ("sbs", "sbs-half", "tb", "tb-half")
+SourceKind = Literal["video", "video-pair", "image-folder"]
+IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
+MANIFEST_EXTENSIONS = (".csv", ".txt", ".parquet")
+# Columns a manifest may carry besides the source path.
+MANIFEST_COLUMNS = ("source", "right", "layout", "calib", "swap_eyes", "fov_deg", "name")
+
+
+class SourceError(ValueError):
+    """A source or manifest cannot be used at all (bad manifest, bad column)."""
+
+
+@dataclass(frozen=True)
+class SourceSpec:
+    """One stereo source, fully resolved.
+
+    ``name`` is the sanitised, run-unique name that prefixes sample keys.
+    ``layout`` is ignored for image folders and eye-file pairs.
+    """
+
+    path: str
+    kind: SourceKind
+    name: str
+    layout: Layout = "sbs"
+    right: str | None = None
+    swap_eyes: bool = False
+    calib: str | None = None
+    fov_deg: float | None = None  # None: the run's --fov-deg
+
+    def to_json(self) -> dict:
+        return dict(self.__dict__)
+
+
+def _is_image_folder(path: Path) -> bool:
+    return path.is_dir() and (path / "left").is_dir() and (path / "right").is_dir()
+
+
+def _parse_bool(value: object, where: str) -> bool:
+    if isinstance(value, bool):
+        return value
+    text = str(value).strip().lower()
+    if text in ("", "0", "false", "no", "n"):
+        return False
+    if text in ("1", "true", "yes", "y"):
+        return True
+    raise SourceError(f"{where}: swap_eyes must be true/false, got {value!r}")
+
+
+def _make_spec(
+    path: str,
+    *,
+    right: str | None,
+    layout: str,
+    swap_eyes: bool,
+    calib: str | None,
+    fov_deg: float | None,
+    name: str | None,
+    where: str,
+) -> SourceSpec:
+    if layout not in LAYOUTS:
+        raise SourceError(f"{where}: unknown layout {layout!r} (choose from {', '.join(LAYOUTS)})")
+    p = Path(path)
+    if right:
+        kind: SourceKind = "video-pair"
+    elif _is_image_folder(p):
+        kind = "image-folder"
+    else:
+        # Missing paths stay "video": the frame reader reports them as an
+        # error row for this source instead of failing the whole run.
+        kind = "video"
+    stem = p.name if kind == "image-folder" else p.stem
+    return SourceSpec(
+        path=str(p),
+        kind=kind,
+        name=sanitize_name(name or stem),
+        layout=layout,  # type: ignore[arg-type]
+        right=right,
+        swap_eyes=swap_eyes,
+        calib=calib,
+        fov_deg=fov_deg,
+    )
+
+
+def _resolve(base: Path, value: str | None) -> str | None:
+    if value is None or str(value).strip() == "":
+        return None
+    p = Path(str(value).strip())
+    return str(p if p.is_absolute() else base / p)
+
+
+def read_manifest(path: Path, *, default_layout: str = "sbs") -> Iterator[SourceSpec]:
+    """Yield one :class:`SourceSpec` per manifest row, streaming.
+
+    Formats: ``.txt`` (one path per line, ``#`` comments), ``.csv`` with a
+    header (``source`` required; ``right``, ``layout``, ``calib``,
+    ``swap_eyes``, ``fov_deg``, ``name`` optional), ``.parquet`` with the same
+    columns. Relative paths resolve against the manifest's folder. Names are
+    not yet made unique; :func:`resolve_sources` does that.
+    """
+    base = path.parent
+    suffix = path.suffix.lower()
+    if suffix == ".txt":
+        with path.open(encoding="utf-8") as fh:
+            for line_no, line in enumerate(fh, 1):
+                text = line.strip()
+                if not text or text.startswith("#"):
+                    continue
+                yield _make_spec(
+                    _resolve(base, text) or text, right=None, layout=default_layout, swap_eyes=False,
+                    calib=None, fov_deg=None, name=None, where=f"{path}:{line_no}",
+                )
+        return
+    if suffix == ".csv":
+        with path.open(encoding="utf-8", newline="") as fh:
+            reader = csv.DictReader(fh)
+            _check_columns(path, reader.fieldnames or [])
+            for row_no, row in enumerate(reader, 2):
+                yield _row_to_spec(row, base, default_layout, f"{path}:{row_no}")
+        return
+    if suffix == ".parquet":
+        import pyarrow.parquet as pq
+
+        pf = pq.ParquetFile(path)
+        _check_columns(path, pf.schema_arrow.names)
+        row_no = 0
+        for batch in pf.iter_batches(batch_size=4096):
+            for row in batch.to_pylist():
+                row_no += 1
+                yield _row_to_spec(row, base, default_layout, f"{path}: row {row_no}")
+        return
+    raise SourceError(f"{path}: unknown manifest type (use {', '.join(MANIFEST_EXTENSIONS)})")
+
+
+def _check_columns(path: Path, columns: list[str]) -> None:
+    if "source" not in columns:
+        raise SourceError(f"{path}: manifest has no 'source' column (columns: {', '.join(columns) or 'none'})")
+    unknown = [c for c in columns if c not in MANIFEST_COLUMNS]
+    if unknown:
+        raise SourceError(
+            f"{path}: unknown manifest column(s) {', '.join(unknown)} (known: {', '.join(MANIFEST_COLUMNS)})"
+        )
+
+
+def _row_to_spec(row: dict, base: Path, default_layout: str, where: str) -> SourceSpec:
+    source = row.get("source")
+    if source is None or str(source).strip() == "":
+        raise SourceError(f"{where}: empty 'source'")
+    fov = row.get("fov_deg")
+    try:
+        fov_deg = float(fov) if fov not in (None, "") else None
+    except ValueError:
+        raise SourceError(f"{where}: fov_deg must be a number, got {fov!r}") from None
+    return _make_spec(
+        _resolve(base, str(source)) or str(source),
+        right=_resolve(base, row.get("right")),
+        layout=(str(row.get("layout") or "").strip() or default_layout),
+        swap_eyes=_parse_bool(row.get("swap_eyes") or False, where),
+        calib=_resolve(base, row.get("calib")),
+        fov_deg=fov_deg,
+        name=(str(row.get("name")).strip() if row.get("name") else None),
+        where=where,
+    )
+
+
+def resolve_sources(
+    inputs: Iterable[str],
+    *,
+    layout: str = "sbs",
+    right: str | None = None,
+    swap_eyes: bool = False,
+    calib: str | None = None,
+) -> Iterator[SourceSpec]:
+    """Expand the command-line SOURCE arguments into unique source specs.
+
+    A manifest argument expands to its rows; ``right`` (``--right``) is only
+    allowed with a single non-manifest source. Command-line ``calib`` and
+    ``swap_eyes`` apply to sources whose manifest row does not set them.
+    Names that collide after sanitising get a short hash of their path, so
+    keys stay unique and deterministic.
+    """
+    inputs = list(inputs)
+    if right is not None and (len(inputs) != 1 or Path(inputs[0]).suffix.lower() in MANIFEST_EXTENSIONS):
+        raise SourceError("--right needs exactly one SOURCE that is a video file (use a manifest for many pairs)")
+    seen: set[str] = set()
+    for item in inputs:
+        p = Path(item)
+        if p.suffix.lower() in MANIFEST_EXTENSIONS and p.is_file():
+            specs: Iterable[SourceSpec] = read_manifest(p, default_layout=layout)
+        elif p.suffix.lower() in MANIFEST_EXTENSIONS and p.suffix.lower() != ".txt" and not p.exists():
+            raise SourceError(f"{p}: manifest not found")
+        else:
+            specs = [
+                _make_spec(item, right=right, layout=layout, swap_eyes=False, calib=None, fov_deg=None,
+                           name=None, where=item)
+            ]
+        for spec in specs:
+            spec = replace(
+                spec,
+                calib=spec.calib or calib,
+                swap_eyes=spec.swap_eyes or swap_eyes,
+            )
+            name = spec.name
+            if name in seen:
+                name = f"{name[:55]}-{hashlib.sha256(spec.path.encode()).hexdigest()[:8]}"
+                while name in seen:  # identical paths given twice
+                    name = f"{name[:55]}-{hashlib.sha256(name.encode()).hexdigest()[:8]}"
+            seen.add(name)
+            yield replace(spec, name=name)
+
+
+def list_image_pairs(folder: Path) -> list[tuple[Path, Path]]:
+    """Sorted (left, right) image paths of an image-pair folder; a left image
+    without a right partner (or the reverse) is listed with the missing side
+    as a path that does not exist, so it becomes an error row."""
+    exts = set(IMAGE_EXTENSIONS)
+    lefts = {p.name: p for p in (folder / "left").iterdir() if p.suffix.lower() in exts}
+    rights = {p.name: p for p in (folder / "right").iterdir() if p.suffix.lower() in exts}
+    names = sorted(set(lefts) | set(rights))
+    return [(lefts.get(n, folder / "left" / n), rights.get(n, folder / "right" / n)) for n in names]

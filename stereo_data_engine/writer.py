@@ -1,0 +1,184 @@
+"""Writer: one shard's files, written so that a crash never leaves a partial
+file under a final name.
+
+Per shard ``shard-{id:06d}``:
+- ``.tar``: WebDataset samples (kept frames only), written through
+  ``webdataset.TarWriter`` with a fixed mtime, owner and mode, and members in
+  sorted order, so the same samples give byte-identical tars;
+- ``.frames.parquet``: one row per frame considered (kept, rejected, error);
+- ``.stats.json``: written **last**; its presence marks the shard done.
+
+Each file is written under ``<name>.tmp`` and renamed into place (rename is
+atomic on POSIX file systems), the tar and parquet before the stats file.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import webdataset as wds
+
+import schemas
+
+from .conventions import SCHEMA_VERSION
+
+FIXED_MTIME = 0  # reproducible tars: never the wall-clock time
+TMP_SUFFIX = ".tmp"
+
+# Column order and types of the frames parquet, from the versioned schema
+# file (the single source of truth, documented column by column there).
+_ARROW_TYPES = {"string": pa.string(), "int64": pa.int64(), "float64": pa.float64()}
+FRAME_COLUMNS: list[tuple[str, pa.DataType]] = [
+    (c["name"], _ARROW_TYPES[c["type"]]) for c in schemas.load("frames.columns.json")["columns"]
+]
+FRAMES_SCHEMA = pa.schema([pa.field(name, typ) for name, typ in FRAME_COLUMNS])
+
+
+def shard_stem(shard_id: int) -> str:
+    return f"shard-{shard_id:06d}"
+
+
+def shard_paths(out_dir: Path, shard_id: int) -> dict[str, Path]:
+    stem = shard_stem(shard_id)
+    return {
+        "tar": out_dir / f"{stem}.tar",
+        "frames": out_dir / f"{stem}.frames.parquet",
+        "stats": out_dir / f"{stem}.stats.json",
+    }
+
+
+def _fsync_rename(tmp: Path, final: Path) -> None:
+    with open(tmp, "rb+") as fh:
+        os.fsync(fh.fileno())
+    os.replace(tmp, final)
+
+
+def write_json_atomic(path: Path, obj: Any) -> None:
+    tmp = path.with_name(path.name + TMP_SUFFIX)
+    tmp.write_text(json.dumps(obj, indent=1, sort_keys=True) + "\n", encoding="utf-8")
+    _fsync_rename(tmp, path)
+
+
+def encode_image(image_rgb: np.ndarray, fmt: str, jpeg_quality: int = 95) -> bytes:
+    """uint8 (H, W, 3) RGB → JPEG or PNG bytes (deterministic encoders)."""
+    bgr = cv2.cvtColor(image_rgb, cv2.COLOR_RGB2BGR)
+    if fmt == "jpg":
+        ok, buf = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality])
+    else:
+        ok, buf = cv2.imencode(".png", bgr, [cv2.IMWRITE_PNG_COMPRESSION, 3])
+    if not ok:
+        raise RuntimeError(f"OpenCV failed to encode a {image_rgb.shape} image as {fmt}")
+    return buf.tobytes()
+
+
+def encode_png(array: np.ndarray) -> bytes:
+    """uint8 or uint16 (H, W) → single-channel PNG bytes."""
+    if array.ndim != 2 or array.dtype not in (np.uint8, np.uint16):
+        raise ValueError(f"expected uint8/uint16 (H, W), got {array.dtype} {array.shape}")
+    ok, buf = cv2.imencode(".png", array, [cv2.IMWRITE_PNG_COMPRESSION, 3])
+    if not ok:
+        raise RuntimeError("OpenCV failed to encode a PNG")
+    return buf.tobytes()
+
+
+@dataclass
+class Sample:
+    """The members of one kept frame, already encoded."""
+
+    key: str
+    members: dict[str, bytes]  # extension (e.g. "left.jpg") -> bytes
+    metadata: dict
+
+
+@dataclass
+class ShardWriter:
+    """Streams samples into ``shard-XXXXXX.tar.tmp``; ``finish`` renames the
+    tar and writes the parquet and stats. Nothing is final until ``finish``.
+
+    Use as a context manager: leaving the block with an exception removes the
+    temporary files (a retry starts clean)."""
+
+    out_dir: Path
+    shard_id: int
+    rows: list[dict] = field(default_factory=list)
+    num_samples: int = 0
+    _tar: Any = None
+    _fh: Any = None
+
+    def __post_init__(self) -> None:
+        self.paths = shard_paths(self.out_dir, self.shard_id)
+        self._tmp_tar = self.paths["tar"].with_name(self.paths["tar"].name + TMP_SUFFIX)
+
+    def __enter__(self) -> "ShardWriter":
+        self._fh = open(self._tmp_tar, "wb")
+        # user/group/mode fixed: tars identical whoever runs the job.
+        self._tar = wds.TarWriter(self._fh, user="sde", group="sde", mode=0o444, encoder=False, mtime=FIXED_MTIME)
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if self._tar is not None:
+            self._tar.close()
+            self._tar = None
+        if self._fh is not None and not self._fh.closed:
+            self._fh.close()
+        if exc_type is not None:
+            self.discard()
+
+    def add_row(self, row: dict) -> None:
+        unknown = set(row) - set(FRAMES_SCHEMA.names)
+        if unknown:
+            raise KeyError(f"frame row has columns not in the schema: {sorted(unknown)}")
+        self.rows.append(row)
+
+    def add_sample(self, sample: Sample) -> None:
+        if "." in sample.key:
+            raise ValueError(f"sample key {sample.key!r} contains a dot")
+        obj: dict[str, Any] = {"__key__": sample.key, "json": json.dumps(sample.metadata, sort_keys=True).encode()}
+        obj.update(sample.members)
+        self._tar.write(obj)
+        self.num_samples += 1
+
+    def discard(self) -> None:
+        for p in (self._tmp_tar, *(q.with_name(q.name + TMP_SUFFIX) for q in self.paths.values())):
+            p.unlink(missing_ok=True)
+
+    def finish(self, stats: dict) -> dict:
+        """Close the tar, write parquet, then the stats file (the done marker).
+        Returns the stats as written (with bytes and sha256 of the tar)."""
+        self._tar.close()
+        self._tar = None
+        self._fh.close()
+        digest = hashlib.sha256()
+        with open(self._tmp_tar, "rb") as fh:
+            for chunk in iter(lambda: fh.read(1 << 20), b""):
+                digest.update(chunk)
+        tar_bytes = self._tmp_tar.stat().st_size
+        _fsync_rename(self._tmp_tar, self.paths["tar"])
+
+        table = pa.Table.from_pylist(self.rows, schema=FRAMES_SCHEMA)
+        tmp_pq = self.paths["frames"].with_name(self.paths["frames"].name + TMP_SUFFIX)
+        pq.write_table(table, tmp_pq, compression="zstd")
+        _fsync_rename(tmp_pq, self.paths["frames"])
+
+        stats = dict(stats)
+        stats.update(
+            schema_version=SCHEMA_VERSION,
+            shard_id=self.shard_id,
+            tar=self.paths["tar"].name,
+            frames=self.paths["frames"].name,
+            samples=self.num_samples,
+            frames_total=len(self.rows),
+            bytes=tar_bytes,
+            sha256=digest.hexdigest(),
+        )
+        write_json_atomic(self.paths["stats"], stats)
+        return stats
