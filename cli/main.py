@@ -41,7 +41,7 @@ def curate(
     stride: int = typer.Option(10, help="Take every N-th frame (the paper uses 10)."),
     max_frames: Optional[int] = typer.Option(None, "--max-frames", help="At most this many sampled frames per source."),
     start: Optional[float] = typer.Option(None, "--start", help="Start time in seconds (videos)."),
-    end: Optional[float] = typer.Option(None, "--end", help="End time in seconds (videos)."),
+    end: Optional[float] = typer.Option(None, "--end", help="End time in seconds (videos); frames before this time are taken."),
     teacher: str = typer.Option("sgbm", help="Teacher stereo backend SPEC: sgbm | files:DIR."),
     mono: str = typer.Option("none", help="Monocular depth backend SPEC: none | files:DIR. none skips the normal check (recorded as skipped)."),
     mono_output: str = typer.Option("depth", "--mono-output", help="What files: mono maps hold: depth, or inverse (affine-invariant inverse depth, aligned by a scale-and-shift fit)."),

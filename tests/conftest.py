@@ -47,6 +47,6 @@ def moving_plane_video(tmp_path: Path) -> Path:
     texture moving 3 px per frame (so no frame is a duplicate)."""
     frames = []
     for i in range(12):
-        left, right = textured_pair(96, 160, 8, seed=1)
+        left, right = textured_pair(96, 200, 8, seed=1)
         frames.append((np.ascontiguousarray(left[:, i * 3 : i * 3 + 128]), np.ascontiguousarray(right[:, i * 3 : i * 3 + 128])))
     return write_sbs_video(tmp_path / "plane.avi", frames)
