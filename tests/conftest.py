@@ -15,8 +15,10 @@ def textured_pair(h: int, w: int, disparity: int, seed: int = 0) -> tuple[np.nda
     rng = np.random.default_rng(seed)
     base = rng.integers(0, 256, size=(h // 4 + 1, (w + disparity) // 4 + 2, 3), dtype=np.uint8)
     tex = cv2.resize(base, ((w + disparity) // 4 * 4 + 8, h // 4 * 4 + 4), interpolation=cv2.INTER_CUBIC)[:h]
-    left = np.ascontiguousarray(tex[:, disparity : disparity + w])
-    right = np.ascontiguousarray(tex[:, :w])
+    # Left pixel x shows texel x; right pixel x' shows texel x' + d, so the
+    # same texel sits at x_left - x_right = d (the project's sign convention).
+    left = np.ascontiguousarray(tex[:, :w])
+    right = np.ascontiguousarray(tex[:, disparity : disparity + w])
     return left, right
 
 
