@@ -30,7 +30,8 @@ class CurateConfig:
     fov_deg: float = 60.0
     # gates
     min_sharpness: float = 15.0
-    min_frame_change: float = 0.75
+    min_relative_sharpness: float = 0.4
+    min_frame_change: float = 0.5
     max_vertical_error: float = 1.0
     min_matches: int = 30
     negative_disparity: str = "shift"  # or "reject"
@@ -42,7 +43,7 @@ class CurateConfig:
     sky: str = "heuristic"
     # masks and keep decision
     normal_threshold_deg: float = 30.0
-    normal_smoothing: float = 1.0
+    normal_smoothing: float = 4.0
     min_consistent: float = 0.6
     min_valid: float = 0.3
     max_sky: float = 0.9
@@ -80,6 +81,7 @@ class CurateConfig:
             (self.disp_scale > 0, f"--disp-scale must be > 0, got {self.disp_scale}"),
             (self.samples_per_shard >= 1, f"--samples-per-shard must be >= 1, got {self.samples_per_shard}"),
             (self.workers >= 1, f"--workers must be >= 1, got {self.workers}"),
+            (0.0 <= self.min_relative_sharpness < 1.0, f"--min-relative-sharpness must be in [0, 1), got {self.min_relative_sharpness}"),
             (self.normal_smoothing >= 0, f"--normal-smoothing must be >= 0, got {self.normal_smoothing}"),
         ]
         for ok, message in checks:

@@ -11,8 +11,9 @@ happen only at the edges (decoding, encoding, model adapters).
 - Depth: ``float32`` ``(H, W)``, distance along the optical axis (camera z),
   any consistent unit; unknown is ``NaN``.
 - Normals: ``float32`` ``(H, W, 3)`` unit vectors in the camera frame (x right,
-  y down, z forward), oriented towards the camera (``n_z <= 0``); unknown is
-  ``NaN`` in all three channels.
+  y down, z forward), facing the camera: ``n · P < 0`` for the surface point
+  ``P`` (so ``n_z <= 0`` near the optical axis; a ground plane seen at a
+  grazing angle may have ``n_z > 0``); unknown is ``NaN`` in all three channels.
 - Intrinsics ``K``: ``float64`` ``(3, 3)``, pixel units of the image it
   describes.
 - Masks: ``bool`` ``(H, W)`` in memory; on disk the flags of :class:`MaskFlag`.

@@ -34,6 +34,8 @@ def score_labels(out_dir: Path, gt_dir: Path) -> dict:
         gt = np.load(gt_dir / f"{s['key']}.npy", allow_pickle=False)
         flags = s["flags"]
         gt_sky = gt <= 0
+        # Labels belong to the stored pair, whose right view may have been shifted.
+        gt = np.where(gt_sky, gt, gt + s["meta"]["disp_shift_px"])
         sky = (flags & MaskFlag.SKY) > 0
         sky_iou_num += int(np.count_nonzero(sky & gt_sky))
         sky_iou_den += int(np.count_nonzero(sky | gt_sky))
@@ -47,6 +49,8 @@ def score_labels(out_dir: Path, gt_dir: Path) -> dict:
             acc = label_accuracy(s["disparity"], gt, mask)
             px = acc["num_pixels"]
             entry = sums.setdefault(name, {"num_pixels": 0, "abs_err": 0.0, "bad1": 0.0, "bad3": 0.0})
+            if not px:  # metrics are NaN on an empty mask
+                continue
             entry["num_pixels"] += px
             entry["abs_err"] += acc["epe_px"] * px
             entry["bad1"] += acc["bad1_pct"] * px / 100.0

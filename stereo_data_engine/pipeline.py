@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -25,16 +26,19 @@ from .backends import Backends, BackendError, FrameRef
 from .config import CurateConfig
 from .conventions import SCHEMA_VERSION, FrameStatus, encode_disparity, intrinsics_from_fov, sample_key
 from .frames import FrameReadError, SourceReadError, StereoFrame, frame_change, iter_frames, sharpness_score, thumbnail
-from .masks import KeepThresholds, compute_masks, decide_keep, encode_mask_flags, frame_fractions, label_disparity
+from .masks import KeepThresholds, reason_token, compute_masks, decide_keep, encode_mask_flags, frame_fractions, label_disparity
 from .plan import ShardUnit, WorkPlan
-from .rectify import CalibrationError, Rectifier, check_rectification, disparity_search_range, load_calibration, shift_right_image
+from .rectify import (
+    CalibrationError,
+    RectificationReject,
+    Rectifier,
+    check_rectification,
+    disparity_search_range,
+    load_calibration,
+    shift_right_image,
+)
 from .sources import SourceSpec
 from .writer import Sample, ShardWriter, encode_image, encode_png
-
-
-def reason_code(reason: str | None) -> str | None:
-    """The stable token of a reason: ``"low_consistency: 0.41 < 0.60"`` → ``"low_consistency"``."""
-    return None if reason is None else reason.split(":", 1)[0].strip()
 
 
 @dataclass
@@ -45,6 +49,9 @@ class SourceContext:
     rectifier: Rectifier | None
     fov_deg: float
     previous_thumb: np.ndarray | None = None
+    # Sharpness of recent sampled frames: blur is judged against the source's
+    # own typical sharpness, since absolute Laplacian variance depends on content.
+    recent_sharpness: deque = field(default_factory=lambda: deque(maxlen=15))
 
 
 @dataclass
@@ -62,7 +69,7 @@ def _row(spec: SourceSpec, key: str, frame_index: int, ts: float | None, shard_i
 def _finish(row: dict, status: FrameStatus, reason: str | None) -> dict:
     row["status"] = status.value
     row["reason"] = reason
-    row["reason_code"] = reason_code(reason)
+    row["reason_code"] = None if reason is None else reason_token(reason)
     return row
 
 
@@ -99,8 +106,12 @@ def label_frame(
     change = frame_change(ctx.previous_thumb, thumb)
     ctx.previous_thumb = thumb
     row.update(sharpness=sharp, frame_change=change)
+    typical = float(np.median(ctx.recent_sharpness)) if len(ctx.recent_sharpness) >= 3 else None
+    ctx.recent_sharpness.append(sharp)
     if sharp < cfg.min_sharpness:
         return reject(f"blurred: sharpness {sharp:.1f} < {cfg.min_sharpness:g}")
+    if typical is not None and sharp < cfg.min_relative_sharpness * typical:
+        return reject(f"blurred: sharpness {sharp:.1f} < {cfg.min_relative_sharpness:g} x recent median {typical:.1f}")
     if change is not None and change < cfg.min_frame_change:
         return reject(f"duplicate: change {change:.2f} < {cfg.min_frame_change:g}")
 
@@ -108,24 +119,24 @@ def label_frame(
     if ctx.rectifier is not None:
         try:
             left, right = ctx.rectifier.rectify(left, right)
-        except CalibrationError as exc:
+        except ValueError as exc:  # frame size differs from the calibration's
             return error(f"calibration_mismatch: {exc}")
         K = ctx.rectifier.K
         baseline_m = ctx.rectifier.baseline_m
     else:
         K = intrinsics_from_fov(w, h, ctx.fov_deg)
         baseline_m = None
-    check = check_rectification(left, right)
+    check = check_rectification(left, right, min_matches=cfg.min_matches)
     row.update(num_matches=check.num_matches, vertical_error_px=_nan_to_none(check.vertical_error_px),
                match_disp_min_px=_nan_to_none(check.disp_min_px), match_disp_max_px=_nan_to_none(check.disp_max_px))
     t["rectify"] = (time.perf_counter() - t0) * 1000.0
-    if check.num_matches < cfg.min_matches:
-        return reject(f"too_few_matches: {check.num_matches} < {cfg.min_matches}")
-    if check.vertical_error_px > cfg.max_vertical_error:
-        return reject(f"vertical_error: {check.vertical_error_px:.2f} px > {cfg.max_vertical_error:g} px")
-    search = disparity_search_range(check, max_disparity=cfg.max_disparity, negative=cfg.negative_disparity)
-    if search.reject_reason is not None:
-        return reject(search.reject_reason)
+    rectification_problem = check.reject_reason(max_vertical_error_px=cfg.max_vertical_error)
+    if rectification_problem is not None:
+        return reject(rectification_problem)
+    try:
+        search = disparity_search_range(check, max_disparity=cfg.max_disparity, negative=cfg.negative_disparity)
+    except RectificationReject as exc:
+        return reject(exc.reason)
     row.update(disp_shift_px=search.shift_px, search_min_disparity=search.min_disparity,
                search_num_disparities=search.num_disparities)
     if search.shift_px:
@@ -146,13 +157,14 @@ def label_frame(
     # --- sky (classical detectors use the teacher disparity)
     t0 = time.perf_counter()
     try:
-        sky = backends.sky(left, disparity, ref=ref)
+        # Classical detectors look for ~0 disparity: give them the disparity of the unshifted pair.
+        sky = backends.sky(left, disparity - search.shift_px, ref=ref)
     except BackendError as exc:
         return error(f"sky_failed: {exc}")
     t["sky"] = (time.perf_counter() - t0) * 1000.0
 
     # --- monocular depth, aligned when relative
-    angle = None
+    angle = mono_known = None
     if backends.mono is not None:
         t0 = time.perf_counter()
         try:
@@ -175,9 +187,11 @@ def label_frame(
             mono_normals = nrm.normals_from_depth(values, K, cfg.normal_smoothing)
         teacher_normals = nrm.normals_from_disparity(disparity, K, cfg.normal_smoothing)
         angle = nrm.normal_angle_deg(teacher_normals, mono_normals)
+        mono_known = np.isfinite(mono_normals[..., 0])
         t["normals"] = (time.perf_counter() - t0) * 1000.0
 
-    masks = compute_masks(disparity, teacher.lr_consistent, sky, angle, threshold_deg=cfg.normal_threshold_deg)
+    masks = compute_masks(disparity, teacher.lr_consistent, sky, angle, threshold_deg=cfg.normal_threshold_deg,
+                          mono_known=mono_known)
     fr = frame_fractions(masks)
     label = label_disparity(disparity, masks)
     labelled = label[np.isfinite(label) & (label > 0)]

@@ -1,0 +1,156 @@
+"""Tests of stereo_data_engine.align (robust scale + shift fit)."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from stereo_data_engine.align import ScaleShiftFit, apply_scale_shift, fit_scale_shift
+
+H, W = 120, 160
+SCALE, SHIFT = 80.0, 3.0
+
+
+def _inverse_depth() -> np.ndarray:
+    """A smooth, non-planar relative inverse depth in (0.05, 1.05)."""
+    u, v = np.meshgrid(np.arange(W), np.arange(H))
+    return (0.05 + 0.9 * (v / H) ** 1.5 + 0.05 * np.sin(u / 13.0)).astype(np.float32)
+
+
+def _target(inverse: np.ndarray, noise: float = 0.0, seed: int = 0) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    return (SCALE * inverse.astype(np.float64) + SHIFT + rng.normal(0.0, noise, inverse.shape)).astype(np.float32)
+
+
+def test_clean_data_exact():
+    inverse = _inverse_depth()
+    fit = fit_scale_shift(inverse, _target(inverse))
+    assert isinstance(fit, ScaleShiftFit)
+    assert fit.scale == pytest.approx(SCALE, rel=1e-5)
+    assert fit.shift == pytest.approx(SHIFT, abs=1e-4)
+    assert fit.residual_px < 1e-4
+    assert fit.inlier_fraction == 1.0
+    assert fit.num_pixels == H * W
+    np.testing.assert_allclose(apply_scale_shift(inverse, fit), _target(inverse), rtol=1e-5, atol=1e-4)
+
+
+def test_fit_is_frozen():
+    inverse = _inverse_depth()
+    fit = fit_scale_shift(inverse, _target(inverse))
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        fit.scale = 1.0
+
+
+@pytest.mark.parametrize("kind", ["uniform", "huge", "region"])
+def test_30_percent_gross_outliers(kind):
+    inverse = _inverse_depth()
+    noise = 0.2
+    target = _target(inverse, noise=noise)
+    rng = np.random.default_rng(1)
+    if kind == "uniform":  # scattered wrong disparities within the plausible range
+        bad = rng.random(target.shape) < 0.3
+        target[bad] = rng.uniform(0.0, SCALE + SHIFT, bad.sum())
+    elif kind == "huge":  # wildly wrong values that ruin least squares
+        bad = rng.random(target.shape) < 0.3
+        target[bad] = rng.uniform(0.0, 1e6, bad.sum())
+    else:  # one mislabelled region (a subtitle, smeared sky): structured outliers
+        bad = np.zeros(target.shape, bool)
+        bad[: int(0.3 * H)] = True
+        target[bad] = 40.0
+    fit = fit_scale_shift(inverse, target)
+    assert fit.scale == pytest.approx(SCALE, rel=0.01)
+    # The shift to within 1% of the fitted disparity range.
+    assert abs(fit.shift - SHIFT) < 0.01 * SCALE
+    assert fit.inlier_fraction == pytest.approx(1.0 - bad.mean(), abs=0.03)
+    # Median residual of inliers + outliers stays at the scale of the noise.
+    assert fit.residual_px < 5 * noise
+
+
+def test_non_finite_values_are_ignored():
+    inverse = _inverse_depth()
+    target = _target(inverse)
+    target[::3, ::2] = np.nan
+    target[1::5] = np.inf
+    inverse = inverse.copy()
+    inverse[:, ::7] = np.nan
+    usable = np.isfinite(target) & np.isfinite(inverse)
+    fit = fit_scale_shift(inverse, target)
+    assert fit.num_pixels == usable.sum()
+    assert fit.scale == pytest.approx(SCALE, rel=1e-5)
+    assert fit.shift == pytest.approx(SHIFT, abs=1e-4)
+    aligned = apply_scale_shift(inverse, fit)
+    assert np.array_equal(np.isnan(aligned), np.isnan(inverse))
+
+
+def test_valid_mask_excludes_pixels():
+    inverse = _inverse_depth()
+    target = _target(inverse)
+    valid = np.ones(target.shape, bool)
+    valid[:40] = False
+    target[:40] = -999.0  # garbage that only the mask removes
+    fit = fit_scale_shift(inverse, target, valid, max_iters=1, trim_steps=0)
+    assert fit.num_pixels == valid.sum()
+    assert fit.scale == pytest.approx(SCALE, rel=1e-5)
+
+
+def test_deterministic_subsampling():
+    inverse = _inverse_depth()
+    target = _target(inverse, noise=0.3)
+    first = fit_scale_shift(inverse, target, max_samples=1000)
+    second = fit_scale_shift(inverse, target, max_samples=1000)
+    assert first == second
+    stride = -(-(H * W) // 1000)
+    assert first.num_pixels == len(range(0, H * W, stride))
+    assert first.scale == pytest.approx(SCALE, rel=0.01)
+
+
+def test_negative_scale_is_recovered():
+    inverse = _inverse_depth()
+    fit = fit_scale_shift(inverse, -2.0 * inverse + 5.0)
+    assert fit.scale == pytest.approx(-2.0, rel=1e-5)
+    assert fit.shift == pytest.approx(5.0, abs=1e-5)
+
+
+# ---------------------------------------------------------------- exceptions
+
+
+def test_too_few_pixels():
+    inverse = _inverse_depth()
+    target = np.full(inverse.shape, np.nan, np.float32)
+    target[0, :99] = 1.0
+    with pytest.raises(ValueError, match="only 99 usable pixels"):
+        fit_scale_shift(inverse, target)
+    valid = np.zeros(inverse.shape, bool)
+    with pytest.raises(ValueError, match="only 0 usable pixels"):
+        fit_scale_shift(inverse, _target(inverse), valid)
+
+
+def test_constant_prediction():
+    with pytest.raises(ValueError, match="prediction is constant"):
+        fit_scale_shift(np.full((H, W), 0.5, np.float32), _target(_inverse_depth()))
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        (dict(target=np.zeros((H, W + 1), np.float32)), "same shape"),
+        (dict(valid=np.ones((H, W), np.uint8)), "bool mask"),
+        (dict(valid=np.ones((H, W + 1), bool)), "valid must have shape"),
+        (dict(max_iters=0), "max_iters"),
+        (dict(min_pixels=1), "min_pixels"),
+        (dict(max_samples=10), "max_samples"),
+    ],
+)
+def test_bad_arguments(kwargs, match):
+    inverse = _inverse_depth()
+    args = dict(prediction=inverse, target=_target(inverse))
+    args.update(kwargs)
+    with pytest.raises((ValueError, TypeError), match=match):
+        fit_scale_shift(**args)
+
+
+def test_apply_requires_fit():
+    with pytest.raises(TypeError, match="ScaleShiftFit"):
+        apply_scale_shift(np.zeros((2, 2), np.float32), (1.0, 0.0))
