@@ -1,0 +1,212 @@
+"""End-to-end curation: real video in, shards out, read back three ways."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import signal
+import subprocess
+import sys
+import tarfile
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+import webdataset as wds
+from typer.testing import CliRunner
+
+from cli.main import app
+from stereo_data_engine.config import CurateConfig
+from stereo_data_engine.conventions import MaskFlag
+from stereo_data_engine.executor import run_curation
+from stereo_data_engine.shards import decode_sample, iter_samples
+from stereo_data_engine.sources import resolve_sources
+from stereo_data_engine.synthetic import write_demo_clip
+from stereo_data_engine.validate import validate_output
+
+ROOT = Path(__file__).resolve().parents[1]
+runner = CliRunner()
+
+
+@pytest.fixture(scope="module")
+def clip(tmp_path_factory):
+    """A side-by-side clip of 14 frames, 320x192 per eye, with ground truth and mono maps."""
+    return write_demo_clip(tmp_path_factory.mktemp("clip"), width=320, height=192, num_frames=14, seed=3,
+                           duplicate_frames=(6,), blurred_frames=(8,))
+
+
+def _cfg(clip, **kw) -> CurateConfig:
+    base = dict(stride=1, fov_deg=clip.rig.fov_deg, mono=f"files:{clip.mono_dir}", mono_output="inverse",
+                samples_per_shard=5, min_consistent=0.3)
+    base.update(kw)
+    return CurateConfig(**base)
+
+
+def _digests(out: Path) -> dict[str, str]:
+    return {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(out.iterdir())
+            if p.suffix == ".tar" or p.name == "index.json"}
+
+
+def _run(clip, out, **kw):
+    return run_curation(list(resolve_sources([str(clip.video)])), _cfg(clip, **kw), out)
+
+
+@pytest.fixture(scope="module")
+def curated(clip, tmp_path_factory):
+    out = tmp_path_factory.mktemp("out")
+    summary = _run(clip, out)
+    return out, summary
+
+
+def test_every_frame_has_a_row_and_gates_fire(curated, clip):
+    out, summary = curated
+    assert summary.exit_code == 0 and summary.shards_total == 3
+    rows = [r for p in sorted(out.glob("*.frames.parquet")) for r in pq.read_table(p).to_pylist()]
+    assert [r["frame_index"] for r in rows] == list(range(14))
+    by_index = {r["frame_index"]: r for r in rows}
+    assert by_index[6]["reason_code"] == "duplicate"
+    assert by_index[8]["reason_code"] == "blurred"
+    assert summary.frames_kept == sum(r["status"] == "kept" for r in rows) > 0
+    for r in rows:
+        assert (r["status"] == "kept") == (r["reason"] is None)
+
+
+def test_shards_read_back_with_webdataset_and_tarfile(curated, clip):
+    out, _ = curated
+    kept = {r["key"] for p in out.glob("*.frames.parquet") for r in pq.read_table(p).to_pylist() if r["status"] == "kept"}
+    urls = sorted(str(p) for p in out.glob("*.tar"))
+    samples = list(iter_samples(urls))
+    assert {s["key"] for s in samples} == kept
+    names = [m.name for u in urls for m in tarfile.open(u)]
+    assert all(n.split(".", 1)[0] in kept for n in names)
+    assert {n.split(".", 1)[1] for n in names} == {"left.jpg", "right.jpg", "disp.png", "mask.png", "json"}
+    for s in samples:
+        meta = s["meta"]
+        assert meta["key"] == s["key"] and meta["width"] == 320 and meta["height"] == 192
+        assert s["left"].shape == (192, 320, 3) and s["disparity"].dtype == np.float32
+        sky = (s["flags"] & MaskFlag.SKY) > 0
+        assert np.all(s["disparity"][sky] == 0)
+        # Labels are accurate where the consistency mask says so (synthetic truth).
+        gt = np.load(clip.gt_dir / f"{s['key']}.npy") + meta["disp_shift_px"]
+        ok = ((s["flags"] & MaskFlag.NORMAL_CONSISTENT) > 0) & ~sky & (gt > meta["disp_shift_px"])
+        assert np.median(np.abs(s["disparity"][ok] - gt[ok])) < 1.0
+    # webdataset's own reader with raw bytes (no image decoders): same keys.
+    raw_keys = [r["__key__"] for r in wds.WebDataset(urls, shardshuffle=False)]
+    assert sorted(raw_keys) == sorted(kept)
+
+
+def test_disparity_round_trip_is_exact_to_disp_scale(clip, tmp_path):
+    """A files: teacher with a known map: the label equals it within 1/disp_scale."""
+    teacher_dir = tmp_path / "teacher"
+    teacher_dir.mkdir()
+    rng = np.random.default_rng(0)
+    truth = {}
+    for i in range(14):
+        d = (8 + 20 * rng.random((192, 320))).astype(np.float32)
+        np.save(teacher_dir / f"clip_{i:06d}.npy", d)
+        truth[f"clip_{i:06d}"] = d
+    out = tmp_path / "out"
+    summary = _run(clip, out, teacher=f"files:{teacher_dir}", mono="none", sky="none", disp_scale=100.0)
+    assert summary.frames_kept > 0
+    for s in iter_samples(sorted(str(p) for p in out.glob("*.tar"))):
+        d = truth[s["key"]]
+        assert np.nanmax(np.abs(s["disparity"] - d)) <= 0.5 / 100.0 + 1e-6
+        assert s["meta"]["normal_check"] == "skipped" and s["meta"]["consistent_fraction"] is None
+        assert not np.any(s["flags"] & MaskFlag.NORMAL_CONSISTENT)
+
+
+def test_same_inputs_give_byte_identical_shards_any_worker_count(curated, clip, tmp_path):
+    out, _ = curated
+    again = tmp_path / "again"
+    _run(clip, again, workers=2)
+    assert _digests(again) == _digests(out)
+
+
+def test_resume_skips_done_shards_and_refuses_other_options(curated, clip):
+    out, _ = curated
+    before = _digests(out)
+    summary = _run(clip, out)
+    assert summary.resumed and summary.shards_run == 0 and _digests(out) == before
+    with pytest.raises(Exception, match="other options"):
+        _run(clip, out, min_consistent=0.9)
+
+
+def test_killed_run_resumes_to_identical_output(curated, clip, tmp_path):
+    out_ref, _ = curated
+    out = tmp_path / "killed"
+    cmd = [sys.executable, "-m", "cli.main", "curate", str(clip.video), "--out", str(out), "--stride", "1",
+           "--fov-deg", str(clip.rig.fov_deg), "--mono", f"files:{clip.mono_dir}", "--mono-output", "inverse",
+           "--samples-per-shard", "5", "--min-consistent", "0.3"]
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 120
+    while time.time() < deadline and not list(out.glob("shard-000000.stats.json")):
+        time.sleep(0.02)
+    time.sleep(0.15)  # somewhere inside the next shard
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert not (out / "index.json").exists()
+    result = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr
+    assert _digests(out) == _digests(out_ref)
+    assert not list(out.glob("*.tmp"))
+    assert validate_output(out)["ok"]
+
+
+def test_validate_passes_then_names_each_bad_shard(curated, tmp_path):
+    out, _ = curated
+    report = validate_output(out)
+    assert report["ok"], report["problems"]
+    assert report["samples_checked"] > 0
+    import shutil
+
+    bad = tmp_path / "bad"
+    shutil.copytree(out, bad)
+    # Corrupt one tar byte, and add a hostile member to another shard.
+    t0 = bad / "shard-000000.tar"
+    data = bytearray(t0.read_bytes())
+    data[600] ^= 0xFF
+    t0.write_bytes(bytes(data))
+    t1 = bad / "shard-000001.tar"
+    with tarfile.open(t1, "a") as tf:
+        for name, payload in (("../evil.json", b"{}"), ("x_000001.model.pth", b"\x80\x04K\x01.")):
+            info = tarfile.TarInfo(name)
+            info.size = len(payload)
+            import io
+
+            tf.addfile(info, io.BytesIO(payload))
+    result = runner.invoke(app, ["validate", str(bad)])
+    assert result.exit_code == 1
+    assert "shard-000000.tar: sha256" in result.output
+    assert "'../evil.json'" in result.output and "x_000001.model.pth" in result.output
+    assert "shard-000002" not in result.output
+
+
+def test_stats_json_and_tables(curated):
+    out, summary = curated
+    result = runner.invoke(app, ["stats", str(out), "--json"])
+    assert result.exit_code == 0
+    s = json.loads(result.output)
+    assert s["frames_total"] == 14 and s["frames_kept"] == summary.frames_kept
+    assert s["frames_rejected"] == sum(s["rejected_by_reason"].values())
+    assert s["rejected_by_reason"]["duplicate"] == 1
+    assert "consistent_fraction" in s["distributions"]
+    table = runner.invoke(app, ["stats", str(out)])
+    assert table.exit_code == 0 and "rejected by reason" in table.output
+
+
+def test_inspect_writes_a_panel(curated, tmp_path):
+    out, _ = curated
+    key = next(r["key"] for p in sorted(out.glob("*.frames.parquet")) for r in pq.read_table(p).to_pylist() if r["status"] == "kept")
+    panel = tmp_path / "panel.png"
+    result = runner.invoke(app, ["inspect", str(out), key, "-o", str(panel)])
+    assert result.exit_code == 0, result.output
+    img = cv2.imread(str(panel))
+    assert img.shape == (2 * 192, 3 * 320, 3)
+    missing = runner.invoke(app, ["inspect", str(out), "clip_000999", "-o", str(panel)])
+    assert missing.exit_code == 1 and "no frame with key clip_000999" in missing.output
+    hostile = runner.invoke(app, ["inspect", str(out), "../../etc/passwd", "-o", str(panel)])
+    assert hostile.exit_code == 1 and "not a sample key" in hostile.output
