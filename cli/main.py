@@ -38,7 +38,7 @@ def curate(
     right: Optional[str] = typer.Option(None, "--right", help="Right-eye video for a single SOURCE holding the left eye."),
     calib: Optional[str] = typer.Option(None, "--calib", help="Stereo calibration (OpenCV YAML/XML or JSON with K1, D1, K2, D2, R, T, image size); rectifies with OpenCV."),
     fov_deg: float = typer.Option(60.0, "--fov-deg", help="Assumed horizontal field of view (degrees) for intrinsics when there is no calibration; recorded per sample."),
-    stride: int = typer.Option(10, help="Take every N-th frame (the paper uses 10)."),
+    stride: Optional[int] = typer.Option(None, help="Take every N-th frame [default: 10 for videos, as in the paper; 1 for image-pair folders]."),
     max_frames: Optional[int] = typer.Option(None, "--max-frames", help="At most this many sampled frames per source."),
     start: Optional[float] = typer.Option(None, "--start", help="Start time in seconds (videos)."),
     end: Optional[float] = typer.Option(None, "--end", help="End time in seconds (videos); frames before this time are taken."),

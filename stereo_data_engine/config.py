@@ -18,7 +18,7 @@ from .conventions import DEFAULT_DISP_SCALE
 @dataclass(frozen=True)
 class CurateConfig:
     # sampling
-    stride: int = 10
+    stride: int | None = None  # None: 10 for videos (the paper's), 1 for image-pair folders
     max_frames: int | None = None  # per source, after striding
     start_s: float | None = None
     end_s: float | None = None
@@ -60,7 +60,7 @@ class CurateConfig:
 
     def __post_init__(self) -> None:
         checks = [
-            (self.stride >= 1, f"--stride must be >= 1, got {self.stride}"),
+            (self.stride is None or self.stride >= 1, f"--stride must be >= 1, got {self.stride}"),
             (self.max_frames is None or self.max_frames >= 1, f"--max-frames must be >= 1, got {self.max_frames}"),
             (self.start_s is None or self.start_s >= 0, f"--start must be >= 0, got {self.start_s}"),
             (
@@ -87,6 +87,11 @@ class CurateConfig:
         for ok, message in checks:
             if not ok:
                 raise ValueError(message)
+
+    def stride_for(self, source_kind: str) -> int:
+        if self.stride is not None:
+            return self.stride
+        return 1 if source_kind == "image-folder" else 10
 
     def output_options(self) -> dict:
         return {f.name: getattr(self, f.name) for f in fields(self) if f.name not in self._NOT_OUTPUT}

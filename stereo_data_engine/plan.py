@@ -103,21 +103,22 @@ def sources_digest(sources: Iterable[SourceSpec]) -> str:
 
 def _source_segments(index: int, spec: SourceSpec, cfg: CurateConfig) -> tuple[int | None, Segment]:
     """(number of sampled frames or None if unknown, the whole-source segment)."""
+    stride = cfg.stride_for(spec.kind)
     try:
         info = probe_source(spec)
         first, end = frame_range_for_times(info, cfg.start_s, cfg.end_s, spec.path)
         if spec.calib is not None and not Path(spec.calib).is_file():
             raise SourceReadError(f"{spec.calib}: calibration file not found")
     except SourceReadError as exc:
-        return 0, Segment(index, 0, 0, cfg.stride, None, error=f"source_unreadable: {exc}")
+        return 0, Segment(index, 0, 0, stride, None, error=f"source_unreadable: {exc}")
     if end is None:
-        stop = None if cfg.max_frames is None else first + cfg.max_frames * cfg.stride
-        return (cfg.max_frames, Segment(index, first, stop, cfg.stride, None))
-    n = len(range(first, end, cfg.stride))
+        stop = None if cfg.max_frames is None else first + cfg.max_frames * stride
+        return (cfg.max_frames, Segment(index, first, stop, stride, None))
+    n = len(range(first, end, stride))
     if cfg.max_frames is not None:
         n = min(n, cfg.max_frames)
-    stop = first + n * cfg.stride
-    return n, Segment(index, first, min(stop, end) if n else first, cfg.stride, info.num_frames)
+    stop = first + n * stride
+    return n, Segment(index, first, min(stop, end) if n else first, stride, info.num_frames)
 
 
 def make_plan(sources: Iterable[SourceSpec], cfg: CurateConfig) -> WorkPlan:
@@ -148,9 +149,9 @@ def make_plan(sources: Iterable[SourceSpec], cfg: CurateConfig) -> WorkPlan:
         remaining = n
         while remaining > 0:
             take = min(remaining, capacity - used)
-            stop = start + take * cfg.stride
+            stop = start + take * seg.stride
             # The last piece of a source keeps the exact end of its range.
-            current.append(Segment(index, start, stop if remaining > take else seg.stop, cfg.stride, seg.expected_end))
+            current.append(Segment(index, start, stop if remaining > take else seg.stop, seg.stride, seg.expected_end))
             used += take
             remaining -= take
             start = stop
