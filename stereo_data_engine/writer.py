@@ -2,9 +2,12 @@
 file under a final name.
 
 Per shard ``shard-{id:06d}``:
-- ``.tar``: WebDataset samples (kept frames only), written through
-  ``webdataset.TarWriter`` with a fixed mtime, owner and mode, and members in
-  sorted order, so the same samples give byte-identical tars;
+- ``.tar``: WebDataset samples (kept frames only): ``KEY.EXT`` members with a
+  fixed mtime, owner and mode, in sorted order within a sample, so the same
+  samples give byte-identical tars. Written with :mod:`tarfile` rather than
+  ``webdataset.TarWriter``: importing webdataset imports torch, which would
+  cost every curation worker about a second and several hundred MB for a
+  writer that is a dozen lines;
 - ``.frames.parquet``: one row per frame considered (kept, rejected, error);
 - ``.stats.json``: written **last**; its presence marks the shard done.
 
@@ -15,8 +18,10 @@ atomic on POSIX file systems), the tar and parquet before the stats file.
 from __future__ import annotations
 
 import hashlib
+import io
 import json
 import os
+import tarfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -25,7 +30,6 @@ import cv2
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
-import webdataset as wds
 
 import schemas
 
@@ -120,8 +124,7 @@ class ShardWriter:
 
     def __enter__(self) -> "ShardWriter":
         self._fh = open(self._tmp_tar, "wb")
-        # user/group/mode fixed: tars identical whoever runs the job.
-        self._tar = wds.TarWriter(self._fh, user="sde", group="sde", mode=0o444, encoder=False, mtime=FIXED_MTIME)
+        self._tar = tarfile.open(fileobj=self._fh, mode="w|", format=tarfile.USTAR_FORMAT)
         return self
 
     def __exit__(self, exc_type, exc, tb) -> None:
@@ -142,9 +145,18 @@ class ShardWriter:
     def add_sample(self, sample: Sample) -> None:
         if "." in sample.key:
             raise ValueError(f"sample key {sample.key!r} contains a dot")
-        obj: dict[str, Any] = {"__key__": sample.key, "json": json.dumps(sample.metadata, sort_keys=True).encode()}
-        obj.update(sample.members)
-        self._tar.write(obj)
+        members = dict(sample.members)
+        members["json"] = json.dumps(sample.metadata, sort_keys=True).encode()
+        for ext in sorted(members):
+            if "/" in ext or ext.startswith("."):
+                raise ValueError(f"bad member extension {ext!r}")
+            data = members[ext]
+            info = tarfile.TarInfo(f"{sample.key}.{ext}")
+            # Fixed metadata: tars are identical whoever runs the job, whenever.
+            info.size, info.mtime, info.mode = len(data), FIXED_MTIME, 0o444
+            info.uid = info.gid = 0
+            info.uname = info.gname = "sde"
+            self._tar.addfile(info, io.BytesIO(data))
         self.num_samples += 1
 
     def discard(self) -> None:
