@@ -88,7 +88,9 @@ def encode_png(array: np.ndarray) -> bytes:
     """uint8 or uint16 (H, W) → single-channel PNG bytes."""
     if array.ndim != 2 or array.dtype not in (np.uint8, np.uint16):
         raise ValueError(f"expected uint8/uint16 (H, W), got {array.dtype} {array.shape}")
-    ok, buf = cv2.imencode(".png", array, [cv2.IMWRITE_PNG_COMPRESSION, 3])
+    # Level 1 + run-length strategy: half the time of the default level 3 on
+    # 16-bit disparity for 3% more bytes (measured at 540x960).
+    ok, buf = cv2.imencode(".png", array, [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE])
     if not ok:
         raise RuntimeError("OpenCV failed to encode a PNG")
     return buf.tobytes()
