@@ -14,17 +14,16 @@ import json
 import multiprocessing as mp
 import os
 import re
-import shutil
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Iterable
 
-from .backends import Backends, build_backends, parse_spec, MONO_KINDS, SKY_KINDS, TEACHER_KINDS
+from .backends import build_backends, parse_spec, MONO_KINDS, SKY_KINDS, TEACHER_KINDS
 from .config import CurateConfig
 from .conventions import SCHEMA_VERSION
 from .pipeline import process_shard
-from .plan import PLAN_FILE, WorkPlan, load_or_make_plan
+from .plan import WorkPlan, load_or_make_plan
 from .sources import SourceSpec
 from .writer import TMP_SUFFIX, shard_paths, write_json_atomic
 

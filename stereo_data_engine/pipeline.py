@@ -58,7 +58,6 @@ class SourceContext:
 class FrameResult:
     row: dict
     sample: Sample | None = None
-    timings: dict = field(default_factory=dict)
 
 
 def _row(spec: SourceSpec, key: str, frame_index: int, ts: float | None, shard_id: int) -> dict:

@@ -23,7 +23,7 @@ from cli.main import app
 from stereo_data_engine.config import CurateConfig
 from stereo_data_engine.conventions import MaskFlag
 from stereo_data_engine.executor import run_curation
-from stereo_data_engine.shards import decode_sample, iter_samples
+from stereo_data_engine.shards import iter_samples
 from stereo_data_engine.sources import resolve_sources
 from stereo_data_engine.synthetic import write_demo_clip
 from stereo_data_engine.validate import validate_output

@@ -1,6 +1,5 @@
 from __future__ import annotations
 
-from pathlib import Path
 
 import cv2
 import numpy as np
