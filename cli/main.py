@@ -63,6 +63,8 @@ def curate(
     disp_scale: float = typer.Option(64.0, "--disp-scale", help="disp.png stores round(disparity * scale) in 16 bits."),
     samples_per_shard: int = typer.Option(1000, "--samples-per-shard", help="Frames planned per shard (a shard holds at most this many samples)."),
     workers: int = typer.Option(1, "--workers", "-j", help="Local worker processes; each loads its backends once."),
+    batch_size: int = typer.Option(4, "--batch-size", help="Frames per model call; decoding and encoding overlap the models in their own threads."),
+    device: str = typer.Option("auto", "--device", help="Device of model backends: auto, cpu, cuda or cuda:N (workers share out the GPUs)."),
     threads_per_worker: Optional[int] = typer.Option(None, "--threads-per-worker", help="OpenCV/torch threads per worker (default: cores / workers)."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Delete this tool's files in OUT and start afresh."),
     as_json: bool = typer.Option(False, "--json", help="Print the run summary as JSON on stdout."),
@@ -86,7 +88,8 @@ def curate(
             max_disparity=max_disparity, teacher=teacher, mono=mono, mono_output=mono_output, sky=sky,
             normal_threshold_deg=normal_threshold, normal_smoothing=normal_smoothing, min_consistent=min_consistent,
             min_valid=min_valid, max_sky=max_sky, image_format=image_format, jpeg_quality=jpeg_quality,
-            disp_scale=disp_scale, samples_per_shard=samples_per_shard, workers=workers, overwrite=overwrite,
+            disp_scale=disp_scale, samples_per_shard=samples_per_shard, workers=workers, batch_size=batch_size,
+            device=device, overwrite=overwrite,
         )
         specs = list(resolve_sources(sources, layout=layout, right=right, swap_eyes=swap_eyes, calib=calib))
     except (ValueError, SourceError) as exc:

@@ -54,9 +54,11 @@ class CurateConfig:
     samples_per_shard: int = 1000
     # execution (not part of the fingerprint)
     workers: int = 1
+    batch_size: int = 4
+    device: str = "auto"
     overwrite: bool = False
 
-    _NOT_OUTPUT = ("workers", "overwrite")
+    _NOT_OUTPUT = ("workers", "batch_size", "device", "overwrite")
 
     def __post_init__(self) -> None:
         checks = [
@@ -81,6 +83,7 @@ class CurateConfig:
             (self.disp_scale > 0, f"--disp-scale must be > 0, got {self.disp_scale}"),
             (self.samples_per_shard >= 1, f"--samples-per-shard must be >= 1, got {self.samples_per_shard}"),
             (self.workers >= 1, f"--workers must be >= 1, got {self.workers}"),
+            (self.batch_size >= 1, f"--batch-size must be >= 1, got {self.batch_size}"),
             (0.0 <= self.min_relative_sharpness < 1.0, f"--min-relative-sharpness must be in [0, 1), got {self.min_relative_sharpness}"),
             (self.normal_smoothing >= 0, f"--normal-smoothing must be >= 0, got {self.normal_smoothing}"),
         ]

@@ -13,6 +13,8 @@ writes the shard's files.
 from __future__ import annotations
 
 import math
+import queue
+import threading
 import time
 from collections import deque
 from dataclasses import dataclass, field
@@ -22,7 +24,7 @@ import numpy as np
 
 from . import normals as nrm
 from .align import apply_scale_shift, fit_scale_shift
-from .backends import Backends, BackendError, FrameRef
+from .backends import Backends, BackendError, FrameRef, MonoOutput, TeacherOutput
 from .config import CurateConfig
 from .conventions import SCHEMA_VERSION, FrameStatus, encode_disparity, intrinsics_from_fov, sample_key
 from .frames import FrameReadError, SourceReadError, StereoFrame, frame_change, iter_frames, sharpness_score, thumbnail
@@ -76,176 +78,222 @@ def _nan_to_none(x: float | None) -> float | None:
     return None if x is None or not math.isfinite(x) else float(x)
 
 
-def label_frame(
-    frame: StereoFrame, ctx: SourceContext, backends: Backends, cfg: CurateConfig, shard_id: int
-) -> FrameResult:
-    """Run one decoded pair through the whole pipeline (see module doc)."""
+@dataclass
+class PendingFrame:
+    """A frame between stages. ``result`` is set as soon as the frame is
+    decided (rejected or broken) so later stages pass it through untouched."""
+
+    row: dict
+    ref: FrameRef
+    ctx: SourceContext
+    left: np.ndarray  # uint8 (H, W, 3) RGB, rectified; the right view shifted if needed
+    right: np.ndarray
+    timings: dict = field(default_factory=dict)
+    result: FrameResult | None = None
+    K: np.ndarray | None = None
+    baseline_m: float | None = None
+    vertical_error_px: float | None = None
+    shift_px: int = 0
+    min_disparity: int = 0
+    num_disparities: int = 0
+    teacher: TeacherOutput | None = None
+    disparity: np.ndarray | None = None  # float32 (H, W), NaN unknown
+    sky: np.ndarray | None = None
+    mono: MonoOutput | None = None
+
+    def close(self, status: FrameStatus, reason: str | None, sample: Sample | None = None) -> FrameResult:
+        self.row.update({f"{k}_ms": v for k, v in self.timings.items()})
+        self.result = FrameResult(_finish(self.row, status, reason), sample)
+        return self.result
+
+
+class _Timer:
+    def __init__(self, timings: dict, name: str) -> None:
+        self.timings, self.name = timings, name
+
+    def __enter__(self) -> None:
+        self.t0 = time.perf_counter()
+
+    def __exit__(self, *exc) -> None:
+        self.timings[self.name] = self.timings.get(self.name, 0.0) + (time.perf_counter() - self.t0) * 1000.0
+
+
+def prepare_frame(frame: StereoFrame, ctx: SourceContext, cfg: CurateConfig, shard_id: int) -> PendingFrame:
+    """Stage 1 (CPU): gates, rectification and its check, the search range."""
     spec = ctx.spec
     key = sample_key(spec.name, frame.frame_index)
-    row = _row(spec, key, frame.frame_index, frame.timestamp_s, shard_id)
-    ref = FrameRef(key=key, stem=frame.stem)
-    t = {}
+    p = PendingFrame(_row(spec, key, frame.frame_index, frame.timestamp_s, shard_id), FrameRef(key=key, stem=frame.stem),
+                     ctx, frame.left, frame.right)
+    h, w = p.left.shape[:2]
+    p.row.update(width=w, height=h)
+    with _Timer(p.timings, "rectify"):
+        # --- gates: cheap, before any model
+        sharp = sharpness_score(p.left)
+        thumb = thumbnail(p.left)
+        change = frame_change(ctx.previous_thumb, thumb)
+        ctx.previous_thumb = thumb
+        p.row.update(sharpness=sharp, frame_change=change)
+        typical = float(np.median(ctx.recent_sharpness)) if len(ctx.recent_sharpness) >= 3 else None
+        ctx.recent_sharpness.append(sharp)
+        if sharp < cfg.min_sharpness:
+            p.close(FrameStatus.REJECTED, f"blurred: sharpness {sharp:.1f} < {cfg.min_sharpness:g}")
+            return p
+        if typical is not None and sharp < cfg.min_relative_sharpness * typical:
+            p.close(FrameStatus.REJECTED,
+                    f"blurred: sharpness {sharp:.1f} < {cfg.min_relative_sharpness:g} x recent median {typical:.1f}")
+            return p
+        if change is not None and change < cfg.min_frame_change:
+            p.close(FrameStatus.REJECTED, f"duplicate: change {change:.2f} < {cfg.min_frame_change:g}")
+            return p
 
-    def reject(reason: str) -> FrameResult:
-        row.update({f"{k}_ms": v for k, v in t.items()})
-        return FrameResult(_finish(row, FrameStatus.REJECTED, reason))
-
-    def error(reason: str) -> FrameResult:
-        row.update({f"{k}_ms": v for k, v in t.items()})
-        return FrameResult(_finish(row, FrameStatus.ERROR, reason))
-
-    left, right = frame.left, frame.right
-    h, w = left.shape[:2]
-    row.update(width=w, height=h)
-
-    # --- gates: cheap, before any model
-    t0 = time.perf_counter()
-    sharp = sharpness_score(left)
-    thumb = thumbnail(left)
-    change = frame_change(ctx.previous_thumb, thumb)
-    ctx.previous_thumb = thumb
-    row.update(sharpness=sharp, frame_change=change)
-    typical = float(np.median(ctx.recent_sharpness)) if len(ctx.recent_sharpness) >= 3 else None
-    ctx.recent_sharpness.append(sharp)
-    if sharp < cfg.min_sharpness:
-        return reject(f"blurred: sharpness {sharp:.1f} < {cfg.min_sharpness:g}")
-    if typical is not None and sharp < cfg.min_relative_sharpness * typical:
-        return reject(f"blurred: sharpness {sharp:.1f} < {cfg.min_relative_sharpness:g} x recent median {typical:.1f}")
-    if change is not None and change < cfg.min_frame_change:
-        return reject(f"duplicate: change {change:.2f} < {cfg.min_frame_change:g}")
-
-    # --- rectification (with calibration) and its check (always)
-    if ctx.rectifier is not None:
-        try:
-            left, right = ctx.rectifier.rectify(left, right)
-        except ValueError as exc:  # frame size differs from the calibration's
-            return error(f"calibration_mismatch: {exc}")
-        K = ctx.rectifier.K
-        baseline_m = ctx.rectifier.baseline_m
-    else:
-        K = intrinsics_from_fov(w, h, ctx.fov_deg)
-        baseline_m = None
-    check = check_rectification(left, right, min_matches=cfg.min_matches)
-    row.update(num_matches=check.num_matches, vertical_error_px=_nan_to_none(check.vertical_error_px),
-               match_disp_min_px=_nan_to_none(check.disp_min_px), match_disp_max_px=_nan_to_none(check.disp_max_px))
-    t["rectify"] = (time.perf_counter() - t0) * 1000.0
-    rectification_problem = check.reject_reason(max_vertical_error_px=cfg.max_vertical_error)
-    if rectification_problem is not None:
-        return reject(rectification_problem)
-    try:
-        search = disparity_search_range(check, max_disparity=cfg.max_disparity, negative=cfg.negative_disparity)
-    except RectificationReject as exc:
-        return reject(exc.reason)
-    row.update(disp_shift_px=search.shift_px, search_min_disparity=search.min_disparity,
-               search_num_disparities=search.num_disparities)
-    if search.shift_px:
-        right = shift_right_image(right, search.shift_px)
-
-    # --- teacher
-    t0 = time.perf_counter()
-    try:
-        teacher = backends.teacher(left, right, min_disparity=search.min_disparity,
-                                   num_disparities=search.num_disparities, ref=ref)
-    except BackendError as exc:
-        return error(f"teacher_failed: {exc}")
-    t["teacher"] = (time.perf_counter() - t0) * 1000.0
-    disparity = np.where(np.isfinite(teacher.disparity) & (teacher.disparity > 0), teacher.disparity, np.nan).astype(np.float32)
-    if not np.isfinite(disparity).any():
-        return error("teacher_no_output: the teacher returned no finite positive disparity")
-
-    # --- sky (classical detectors use the teacher disparity)
-    t0 = time.perf_counter()
-    try:
-        # Classical detectors look for ~0 disparity: give them the disparity of the unshifted pair.
-        sky = backends.sky(left, disparity - search.shift_px, ref=ref)
-    except BackendError as exc:
-        return error(f"sky_failed: {exc}")
-    t["sky"] = (time.perf_counter() - t0) * 1000.0
-
-    # --- monocular depth, aligned when relative
-    angle = mono_known = None
-    if backends.mono is not None:
-        t0 = time.perf_counter()
-        try:
-            mono = backends.mono(left, ref=ref)
-        except BackendError as exc:
-            return error(f"mono_failed: {exc}")
-        t["mono"] = (time.perf_counter() - t0) * 1000.0
-        values = np.where(np.isfinite(mono.values) & (mono.values > 0), mono.values, np.nan).astype(np.float32)
-        if not np.isfinite(values).any():
-            return error("mono_no_output: the monocular model returned no finite positive value")
-        t0 = time.perf_counter()
-        if mono.kind == "inverse":
+        # --- rectification (with calibration) and its check (always)
+        if ctx.rectifier is not None:
             try:
-                fit = fit_scale_shift(values, disparity, valid=np.isfinite(disparity) & ~sky)
-            except ValueError as exc:
-                return reject(f"mono_fit_failed: {exc}")
-            row.update(mono_fit_scale=fit.scale, mono_fit_shift=fit.shift, mono_fit_residual_px=fit.residual_px)
-            mono_normals = nrm.normals_from_disparity(apply_scale_shift(values, fit), K, cfg.normal_smoothing)
+                p.left, p.right = ctx.rectifier.rectify(p.left, p.right)
+            except ValueError as exc:  # frame size differs from the calibration's
+                p.close(FrameStatus.ERROR, f"calibration_mismatch: {exc}")
+                return p
+            p.K, p.baseline_m = ctx.rectifier.K, ctx.rectifier.baseline_m
         else:
-            mono_normals = nrm.normals_from_depth(values, K, cfg.normal_smoothing)
-        teacher_normals = nrm.normals_from_disparity(disparity, K, cfg.normal_smoothing)
-        angle = nrm.normal_angle_deg(teacher_normals, mono_normals)
-        mono_known = np.isfinite(mono_normals[..., 0])
-        t["normals"] = (time.perf_counter() - t0) * 1000.0
+            p.K = intrinsics_from_fov(w, h, ctx.fov_deg)
+        check = check_rectification(p.left, p.right, min_matches=cfg.min_matches)
+        p.vertical_error_px = _nan_to_none(check.vertical_error_px)
+        p.row.update(num_matches=check.num_matches, vertical_error_px=p.vertical_error_px,
+                     match_disp_min_px=_nan_to_none(check.disp_min_px), match_disp_max_px=_nan_to_none(check.disp_max_px))
+        problem = check.reject_reason(max_vertical_error_px=cfg.max_vertical_error)
+        if problem is not None:
+            p.close(FrameStatus.REJECTED, problem)
+            return p
+        try:
+            search = disparity_search_range(check, max_disparity=cfg.max_disparity, negative=cfg.negative_disparity)
+        except RectificationReject as exc:
+            p.close(FrameStatus.REJECTED, exc.reason)
+            return p
+        p.shift_px, p.min_disparity, p.num_disparities = search.shift_px, search.min_disparity, search.num_disparities
+        p.row.update(disp_shift_px=p.shift_px, search_min_disparity=p.min_disparity,
+                     search_num_disparities=p.num_disparities)
+        if p.shift_px:
+            p.right = shift_right_image(p.right, p.shift_px)
+    return p
 
-    masks = compute_masks(disparity, teacher.lr_consistent, sky, angle, threshold_deg=cfg.normal_threshold_deg,
+
+def run_models(batch: list[PendingFrame], backends: Backends) -> None:
+    """Stage 2 (models): teacher, sky and monocular depth for the frames of
+    ``batch`` still undecided. A backend failure decides only its frame."""
+    for p in batch:
+        if p.result is not None:
+            continue
+        with _Timer(p.timings, "teacher"):
+            try:
+                p.teacher = backends.teacher(p.left, p.right, min_disparity=p.min_disparity,
+                                             num_disparities=p.num_disparities, ref=p.ref)
+            except BackendError as exc:
+                p.close(FrameStatus.ERROR, f"teacher_failed: {exc}")
+                continue
+        d = p.teacher.disparity
+        p.disparity = np.where(np.isfinite(d) & (d > 0), d, np.nan).astype(np.float32)
+        if not np.isfinite(p.disparity).any():
+            p.close(FrameStatus.ERROR, "teacher_no_output: the teacher returned no finite positive disparity")
+            continue
+        with _Timer(p.timings, "sky"):
+            try:
+                # Classical detectors look for ~0 disparity: give them that of the unshifted pair.
+                p.sky = backends.sky(p.left, p.disparity - p.shift_px, ref=p.ref)
+            except BackendError as exc:
+                p.close(FrameStatus.ERROR, f"sky_failed: {exc}")
+                continue
+        if backends.mono is not None:
+            with _Timer(p.timings, "mono"):
+                try:
+                    p.mono = backends.mono(p.left, ref=p.ref)
+                except BackendError as exc:
+                    p.close(FrameStatus.ERROR, f"mono_failed: {exc}")
+                    continue
+
+
+def finish_frame(p: PendingFrame, cfg: CurateConfig, identities: dict) -> FrameResult:
+    """Stage 3 (CPU): normals, masks, the keep decision and encoding."""
+    if p.result is not None:
+        return p.result
+    disparity, sky, K, row = p.disparity, p.sky, p.K, p.row
+    angle = mono_known = None
+    if p.mono is not None:
+        values = np.where(np.isfinite(p.mono.values) & (p.mono.values > 0), p.mono.values, np.nan).astype(np.float32)
+        if not np.isfinite(values).any():
+            return p.close(FrameStatus.ERROR, "mono_no_output: the monocular model returned no finite positive value")
+        with _Timer(p.timings, "normals"):
+            if p.mono.kind == "inverse":
+                try:
+                    fit = fit_scale_shift(values, disparity, valid=np.isfinite(disparity) & ~sky)
+                except ValueError as exc:
+                    return p.close(FrameStatus.REJECTED, f"mono_fit_failed: {exc}")
+                row.update(mono_fit_scale=fit.scale, mono_fit_shift=fit.shift, mono_fit_residual_px=fit.residual_px)
+                mono_normals = nrm.normals_from_disparity(apply_scale_shift(values, fit), K, cfg.normal_smoothing)
+            else:
+                mono_normals = nrm.normals_from_depth(values, K, cfg.normal_smoothing)
+            teacher_normals = nrm.normals_from_disparity(disparity, K, cfg.normal_smoothing)
+            angle = nrm.normal_angle_deg(teacher_normals, mono_normals)
+            mono_known = np.isfinite(mono_normals[..., 0])
+
+    masks = compute_masks(disparity, p.teacher.lr_consistent, sky, angle, threshold_deg=cfg.normal_threshold_deg,
                           mono_known=mono_known)
     fr = frame_fractions(masks)
     label = label_disparity(disparity, masks)
     labelled = label[np.isfinite(label) & (label > 0)]
     p5, p50, p95 = (np.percentile(labelled, [5, 50, 95]).tolist() if labelled.size else (None, None, None))
+    normal_check = "skipped" if masks.normal_check_skipped else "done"
     row.update(
         valid_fraction=fr.valid_fraction, lr_consistent_fraction=fr.lr_consistent_fraction,
         sky_fraction=fr.sky_fraction, consistent_fraction=fr.consistent_fraction,
-        normal_check="skipped" if masks.normal_check_skipped else "done",
-        disp_p5=p5, disp_p50=p50, disp_p95=p95,
+        normal_check=normal_check, disp_p5=p5, disp_p50=p50, disp_p95=p95,
     )
     reason = decide_keep(fr, KeepThresholds(min_consistent=cfg.min_consistent, min_valid=cfg.min_valid, max_sky=cfg.max_sky))
     if reason is not None:
-        return reject(reason)
+        return p.close(FrameStatus.REJECTED, reason)
 
-    # --- encode the sample
-    t0 = time.perf_counter()
-    disp_code = encode_disparity(label, cfg.disp_scale)
-    clipped = int(np.count_nonzero((label * cfg.disp_scale > 65535) & np.isfinite(label)))
-    flags = encode_mask_flags(masks, lr_checked=teacher.lr_consistent is not None)
-    ext = cfg.image_format
-    members = {
-        f"left.{ext}": encode_image(left, ext, cfg.jpeg_quality),
-        f"right.{ext}": encode_image(right, ext, cfg.jpeg_quality),
-        "disp.png": encode_png(disp_code),
-        "mask.png": encode_png(flags),
-    }
-    t["encode"] = (time.perf_counter() - t0) * 1000.0
-    row["disp_clipped_px"] = clipped
+    with _Timer(p.timings, "encode"):
+        ext = cfg.image_format
+        members = {
+            f"left.{ext}": encode_image(p.left, ext, cfg.jpeg_quality),
+            f"right.{ext}": encode_image(p.right, ext, cfg.jpeg_quality),
+            "disp.png": encode_png(encode_disparity(label, cfg.disp_scale)),
+            "mask.png": encode_png(encode_mask_flags(masks, lr_checked=p.teacher.lr_consistent is not None)),
+        }
+    row["disp_clipped_px"] = int(np.count_nonzero((label * cfg.disp_scale > 65535) & np.isfinite(label)))
+    ctx, h, w = p.ctx, row["height"], row["width"]
     meta = {
-        "key": key,
-        "source": spec.path,
-        "frame_index": frame.frame_index,
-        "timestamp_s": frame.timestamp_s,
+        "key": p.ref.key,
+        "source": ctx.spec.path,
+        "frame_index": row["frame_index"],
+        "timestamp_s": row["timestamp_s"],
         "width": w,
         "height": h,
         "K": np.asarray(K, dtype=float).round(6).tolist(),
-        "baseline_m": baseline_m,
+        "baseline_m": p.baseline_m,
         "fov_deg": None if ctx.rectifier is not None else ctx.fov_deg,
         "intrinsics_source": "calibration" if ctx.rectifier is not None else "assumed_fov",
         "disp_scale": cfg.disp_scale,
-        "disp_shift_px": search.shift_px,
-        "teacher": backends.teacher.identity.to_json(),
-        "mono": backends.mono.identity.to_json() if backends.mono is not None else {"kind": "none", "spec": "none"},
-        "sky": backends.sky.identity.to_json(),
-        "normal_check": "skipped" if masks.normal_check_skipped else "done",
+        "disp_shift_px": p.shift_px,
+        **identities,
+        "normal_check": normal_check,
         "normal_threshold_deg": cfg.normal_threshold_deg,
-        "vertical_error_px": _nan_to_none(check.vertical_error_px),
+        "vertical_error_px": p.vertical_error_px,
         "valid_fraction": fr.valid_fraction,
         "sky_fraction": fr.sky_fraction,
         "consistent_fraction": fr.consistent_fraction,
         "lr_consistent_fraction": fr.lr_consistent_fraction,
         "schema_version": SCHEMA_VERSION,
     }
-    row.update({f"{k}_ms": v for k, v in t.items()})
-    return FrameResult(_finish(row, FrameStatus.KEPT, None), Sample(key, members, meta))
+    return p.close(FrameStatus.KEPT, None, Sample(p.ref.key, members, meta))
+
+
+def label_frame(
+    frame: StereoFrame, ctx: SourceContext, backends: Backends, cfg: CurateConfig, shard_id: int
+) -> FrameResult:
+    """One decoded pair through all three stages, in this thread."""
+    p = prepare_frame(frame, ctx, cfg, shard_id)
+    run_models([p], backends)
+    return finish_frame(p, cfg, backends.identities())
 
 
 def _source_context(spec: SourceSpec, cfg: CurateConfig) -> SourceContext:
@@ -255,30 +303,86 @@ def _source_context(spec: SourceSpec, cfg: CurateConfig) -> SourceContext:
     return SourceContext(spec, rectifier, spec.fov_deg if spec.fov_deg is not None else cfg.fov_deg)
 
 
+_DONE = object()
+
+
+class _Stage(threading.Thread):
+    """A pipeline stage in its own thread: ``fn(item)`` for each item of
+    ``inbox``, results to ``outbox``. Queues are bounded (back-pressure keeps
+    memory flat); an exception stops every stage and is re-raised by
+    :func:`_drain`."""
+
+    def __init__(self, name: str, source, fn, outbox: queue.Queue | None, failed: threading.Event) -> None:
+        super().__init__(name=f"sde-{name}", daemon=True)
+        self.source, self.fn, self.outbox, self.failed = source, fn, outbox, failed
+        self.error: BaseException | None = None
+
+    def put(self, item) -> None:
+        while not self.failed.is_set():
+            try:
+                self.outbox.put(item, timeout=0.1)
+                return
+            except queue.Full:
+                continue
+
+    def run(self) -> None:
+        try:
+            for item in self.source():
+                if self.failed.is_set():
+                    return
+                out = self.fn(item)
+                if self.outbox is not None:
+                    self.put(out)
+        except BaseException as exc:  # noqa: BLE001 - handed to the main thread, never swallowed
+            self.error = exc
+            self.failed.set()
+        finally:
+            if self.outbox is not None:
+                self.put(_DONE)
+
+
+def _queue_items(q: queue.Queue, failed: threading.Event):
+    while True:
+        try:
+            item = q.get(timeout=0.1)
+        except queue.Empty:
+            if failed.is_set():
+                return
+            continue
+        if item is _DONE:
+            return
+        yield item
+
+
 def process_shard(unit: ShardUnit, plan: WorkPlan, backends: Backends, cfg: CurateConfig, out_dir: Path) -> dict:
     """Label every frame of one shard and write its files; returns its stats.
 
-    Source-level failures (unreadable file, bad calibration) become one
-    ``error`` row (frame_index -1) and the shard goes on with its other
-    segments."""
+    Three stages overlap, each in its own thread, connected by bounded
+    queues: decode + gates + rectification | models (in batches of
+    ``cfg.batch_size``) | normals + masks + encoding + writing. Order is kept,
+    so the output does not depend on timing. Source-level failures
+    (unreadable file, bad calibration) become one ``error`` row
+    (frame_index -1) and the shard goes on with its other segments."""
     started = time.perf_counter()
     source_errors: list[dict] = []
-    with ShardWriter(out_dir, unit.shard_id) as writer:
+    identities = backends.identities()
+
+    def entries():
+        """Stage 1's input: parquet rows decided without decoding, and pending frames."""
         for seg in unit.segments:
             spec = plan.sources[seg.source_index]
 
-            def source_error(reason: str) -> None:
-                row = _finish(_row(spec, f"{spec.name}_source", -1, None, unit.shard_id), FrameStatus.ERROR, reason)
-                writer.add_row(row)
+            def source_error(reason: str) -> dict:
                 source_errors.append({"source": spec.path, "reason": reason})
+                return _finish(_row(spec, f"{spec.name}_source", -1, None, unit.shard_id), FrameStatus.ERROR, reason)
 
             if seg.error is not None:
-                source_error(seg.error)
+                yield source_error(seg.error)
                 continue
             try:
                 ctx = _source_context(spec, cfg)
             except CalibrationError as exc:
-                source_error(f"calibration_invalid: {exc}")
+                yield source_error(f"calibration_invalid: {exc}")
                 continue
             try:
                 t_dec = time.perf_counter()
@@ -286,19 +390,65 @@ def process_shard(unit: ShardUnit, plan: WorkPlan, backends: Backends, cfg: Cura
                     decode_ms = (time.perf_counter() - t_dec) * 1000.0
                     if isinstance(item, FrameReadError):
                         idx = item.frame_index
-                        row = _row(spec, sample_key(spec.name, idx), idx, item.timestamp_s, unit.shard_id)
-                        writer.add_row(_finish(row, FrameStatus.ERROR, item.reason))
                         if item.reason.startswith("truncated"):
                             source_errors.append({"source": spec.path, "reason": item.reason})
+                        yield _finish(_row(spec, sample_key(spec.name, idx), idx, item.timestamp_s, unit.shard_id),
+                                      FrameStatus.ERROR, item.reason)
                     else:
-                        result = label_frame(item, ctx, backends, cfg, unit.shard_id)
-                        result.row["decode_ms"] = decode_ms
-                        writer.add_row(result.row)
-                        if result.sample is not None:
-                            writer.add_sample(result.sample)
+                        pending = prepare_frame(item, ctx, cfg, unit.shard_id)
+                        pending.row["decode_ms"] = decode_ms
+                        yield pending
                     t_dec = time.perf_counter()
             except SourceReadError as exc:
-                source_error(f"source_unreadable: {exc}")
+                yield source_error(f"source_unreadable: {exc}")
+
+    depth = max(2, 2 * cfg.batch_size)
+    prepared: queue.Queue = queue.Queue(maxsize=depth)
+    modelled: queue.Queue = queue.Queue(maxsize=depth)
+    failed = threading.Event()
+
+    def batches():
+        batch: list = []
+        for item in _queue_items(prepared, failed):
+            batch.append(item)
+            if len(batch) >= cfg.batch_size or prepared.empty():
+                yield batch
+                batch = []
+        if batch:
+            yield batch
+
+    def model_stage(batch: list) -> list:
+        run_models([b for b in batch if isinstance(b, PendingFrame)], backends)
+        return batch
+
+    with ShardWriter(out_dir, unit.shard_id) as writer:
+
+        def finish_items():
+            for batch in _queue_items(modelled, failed):
+                yield from batch
+
+        def write(item) -> None:
+            if isinstance(item, dict):
+                writer.add_row(item)
+                return
+            result = finish_frame(item, cfg, identities)
+            writer.add_row(result.row)
+            if result.sample is not None:
+                writer.add_sample(result.sample)
+
+        stages = [
+            _Stage("prepare", entries, lambda x: x, prepared, failed),
+            _Stage("models", batches, model_stage, modelled, failed),
+            _Stage("finish", finish_items, write, None, failed),
+        ]
+        for st in stages:
+            st.start()
+        for st in stages:
+            st.join()
+        for st in stages:
+            if st.error is not None:
+                raise st.error
+
         def by_reason(status: str) -> dict[str, int]:
             out: dict[str, int] = {}
             for r in writer.rows:
@@ -315,7 +465,7 @@ def process_shard(unit: ShardUnit, plan: WorkPlan, backends: Backends, cfg: Cura
                 "rejected_by_reason": by_reason(FrameStatus.REJECTED.value),
                 "errors_by_reason": by_reason(FrameStatus.ERROR.value),
                 "source_errors": source_errors,
-                "backends": backends.identities(),
+                "backends": identities,
                 "elapsed_s": round(time.perf_counter() - started, 3),
             }
         )

@@ -210,3 +210,45 @@ def test_inspect_writes_a_panel(curated, tmp_path):
     assert missing.exit_code == 1 and "no frame with key clip_000999" in missing.output
     hostile = runner.invoke(app, ["inspect", str(out), "../../etc/passwd", "-o", str(panel)])
     assert hostile.exit_code == 1 and "not a sample key" in hostile.output
+
+
+def test_threaded_shard_equals_frame_by_frame(curated, clip):
+    """process_shard overlaps its stages in threads; the rows must equal
+    running each frame through label_frame in order."""
+    from stereo_data_engine.backends import build_backends
+    from stereo_data_engine.frames import iter_frames
+    from stereo_data_engine.pipeline import SourceContext, label_frame
+
+    out, _ = curated
+    cfg = _cfg(clip)
+    (spec,) = resolve_sources([str(clip.video)])
+    backends = build_backends(cfg.teacher, cfg.mono, cfg.sky, cfg.mono_output)
+    threaded = [r for p in sorted(out.glob("*.frames.parquet")) for r in pq.read_table(p).to_pylist()]
+    sequential = []
+    for shard_id, frames in enumerate((range(0, 5), range(5, 10), range(10, 14))):
+        ctx = SourceContext(spec, None, cfg.fov_deg)
+        for f in iter_frames(spec, frames, expected_end=14):
+            sequential.append(label_frame(f, ctx, backends, cfg, shard_id).row)
+    keys = ("key", "status", "reason", "consistent_fraction", "valid_fraction", "disp_p50")
+    assert [{k: r.get(k) for k in keys} for r in threaded] == [{k: r.get(k) for k in keys} for r in sequential]
+
+
+def test_a_bug_in_a_backend_propagates_and_leaves_no_partial_files(clip, tmp_path):
+    from stereo_data_engine.backends import build_backends
+    from stereo_data_engine.pipeline import process_shard
+    from stereo_data_engine.plan import make_plan
+
+    class BrokenTeacher:  # a programming error, not a data problem: must not become an error row
+        identity = build_backends("sgbm", "none", "none").teacher.identity
+
+        def __call__(self, left, right, **kw):
+            raise ZeroDivisionError("bug")
+
+    cfg = _cfg(clip, mono="none")
+    specs = list(resolve_sources([str(clip.video)]))
+    plan = make_plan(specs, cfg)
+    backends = build_backends("sgbm", "none", "heuristic")
+    backends.teacher = BrokenTeacher()
+    with pytest.raises(ZeroDivisionError):
+        process_shard(plan.shards[0], plan, backends, cfg, tmp_path)
+    assert list(tmp_path.iterdir()) == []
