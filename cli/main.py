@@ -46,6 +46,7 @@ def curate(
     mono: str = typer.Option("none", help="Monocular depth backend SPEC: none | files:DIR. none skips the normal check (recorded as skipped)."),
     mono_output: str = typer.Option("depth", "--mono-output", help="What files: mono maps hold: depth, or inverse (affine-invariant inverse depth, aligned by a scale-and-shift fit)."),
     sky: str = typer.Option("heuristic", help="Sky backend SPEC: heuristic | files:DIR | none."),
+    sky_label: Optional[str] = typer.Option(None, "--sky-label", help="Sky class (name or id) for segmentation-model sky backends [default: the class named 'sky' in the model's id2label]."),
     normal_threshold: float = typer.Option(30.0, "--normal-threshold", help="Max angle (degrees) between teacher and monocular normals for a pixel to be consistent."),
     normal_smoothing: float = typer.Option(4.0, "--normal-smoothing", help="Gaussian sigma (px) applied to inverse depth before normals: tames noisy, quantised teacher disparities (lower it for smooth model teachers)."),
     min_consistent: float = typer.Option(0.6, "--min-consistent", help="Keep a frame only if at least this fraction of its non-sky pixels is consistent (the paper's 0.6)."),
@@ -65,6 +66,10 @@ def curate(
     workers: int = typer.Option(1, "--workers", "-j", help="Local worker processes; each loads its backends once."),
     batch_size: int = typer.Option(4, "--batch-size", help="Frames per model call; decoding and encoding overlap the models in their own threads."),
     device: str = typer.Option("auto", "--device", help="Device of model backends: auto, cpu, cuda or cuda:N (workers share out the GPUs)."),
+    executor: str = typer.Option("local", "--executor", help="local (process pool) or ray (a Ray cluster; pip install '.[ray]')."),
+    ray_address: Optional[str] = typer.Option(None, "--ray-address", help="Ray cluster address for --executor ray [default: start or join a local Ray]."),
+    max_retries: int = typer.Option(2, "--max-retries", help="Retries of a shard whose worker died or timed out, before its frames are recorded as errors."),
+    unit_timeout: Optional[float] = typer.Option(None, "--unit-timeout", help="Seconds a shard may take before its worker is killed and the shard retried [default: no limit]."),
     threads_per_worker: Optional[int] = typer.Option(None, "--threads-per-worker", help="OpenCV/torch threads per worker (default: cores / workers)."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Delete this tool's files in OUT and start afresh."),
     as_json: bool = typer.Option(False, "--json", help="Print the run summary as JSON on stdout."),
@@ -85,11 +90,12 @@ def curate(
             stride=stride, max_frames=max_frames, start_s=start, end_s=end, layout=layout, swap_eyes=swap_eyes,
             right=right, calib=calib, fov_deg=fov_deg, min_sharpness=min_sharpness, min_frame_change=min_frame_change,
             min_relative_sharpness=min_relative_sharpness, max_vertical_error=max_vertical_error, min_matches=min_matches, negative_disparity=negative_disparity,
-            max_disparity=max_disparity, teacher=teacher, mono=mono, mono_output=mono_output, sky=sky,
+            max_disparity=max_disparity, teacher=teacher, mono=mono, mono_output=mono_output, sky=sky, sky_label=sky_label,
             normal_threshold_deg=normal_threshold, normal_smoothing=normal_smoothing, min_consistent=min_consistent,
             min_valid=min_valid, max_sky=max_sky, image_format=image_format, jpeg_quality=jpeg_quality,
             disp_scale=disp_scale, samples_per_shard=samples_per_shard, workers=workers, batch_size=batch_size,
-            device=device, overwrite=overwrite,
+            device=device, executor=executor, ray_address=ray_address, max_retries=max_retries,
+            unit_timeout_s=unit_timeout, overwrite=overwrite,
         )
         specs = list(resolve_sources(sources, layout=layout, right=right, swap_eyes=swap_eyes, calib=calib))
     except (ValueError, SourceError) as exc:

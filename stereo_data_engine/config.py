@@ -41,6 +41,7 @@ class CurateConfig:
     mono: str = "none"
     mono_output: str = "depth"  # files: mono maps are "depth" or "inverse"
     sky: str = "heuristic"
+    sky_label: str | None = None  # class name or id of sky for segmentation models (default: id2label's "sky")
     # masks and keep decision
     normal_threshold_deg: float = 30.0
     normal_smoothing: float = 4.0
@@ -56,9 +57,13 @@ class CurateConfig:
     workers: int = 1
     batch_size: int = 4
     device: str = "auto"
+    executor: str = "local"  # or "ray"
+    ray_address: str | None = None
+    max_retries: int = 2  # attempts after the first, per shard
+    unit_timeout_s: float | None = None  # per shard; None = no limit
     overwrite: bool = False
 
-    _NOT_OUTPUT = ("workers", "batch_size", "device", "overwrite")
+    _NOT_OUTPUT = ("workers", "batch_size", "device", "executor", "ray_address", "max_retries", "unit_timeout_s", "overwrite")
 
     def __post_init__(self) -> None:
         checks = [
@@ -84,6 +89,9 @@ class CurateConfig:
             (self.samples_per_shard >= 1, f"--samples-per-shard must be >= 1, got {self.samples_per_shard}"),
             (self.workers >= 1, f"--workers must be >= 1, got {self.workers}"),
             (self.batch_size >= 1, f"--batch-size must be >= 1, got {self.batch_size}"),
+            (self.executor in ("local", "ray"), f"--executor must be local or ray, got {self.executor!r}"),
+            (self.max_retries >= 0, f"--max-retries must be >= 0, got {self.max_retries}"),
+            (self.unit_timeout_s is None or self.unit_timeout_s > 0, f"--unit-timeout must be > 0, got {self.unit_timeout_s}"),
             (0.0 <= self.min_relative_sharpness < 1.0, f"--min-relative-sharpness must be in [0, 1), got {self.min_relative_sharpness}"),
             (self.normal_smoothing >= 0, f"--normal-smoothing must be >= 0, got {self.normal_smoothing}"),
         ]
