@@ -42,10 +42,10 @@ def curate(
     max_frames: Optional[int] = typer.Option(None, "--max-frames", help="At most this many sampled frames per source."),
     start: Optional[float] = typer.Option(None, "--start", help="Start time in seconds (videos)."),
     end: Optional[float] = typer.Option(None, "--end", help="End time in seconds (videos); frames before this time are taken."),
-    teacher: str = typer.Option("sgbm", help="Teacher stereo backend SPEC: sgbm | files:DIR."),
-    mono: str = typer.Option("none", help="Monocular depth backend SPEC: none | files:DIR. none skips the normal check (recorded as skipped)."),
-    mono_output: str = typer.Option("depth", "--mono-output", help="What files: mono maps hold: depth, or inverse (affine-invariant inverse depth, aligned by a scale-and-shift fit)."),
-    sky: str = typer.Option("heuristic", help="Sky backend SPEC: heuristic | files:DIR | none."),
+    teacher: str = typer.Option("sgbm", help="Teacher stereo backend SPEC: sgbm | files:DIR | onnx:FILE | torch:CKPT."),
+    mono: str = typer.Option("none", help="Monocular depth backend SPEC: none | files:DIR | hf:DIR | onnx:FILE. none skips the normal check (recorded as skipped)."),
+    mono_output: str = typer.Option("auto", "--mono-output", help="What the monocular model outputs: depth, inverse (affine-invariant inverse depth, aligned by a scale-and-shift fit), or auto (hf: read from the checkpoint's config; files: depth; onnx: inverse)."),
+    sky: str = typer.Option("heuristic", help="Sky backend SPEC: heuristic | files:DIR | none | hf:DIR | onnx:FILE."),
     sky_label: Optional[str] = typer.Option(None, "--sky-label", help="Sky class (name or id) for segmentation-model sky backends [default: the class named 'sky' in the model's id2label]."),
     normal_threshold: float = typer.Option(30.0, "--normal-threshold", help="Max angle (degrees) between teacher and monocular normals for a pixel to be consistent."),
     normal_smoothing: float = typer.Option(4.0, "--normal-smoothing", help="Gaussian sigma (px) applied to inverse depth before normals: tames noisy, quantised teacher disparities (lower it for smooth model teachers)."),
@@ -241,6 +241,16 @@ def demo(
     report = run_demo(out, num_frames=frames, workers=workers, console=out_console)
     raise typer.Exit(0 if report["ok"] else 1)
 
+
+# Training, evaluation and deployment commands live in their own modules.
+from cli.eval_cmd import bench_cmd, eval_cmd, export_cmd  # noqa: E402
+from cli.train_cmd import train_app  # noqa: E402
+
+app.add_typer(train_app, name="train")
+
+app.command("eval")(eval_cmd)
+app.command("export")(export_cmd)
+app.command("bench")(bench_cmd)
 
 if __name__ == "__main__":
     app()

@@ -39,7 +39,7 @@ class CurateConfig:
     # backends
     teacher: str = "sgbm"
     mono: str = "none"
-    mono_output: str = "depth"  # files: mono maps are "depth" or "inverse"
+    mono_output: str = "auto"  # "depth" | "inverse" | "auto" (hf: from the config; files: depth; onnx: inverse)
     sky: str = "heuristic"
     sky_label: str | None = None  # class name or id of sky for segmentation models (default: id2label's "sky")
     # masks and keep decision
@@ -82,7 +82,7 @@ class CurateConfig:
             (self.max_vertical_error > 0, f"--max-vertical-error must be > 0, got {self.max_vertical_error}"),
             (self.negative_disparity in ("shift", "reject"), f"--negative-disparity must be shift or reject, got {self.negative_disparity!r}"),
             (16 <= self.max_disparity <= 1024, f"--max-disparity must be in [16, 1024], got {self.max_disparity}"),
-            (self.mono_output in ("depth", "inverse"), f"--mono-output must be depth or inverse, got {self.mono_output!r}"),
+            (self.mono_output in ("auto", "depth", "inverse"), f"--mono-output must be auto, depth or inverse, got {self.mono_output!r}"),
             (self.image_format in ("jpg", "png"), f"--image-format must be jpg or png, got {self.image_format!r}"),
             (1 <= self.jpeg_quality <= 100, f"--jpeg-quality must be in [1, 100], got {self.jpeg_quality}"),
             (self.disp_scale > 0, f"--disp-scale must be > 0, got {self.disp_scale}"),

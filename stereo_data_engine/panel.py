@@ -79,7 +79,7 @@ def _mono_normals(out_dir: Path, meta: dict, left: np.ndarray, K: np.ndarray) ->
 
     index_path = Path(out_dir) / "index.json"
     options = json.loads(index_path.read_text())["options"] if index_path.exists() else {}
-    mono = build_mono(spec, options.get("mono_output", "depth"))
+    mono = build_mono(spec, options.get("mono_output", "auto"))
     out = mono(left, ref=FrameRef(key=meta["key"]))
     values = np.where(np.isfinite(out.values) & (out.values > 0), out.values, np.nan).astype(np.float32)
     # Inverse depth only needs its affine fit for angles; for a picture the

@@ -177,38 +177,78 @@ def prepare_frame(frame: StereoFrame, ctx: SourceContext, cfg: CurateConfig, sha
     return p
 
 
+def _call_model(frames: list[PendingFrame], stage: str, one, batch, store, fail_reason: str) -> None:
+    """Run one backend over the undecided ``frames``: a single batched call
+    when the backend has ``predict_batch`` and there are several frames, else
+    one call per frame. ``store(frame, output)`` keeps each output. When a
+    batched call fails, the frames are retried one by one so that only the
+    broken frame becomes an ``error`` row; each frame's timing is its share
+    of the batch."""
+    todo = [p for p in frames if p.result is None]
+    if not todo:
+        return
+    if batch is not None and len(todo) > 1:
+        t0 = time.perf_counter()
+        try:
+            outputs = batch(todo)
+        except BackendError:
+            outputs = None
+        if outputs is not None:
+            share = (time.perf_counter() - t0) * 1000.0 / len(todo)
+            for p, out in zip(todo, outputs):
+                p.timings[stage] = p.timings.get(stage, 0.0) + share
+                store(p, out)
+            return
+    for p in todo:
+        with _Timer(p.timings, stage):
+            try:
+                out = one(p)
+            except BackendError as exc:
+                p.close(FrameStatus.ERROR, f"{fail_reason}: {exc}")
+                continue
+        store(p, out)
+
+
 def run_models(batch: list[PendingFrame], backends: Backends) -> None:
     """Stage 2 (models): teacher, sky and monocular depth for the frames of
-    ``batch`` still undecided. A backend failure decides only its frame."""
-    for p in batch:
-        if p.result is not None:
-            continue
-        with _Timer(p.timings, "teacher"):
-            try:
-                p.teacher = backends.teacher(p.left, p.right, min_disparity=p.min_disparity,
-                                             num_disparities=p.num_disparities, ref=p.ref)
-            except BackendError as exc:
-                p.close(FrameStatus.ERROR, f"teacher_failed: {exc}")
-                continue
-        d = p.teacher.disparity
+    ``batch`` still undecided, batched where the backends can. A backend
+    failure decides only its frame."""
+
+    def store_teacher(p: PendingFrame, out: TeacherOutput) -> None:
+        p.teacher = out
+        d = out.disparity
         p.disparity = np.where(np.isfinite(d) & (d > 0), d, np.nan).astype(np.float32)
         if not np.isfinite(p.disparity).any():
             p.close(FrameStatus.ERROR, "teacher_no_output: the teacher returned no finite positive disparity")
-            continue
-        with _Timer(p.timings, "sky"):
-            try:
-                # Classical detectors look for ~0 disparity: give them that of the unshifted pair.
-                p.sky = backends.sky(p.left, p.disparity - p.shift_px, ref=p.ref)
-            except BackendError as exc:
-                p.close(FrameStatus.ERROR, f"sky_failed: {exc}")
-                continue
-        if backends.mono is not None:
-            with _Timer(p.timings, "mono"):
-                try:
-                    p.mono = backends.mono(p.left, ref=p.ref)
-                except BackendError as exc:
-                    p.close(FrameStatus.ERROR, f"mono_failed: {exc}")
-                    continue
+
+    def store_sky(p: PendingFrame, out: np.ndarray) -> None:
+        p.sky = out
+
+    def store_mono(p: PendingFrame, out: MonoOutput) -> None:
+        p.mono = out
+
+    teacher, sky, mono = backends.teacher, backends.sky, backends.mono
+    _call_model(
+        batch, "teacher",
+        lambda p: teacher(p.left, p.right, min_disparity=p.min_disparity, num_disparities=p.num_disparities, ref=p.ref),
+        (lambda ps: teacher.predict_batch([p.left for p in ps], [p.right for p in ps]))
+        if hasattr(teacher, "predict_batch") else None,
+        store_teacher, "teacher_failed",
+    )
+    # Classical sky detectors look for ~0 disparity: give them that of the unshifted pair.
+    _call_model(
+        batch, "sky",
+        lambda p: sky(p.left, p.disparity - p.shift_px, ref=p.ref),
+        (lambda ps: sky.predict_batch([p.left for p in ps])) if hasattr(sky, "predict_batch") else None,
+        store_sky, "sky_failed",
+    )
+    if mono is not None:
+        _call_model(
+            batch, "mono",
+            lambda p: mono(p.left, ref=p.ref),
+            (lambda ps: mono.predict_batch([p.left for p in ps])) if hasattr(mono, "predict_batch") else None,
+            store_mono, "mono_failed",
+        )
 
 
 def finish_frame(p: PendingFrame, cfg: CurateConfig, identities: dict) -> FrameResult:

@@ -1,0 +1,128 @@
+"""``sde train``: training stages of the student. Thin: options map onto
+:class:`train.distill.DistillConfig` and :func:`train.distill.train` does the work.
+
+Mounted by the main app as ``app.add_typer(train_app, name="train")``.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+from typing import Optional, Tuple
+
+import typer
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+train_app = typer.Typer(
+    help="Train the real-time stereo student on curated shards (distillation stage).",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+console = Console(stderr=True)
+
+
+@train_app.callback()
+def _train_group() -> None:
+    """Train the real-time stereo student on curated shards."""
+    # A callback keeps ``train`` a command group even with a single stage in it.
+
+
+def _fail(message: str, code: int = 2) -> None:
+    console.print(f"[bold red]error:[/] {message}", highlight=False)
+    raise typer.Exit(code)
+
+
+@train_app.command()
+def distill(
+    shards: str = typer.Option(..., "--shards", help="Curated shards: a brace pattern (OUT/shard-{000000..000099}.tar), a glob, a curation folder, or URLs joined by '::'."),
+    out: Path = typer.Option(..., "--out", "-o", help="Run folder: run.json, metrics.jsonl, checkpoints/, student/."),
+    feature_teacher: Optional[str] = typer.Option(None, "--feature-teacher", help="hf:DIR, a local Depth Anything V2 transformers folder; its features are distilled into the student's (never downloaded)."),
+    feature_weight: float = typer.Option(1.0, "--feature-weight", help="Weight of the feature MSE against the disparity loss."),
+    config: str = typer.Option("default", "--config", help="Student: tiny, default (EdgeNeXt-small), a config JSON, or a checkpoint folder whose config is used."),
+    backbone_weights: Optional[Path] = typer.Option(None, "--backbone-weights", help="Local timm backbone weights (.safetensors or weights-only .pt/.pth)."),
+    steps: int = typer.Option(100_000, "--steps", help="Optimisation steps of the whole run (a resume must keep the same value: it sets the schedule)."),
+    batch_size: int = typer.Option(8, "--batch-size", "-b", help="Samples per step and per GPU."),
+    crop: Tuple[int, int] = typer.Option((320, 736), "--crop", help="Training crop H W (smaller images are padded, the padding unsupervised)."),
+    iters: Optional[int] = typer.Option(None, "--iters", help="Refinement iterations in training (default: the student config's)."),
+    max_disparity: Optional[float] = typer.Option(None, "--max-disparity", help="Targets at or above this (px) are not supervised (default: the student's max disparity)."),
+    lr: float = typer.Option(1e-4, "--lr", help="Peak AdamW learning rate."),
+    weight_decay: float = typer.Option(1e-5, "--weight-decay", help="AdamW weight decay (not applied to biases and norms)."),
+    schedule: str = typer.Option("cosine", "--schedule", help="After warm-up: cosine (to --min-lr-ratio x lr) or step (x0.1 at 80%, the teacher recipe)."),
+    warmup_steps: int = typer.Option(500, "--warmup-steps", help="Linear warm-up steps."),
+    min_lr_ratio: float = typer.Option(0.01, "--min-lr-ratio", help="Final learning rate of the cosine schedule, as a fraction of --lr."),
+    grad_clip: float = typer.Option(1.0, "--grad-clip", help="Clip the gradient norm to this (0 = off)."),
+    amp: bool = typer.Option(True, "--amp/--no-amp", help="Mixed precision on CUDA (bf16, or fp16 with loss scaling); ignored on CPU."),
+    augment: bool = typer.Option(True, "--augment/--no-augment", help="Photometric augmentation (brightness, contrast, saturation, hue, gamma)."),
+    asymmetric_prob: float = typer.Option(0.2, "--asymmetric-prob", help="Probability that the right eye gets its own photometric factors."),
+    vflip_prob: float = typer.Option(0.0, "--vflip-prob", help="Probability of flipping both eyes upside down (geometry-exact; there are no horizontal flips)."),
+    consistency: bool = typer.Option(True, "--consistency/--no-consistency", help="Supervise only normal-consistent pixels where the sample's normal check ran."),
+    lr_check: bool = typer.Option(True, "--lr-check/--no-lr-check", help="Supervise only left-right-consistent pixels where the teacher ran that check."),
+    sky: bool = typer.Option(True, "--sky/--no-sky", help="Supervise sky as zero disparity (else leave it unsupervised)."),
+    shuffle_buffer: int = typer.Option(256, "--shuffle-buffer", help="Samples in each reader's shuffle buffer (0 = off)."),
+    num_workers: int = typer.Option(4, "--num-workers", "-j", help="DataLoader workers per GPU; needs at least GPUs x workers shards."),
+    ckpt_every: int = typer.Option(5000, "--ckpt-every", help="Write a checkpoint every N steps (and at the end)."),
+    keep_checkpoints: int = typer.Option(3, "--keep-checkpoints", help="Keep the newest N checkpoints."),
+    log_every: int = typer.Option(50, "--log-every", help="Append averaged metrics to metrics.jsonl every N steps."),
+    val_shards: Optional[str] = typer.Option(None, "--val-shards", help="Validation shards (same syntax as --shards), evaluated at full size."),
+    val_every: int = typer.Option(0, "--val-every", help="Validate every N steps (0 = never)."),
+    val_samples: int = typer.Option(64, "--val-samples", help="At most this many validation samples per evaluation."),
+    seed: int = typer.Option(0, "--seed", help="Seed of the initialisation, the data order and the augmentation."),
+    device: str = typer.Option("auto", "--device", help="auto, cpu, cuda or cuda:N (under torchrun each rank takes cuda:LOCAL_RANK)."),
+    deterministic: bool = typer.Option(False, "--deterministic", help="Deterministic kernels (slower); makes CUDA resumes bit-exact too."),
+    resume: bool = typer.Option(True, "--resume/--no-resume", help="Continue from the newest checkpoint in OUT; --no-resume refuses an OUT that has checkpoints."),
+    as_json: bool = typer.Option(False, "--json", help="Print the run summary as JSON on stdout."),
+) -> None:
+    """Distil the student from curated pseudo-labels (and optionally Depth Anything V2 features).
+
+    Multi-GPU: torchrun --nproc-per-node N $(which sde) train distill ...
+    Exit code 2 for unusable options or inputs."""
+    from train.distill import DistillConfig, train
+    from train.loader import SupervisionConfig
+
+    try:
+        cfg = DistillConfig(
+            shards=shards, out=str(out), student=config, feature_teacher=feature_teacher, feature_weight=feature_weight,
+            backbone_weights=str(backbone_weights) if backbone_weights else None, steps=steps, batch_size=batch_size,
+            crop=tuple(crop), train_iters=iters, max_disparity=max_disparity, lr=lr, weight_decay=weight_decay,
+            schedule=schedule, warmup_steps=warmup_steps, min_lr_ratio=min_lr_ratio, grad_clip=grad_clip, amp=amp,
+            augment=augment, asymmetric_prob=asymmetric_prob, vflip_prob=vflip_prob,
+            supervision=SupervisionConfig(use_consistency=consistency, use_lr=lr_check, supervise_sky=sky),
+            shuffle_buffer=shuffle_buffer, num_workers=num_workers, ckpt_every=ckpt_every,
+            keep_checkpoints=keep_checkpoints, log_every=log_every, val_shards=val_shards, val_every=val_every,
+            val_samples=val_samples, seed=seed, device=device, deterministic=deterministic, resume=resume,
+        )
+    except ValueError as exc:
+        _fail(str(exc))
+
+    progress = Progress(
+        TextColumn("[bold]distill"), BarColumn(), MofNCompleteColumn(), TextColumn("steps"),
+        TextColumn("loss {task.fields[loss]}  EPE {task.fields[epe]} px  {task.fields[rate]} samples/s"),
+        TimeElapsedColumn(), TimeRemainingColumn(), console=console, disable=not console.is_terminal,
+    )
+    task = progress.add_task("distill", total=cfg.steps, loss="-", epe="-", rate="-")
+
+    def on_progress(step: int, metrics: dict | None) -> None:
+        if metrics is None or "loss" not in metrics:
+            progress.update(task, completed=step)
+            return
+        def fmt(key: str, spec: str) -> str:
+            return "-" if metrics.get(key) is None else format(metrics[key], spec)
+
+        fields = {"loss": fmt("loss", ".3f"), "epe": fmt("epe", ".2f"), "rate": fmt("samples_per_s", ".1f")}
+        progress.update(task, completed=step, **fields)
+        if not console.is_terminal:  # logs of batch jobs get one line per log step instead of a bar
+            console.print(f"step {step}/{cfg.steps}  loss {fields['loss']}  EPE {fields['epe']} px  "
+                          f"{fields['rate']} samples/s", highlight=False)
+
+    try:
+        with progress:
+            summary = train(cfg, on_progress=on_progress)
+    except (ValueError, FileNotFoundError, FileExistsError, ImportError) as exc:
+        _fail(str(exc))
+    if as_json:
+        sys.stdout.write(json.dumps(summary, indent=1) + "\n")
+    else:
+        console.print(f"done: {summary['step']} steps; student → {summary['student']}", highlight=False)

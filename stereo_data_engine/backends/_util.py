@@ -1,0 +1,315 @@
+"""Helpers shared by the model backends: weight hashing, optional imports,
+checkpoint-folder checks and the size arithmetic of model inputs.
+
+Nothing here imports a heavy library at module level.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import importlib
+import json
+import math
+import os
+from pathlib import Path
+from typing import Iterable, Sequence
+
+import numpy as np
+
+from .base import BackendConfigError
+
+INSTALL_HINT = "pip install 'stereo-data-engine[models]'"
+
+# ImageNet statistics in 0–255 units (what most exported vision models expect
+# after their own 1/255 rescale): ``(x - mean) / std`` on 0–255 RGB.
+IMAGENET_MEAN_255 = (123.675, 116.28, 103.53)
+IMAGENET_STD_255 = (58.395, 57.12, 57.375)
+
+_CHUNK = 4 << 20  # 4 MiB reads: steady memory for multi-GB weight files
+
+
+# --- optional dependencies ------------------------------------------------------------------
+
+
+def require(module: str, what: str, hint: str = INSTALL_HINT):
+    """``import module`` or raise :class:`BackendConfigError` naming ``what``
+    needs it and how to install it."""
+    try:
+        return importlib.import_module(module)
+    except ImportError as exc:
+        raise BackendConfigError(f"{what} needs the Python package {module!r} ({exc}); install it with `{hint}`") from None
+
+
+# --- content hashes -------------------------------------------------------------------------
+
+
+def sha256_file(path: str | os.PathLike) -> str:
+    """Hex sha256 of one file, read in chunks (equals ``sha256sum FILE``)."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        while chunk := f.read(_CHUNK):
+            digest.update(chunk)
+    return digest.hexdigest()
+
+
+def content_hash(files: Sequence[Path], root: Path | None = None) -> str:
+    """Hash of a model's weight files.
+
+    One file: its plain sha256 (so it can be checked with ``sha256sum``).
+    Several (sharded weights, ONNX external data): sha256 over the lines
+    ``<name relative to root>\\t<sha256 of the file>\\n``, sorted by name, so
+    the hash does not depend on the order the files were found in.
+    """
+    if not files:
+        raise ValueError("content_hash needs at least one file")
+    if len(files) == 1:
+        return sha256_file(files[0])
+    lines = []
+    for f in files:
+        name = Path(os.path.relpath(f, root)).as_posix() if root is not None else f.name
+        lines.append(f"{name}\t{sha256_file(f)}\n")
+    return hashlib.sha256("".join(sorted(lines)).encode()).hexdigest()
+
+
+# --- Hugging Face checkpoint folders --------------------------------------------------------
+
+_SAFETENSORS_PATTERNS = ("model.safetensors", "model-*-of-*.safetensors")
+_BIN_PATTERNS = ("pytorch_model.bin", "pytorch_model-*-of-*.bin")
+
+
+def hf_weight_files(directory: Path) -> list[Path]:
+    """The weight files transformers would load from ``directory``:
+    safetensors when there are any (it prefers them), else ``.bin`` files
+    (read by transformers with ``torch.load(weights_only=True)``)."""
+    for patterns in (_SAFETENSORS_PATTERNS, _BIN_PATTERNS):
+        found = sorted({p for pat in patterns for p in directory.glob(pat) if p.is_file()})
+        if found:
+            return found
+    return []
+
+
+def check_hf_folder(directory: str | os.PathLike, label: str) -> tuple[Path, dict, list[Path]]:
+    """A local transformers checkpoint folder → ``(path, config dict, weight files)``.
+
+    ``label`` starts every error message (``hf:DIR``). One-line errors for a
+    missing folder, a missing or unreadable ``config.json`` and missing weights.
+    """
+    path = Path(directory)
+    if not path.exists():
+        raise BackendConfigError(f"{label}: folder does not exist")
+    if not path.is_dir():
+        raise BackendConfigError(f"{label}: not a folder (expected a checkpoint folder written by save_pretrained)")
+    config_file = path / "config.json"
+    if not config_file.is_file():
+        raise BackendConfigError(f"{label}: config.json is missing (expected a checkpoint folder written by save_pretrained)")
+    try:
+        config = json.loads(config_file.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise BackendConfigError(f"{label}: config.json is not readable JSON ({exc})") from None
+    if not isinstance(config, dict):
+        raise BackendConfigError(f"{label}: config.json is not a JSON object")
+    weights = hf_weight_files(path)
+    if not weights:
+        raise BackendConfigError(
+            f"{label}: no weights (looked for model.safetensors, model-*-of-*.safetensors, pytorch_model.bin)"
+        )
+    return path, config, weights
+
+
+def processor_size(processor) -> dict:
+    """The input-size settings of a transformers image processor, as plain JSON
+    (``size`` plus, where the processor has them, ``keep_aspect_ratio``,
+    ``ensure_multiple_of``, ``do_pad``)."""
+    out: dict = {}
+    size = getattr(processor, "size", None)
+    if size is not None:
+        items = size.items() if hasattr(size, "items") else vars(size).items()
+        out["size"] = {k: v for k, v in items if v is not None}
+    for name in ("keep_aspect_ratio", "ensure_multiple_of", "do_pad", "resize_method"):
+        value = getattr(processor, name, None)
+        if value is not None:
+            out[name] = value
+    return out
+
+
+def quiet_progress_bars():
+    """Context manager: no transformers progress bars while a model loads
+    (they would interleave with the curation progress display)."""
+    import contextlib
+
+    from transformers.utils import logging as hf_logging
+
+    @contextlib.contextmanager
+    def cm():
+        was = hf_logging.is_progress_bar_enabled()
+        hf_logging.disable_progress_bar()
+        try:
+            yield
+        finally:
+            if was:
+                hf_logging.enable_progress_bar()
+
+    return cm()
+
+
+def few(items: Iterable, n: int = 12) -> str:
+    """``"a, b, c"``, cut after ``n`` items with a count of the rest."""
+    items = [str(i) for i in items]
+    return ", ".join(items[:n]) + (f", ... (+{len(items) - n} more)" if len(items) > n else "")
+
+
+# --- model input sizes ----------------------------------------------------------------------
+
+
+def round_to_multiple(x: float, multiple: int) -> int:
+    """Nearest multiple of ``multiple``, at least ``multiple``."""
+    return max(multiple, int(round(x / multiple)) * multiple)
+
+
+def resized_input_size(
+    h: int, w: int, *, fixed: tuple[int | None, int | None], size: int | tuple[int, int] | None, multiple: int
+) -> tuple[int, int]:
+    """The ``(H', W')`` an image of ``h x w`` is resized to before a model.
+
+    ``fixed``: the model's static height/width (None where dynamic); a static
+    dimension always wins. For the dynamic ones: ``size=(H', W')`` exactly;
+    ``size=S`` (int): the shorter side becomes ``S``, the aspect ratio kept;
+    ``size=None``: the image's own size. Dynamic sides are then rounded to the
+    nearest multiple of ``multiple``.
+    """
+    if isinstance(size, tuple):
+        th, tw = float(size[0]), float(size[1])
+    elif size is not None:
+        scale = size / min(h, w)
+        th, tw = h * scale, w * scale
+    else:
+        th, tw = float(h), float(w)
+    out_h = fixed[0] if fixed[0] is not None else round_to_multiple(th, multiple)
+    out_w = fixed[1] if fixed[1] is not None else round_to_multiple(tw, multiple)
+    return out_h, out_w
+
+
+def resize_image(img: np.ndarray, h: int, w: int) -> np.ndarray:
+    """uint8 ``(H, W, 3)`` → ``(h, w, 3)``: area averaging when shrinking, bilinear otherwise."""
+    import cv2
+
+    if img.shape[:2] == (h, w):
+        return img
+    shrink = h * w < img.shape[0] * img.shape[1]
+    return cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
+
+
+def resize_map(values: np.ndarray, h: int, w: int) -> np.ndarray:
+    """float32 ``(h', w')`` → ``(h, w)``, bilinear (pixel centres aligned,
+    like ``align_corners=False``)."""
+    import cv2
+
+    if values.shape == (h, w):
+        return values
+    return cv2.resize(values, (w, h), interpolation=cv2.INTER_LINEAR)
+
+
+def check_image(img, name: str, label: str) -> None:
+    if not isinstance(img, np.ndarray) or img.dtype != np.uint8 or img.ndim != 3 or img.shape[2] != 3:
+        what = f"{img.dtype} {img.shape}" if isinstance(img, np.ndarray) else type(img).__name__
+        raise ValueError(f"{label}: {name} must be uint8 (H, W, 3) RGB, got {what}")
+
+
+def group_by_shape(images: Sequence[np.ndarray]) -> dict[tuple, list[int]]:
+    """Indices of ``images`` grouped by ``shape`` (a batch needs one size)."""
+    groups: dict[tuple, list[int]] = {}
+    for i, img in enumerate(images):
+        groups.setdefault(img.shape, []).append(i)
+    return groups
+
+
+def chunks(indices: list[int], size: int) -> Iterable[list[int]]:
+    for start in range(0, len(indices), size):
+        yield indices[start : start + size]
+
+
+def check_batch_size(batch_size, label: str) -> int:
+    if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
+        raise BackendConfigError(f"{label}: batch_size must be an int >= 1, got {batch_size!r}")
+    return batch_size
+
+
+def normalization(normalize, label: str) -> tuple[np.ndarray, np.ndarray] | None:
+    """``None`` (feed 0–255 as is) or ``(mean, std)`` in 0–255 units, each a
+    number or three numbers (R, G, B) → float32 ``(1, 3, 1, 1)`` arrays."""
+    if normalize is None:
+        return None
+    try:
+        mean, std = normalize
+        mean = np.broadcast_to(np.asarray(mean, dtype=np.float32).reshape(-1), (3,)).reshape(1, 3, 1, 1).copy()
+        std = np.broadcast_to(np.asarray(std, dtype=np.float32).reshape(-1), (3,)).reshape(1, 3, 1, 1).copy()
+    except (TypeError, ValueError):
+        raise BackendConfigError(
+            f"{label}: normalize must be None or (mean, std) with 1 or 3 values each, got {normalize!r}"
+        ) from None
+    if not (np.all(np.isfinite(mean)) and np.all(std > 0)):
+        raise BackendConfigError(f"{label}: normalize needs finite means and std > 0, got {normalize!r}")
+    return mean, std
+
+
+def normalization_json(norm: tuple[np.ndarray, np.ndarray] | None) -> dict | None:
+    if norm is None:
+        return None
+    return {"mean": [round(float(v), 6) for v in norm[0].ravel()], "std": [round(float(v), 6) for v in norm[1].ravel()]}
+
+
+def ceil_to(x: int, multiple: int) -> int:
+    return int(math.ceil(x / multiple)) * multiple
+
+
+def check_architectures(config: dict, allowed: set[str], what: str, label: str) -> None:
+    """When the config names its architectures, one must be a class of the
+    wanted auto class (a DPT depth checkpoint and a DPT segmentation
+    checkpoint share ``model_type 'dpt'``; loading one as the other would
+    silently give a randomly initialised head)."""
+    archs = [str(a) for a in config.get("architectures") or []]
+    if archs and not any(a in allowed for a in archs):
+        raise BackendConfigError(f"{label}: not a {what} model (config architectures {', '.join(archs)})")
+
+
+def load_hf_model(auto_class, path: Path, label: str, weights: list[Path]):
+    """``auto_class.from_pretrained`` from a local folder only, float32, no
+    remote code; every parameter of the model must come from the weights
+    (transformers would otherwise initialise the rest randomly and only warn)."""
+    import torch
+    from safetensors import SafetensorError
+
+    with quiet_progress_bars():
+        try:
+            model, info = auto_class.from_pretrained(
+                str(path),
+                local_files_only=True,
+                trust_remote_code=False,
+                dtype=torch.float32,
+                use_safetensors=weights[0].suffix == ".safetensors",
+                output_loading_info=True,
+            )
+        except (OSError, ValueError, RuntimeError, KeyError, SafetensorError) as exc:
+            first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+            if "ignore_mismatched_sizes" in first:  # transformers logged a load report with the details
+                raise BackendConfigError(
+                    f"{label}: the weights do not fit config.json (parameters of another shape; see the load report)"
+                ) from None
+            raise BackendConfigError(f"{label}: cannot load the model ({first})") from None
+    missing = sorted(str(k) for k in info.get("missing_keys") or ())
+    mismatched = sorted(str(k[0] if isinstance(k, tuple) else k) for k in info.get("mismatched_keys") or ())
+    if missing or mismatched:
+        raise BackendConfigError(
+            f"{label}: the weights do not fit config.json ({len(missing)} parameters missing: {few(missing, 3) or '-'}; "
+            f"{len(mismatched)} of another shape: {few(mismatched, 3) or '-'})"
+        )
+    return model
+
+
+def mapping_classes(mapping) -> set[str]:
+    """Class names of a transformers ``MODEL_FOR_*_MAPPING_NAMES`` (values are
+    a name or a tuple of names)."""
+    out: set[str] = set()
+    for v in mapping.values():
+        out.update(v if isinstance(v, (tuple, list)) else (v,))
+    return out

@@ -1,0 +1,753 @@
+"""``sde train distill``: train the student on curated shards, optionally distilling
+the features of a frozen Depth Anything V2 model.
+
+Structure after the torchvision reference scripts: a config dataclass
+(:class:`DistillConfig`, what ``get_args_parser`` would describe), :func:`train`
+(the whole run), :func:`train_one_step` and :func:`evaluate`. Losses live in
+:mod:`train.losses`, never in the model.
+
+Run directory::
+
+    RUN/run.json                      the DistillConfig of the run
+    RUN/metrics.jsonl                 one JSON object per log step (and validation)
+    RUN/checkpoints/step-00005000/    train.checkpoint layout + training_state.pt
+    RUN/student/                      the final student (config + weights only)
+    RUN/tensorboard/                  when TensorBoard is installed
+
+Loss: ``sequence_loss`` (smooth-L1 on the initial disparity + Σ γ^(K−k) L1 over
+the K iterations) on pixels supervised by the loader and with a target below
+``max_disparity``, plus ``feature_weight`` × the feature MSE when a feature
+teacher is given.
+
+Learning rate: AdamW (no weight decay on biases and norm parameters), linear
+warm-up over ``warmup_steps``, then either ``cosine`` decay to
+``min_lr_ratio × lr`` at the last step (default: smooth, no hand-picked step),
+or ``step``: ×``decay_factor`` from ``decay_at × steps`` on (the teacher recipe:
+×0.1 at 80%).
+
+Exact resume: a checkpoint holds the weights, the optimizer, scheduler and
+GradScaler states, the step, the RNG states and every rank's data position
+(:class:`train.loader.StreamState`); the stream replays to that position, so a
+run resumed at step N ends with the same weights as an uninterrupted run
+(bit-exact on CPU; on CUDA up to kernel non-determinism unless
+``deterministic``). Resuming requires the same configuration (only
+bookkeeping fields such as ``out``, ``device``, ``log_every`` may change).
+
+Multi-GPU / multi-node: launch with ``torchrun``; with ``WORLD_SIZE > 1`` the
+process group is initialised from the environment, the model is wrapped in
+DistributedDataParallel, each rank reads its own shards, and only rank 0 logs
+and writes checkpoints (the data positions of all ranks are gathered first);
+RUN must be on a file system every node sees, as every rank reads a checkpoint
+to resume.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import json
+import math
+import os
+import random
+import shutil
+import time
+import typing
+from dataclasses import dataclass, field
+from itertools import islice
+from pathlib import Path
+from typing import Any, Callable, Iterable
+
+import numpy as np
+import torch
+import torch.distributed as dist
+import torch.nn.functional as F
+from torch import nn
+
+from .checkpoint import CONFIG_FILE, TRAINING_STATE_FILE, load_config, load_student, load_training_state, save_student
+from .config import StudentConfig
+from .features import load_backbone_weights
+from .loader import (
+    DEFAULT_CROP,
+    AugmentConfig,
+    CuratedShards,
+    Reader,
+    StreamState,
+    SupervisionConfig,
+    logical_workers,
+    make_loader,
+)
+from .losses import bad_pixel_rate, epe, feature_distillation_loss, make_projections, sequence_loss
+from .model import StudentStereo, pad_to_multiple
+
+TRAINING_STATE_FORMAT = 1
+SCHEDULES = ("cosine", "step")
+# Fields that may differ between a run and its resumption: they do not change
+# what is computed.
+RESUMABLE_CHANGES = frozenset(
+    {"out", "resume", "device", "log_every", "ckpt_every", "keep_checkpoints", "val_shards", "val_every", "val_samples"}
+)
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+
+
+@dataclass
+class DistillConfig:
+    """Everything a distillation run depends on (``sde train distill`` maps its options here).
+
+    Data: ``shards`` (brace pattern, glob, directory or URLs), ``crop`` (H, W),
+    ``augment`` (photometric on/off), ``asymmetric_prob``, ``vflip_prob``,
+    ``supervision``, ``shuffle_buffer``, ``num_workers`` (DataLoader workers per rank).
+    Model: ``student`` (``tiny``, ``default``, a config JSON or a checkpoint folder
+    whose config is used), ``backbone_weights`` (local timm weights),
+    ``train_iters`` (refinement iterations; None = the config's),
+    ``max_disparity`` (targets at or above are not supervised; None = the
+    student's ``max_disparity``).
+    Teacher: ``feature_teacher`` (``hf:DIR``), ``feature_weight``.
+    Optimisation: see the module doc. ``grad_clip`` 0 disables clipping;
+    ``amp`` applies on CUDA only (bf16 where supported, else fp16 + GradScaler).
+    Bookkeeping: ``ckpt_every``, ``keep_checkpoints`` (older ones are deleted),
+    ``log_every``, ``val_*`` (validation shards every ``val_every`` steps on
+    ``val_samples`` full-size samples; 0 = never).
+    ``device``: ``auto`` | ``cpu`` | ``cuda`` | ``cuda:N`` (under torchrun, CUDA means
+    ``cuda:LOCAL_RANK``).
+    """
+
+    shards: str
+    out: str
+    student: str = "default"
+    backbone_weights: str | None = None
+    feature_teacher: str | None = None
+    feature_weight: float = 1.0
+    steps: int = 100_000
+    batch_size: int = 8
+    crop: tuple[int, int] = DEFAULT_CROP
+    augment: bool = True
+    asymmetric_prob: float = 0.2
+    vflip_prob: float = 0.0
+    supervision: SupervisionConfig = field(default_factory=SupervisionConfig)
+    shuffle_buffer: int = 256
+    num_workers: int = 4
+    train_iters: int | None = None
+    gamma: float = 0.9
+    max_disparity: float | None = None
+    lr: float = 1e-4
+    weight_decay: float = 1e-5
+    schedule: str = "cosine"
+    warmup_steps: int = 500
+    min_lr_ratio: float = 0.01
+    decay_at: float = 0.8
+    decay_factor: float = 0.1
+    grad_clip: float = 1.0
+    amp: bool = True
+    deterministic: bool = False
+    ckpt_every: int = 5000
+    keep_checkpoints: int = 3
+    log_every: int = 50
+    val_shards: str | None = None
+    val_every: int = 0
+    val_samples: int = 64
+    seed: int = 0
+    device: str = "auto"
+    resume: bool = True
+
+    def __post_init__(self) -> None:
+        self.crop = tuple(int(c) for c in self.crop)
+        if isinstance(self.supervision, dict):
+            self.supervision = SupervisionConfig(**self.supervision)
+        problems = []
+        if not self.shards:
+            problems.append("shards is empty")
+        if not self.out:
+            problems.append("out is empty")
+        for name in ("steps", "batch_size", "ckpt_every", "log_every", "keep_checkpoints", "val_samples"):
+            if getattr(self, name) < 1:
+                problems.append(f"{name} must be >= 1")
+        for name in ("warmup_steps", "num_workers", "seed", "shuffle_buffer", "val_every"):
+            if getattr(self, name) < 0:
+                problems.append(f"{name} must be >= 0")
+        if len(self.crop) != 2 or min(self.crop) < 1:
+            problems.append(f"crop must be (H, W) > 0, got {self.crop}")
+        if self.schedule not in SCHEDULES:
+            problems.append(f"schedule must be one of {SCHEDULES}, got {self.schedule!r}")
+        if not self.lr > 0 or self.weight_decay < 0 or self.grad_clip < 0 or self.feature_weight < 0:
+            problems.append("lr must be > 0; weight_decay, grad_clip and feature_weight >= 0")
+        if not 0 < self.min_lr_ratio <= 1 or not 0 < self.decay_at <= 1 or not 0 < self.decay_factor <= 1:
+            problems.append("min_lr_ratio, decay_at and decay_factor must be in (0, 1]")
+        if not 0 < self.gamma <= 1:
+            problems.append(f"gamma must be in (0, 1], got {self.gamma}")
+        if self.train_iters is not None and self.train_iters < 0:
+            problems.append("train_iters must be >= 0")
+        if self.max_disparity is not None and not self.max_disparity > 0:
+            problems.append("max_disparity must be > 0")
+        if problems:
+            raise ValueError("invalid DistillConfig: " + "; ".join(problems))
+        self.augment_config()  # validates the probabilities
+
+    def augment_config(self) -> AugmentConfig:
+        return AugmentConfig(crop=self.crop, photometric=self.augment, asymmetric_prob=self.asymmetric_prob,
+                             vflip_prob=self.vflip_prob)
+
+    def to_dict(self) -> dict:
+        """JSON-ready (tuples as lists)."""
+        return json.loads(json.dumps(dataclasses.asdict(self)))
+
+    @staticmethod
+    def from_dict(data: typing.Mapping) -> "DistillConfig":
+        known = {f.name for f in dataclasses.fields(DistillConfig)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise ValueError(f"unknown DistillConfig key(s) {unknown}")
+        return DistillConfig(**data)
+
+
+# --- devices and processes --------------------------------------------------------------
+@dataclass(frozen=True)
+class DistEnv:
+    rank: int = 0
+    world_size: int = 1
+    local_rank: int = 0
+
+    @property
+    def is_main(self) -> bool:
+        return self.rank == 0
+
+    @property
+    def distributed(self) -> bool:
+        return self.world_size > 1
+
+
+def resolve_device(spec: str, local_rank: int = 0, distributed: bool = False) -> torch.device:
+    """``auto`` | ``cpu`` | ``cuda`` | ``cuda:N`` -> a device that exists."""
+    if spec == "auto":
+        spec = "cuda" if torch.cuda.is_available() else "cpu"
+    if spec == "cpu":
+        return torch.device("cpu")
+    if spec == "cuda" or spec.startswith("cuda:"):
+        if not torch.cuda.is_available():
+            raise ValueError(f"device {spec!r} requested but CUDA is not available (use --device cpu)")
+        if distributed:
+            return torch.device("cuda", local_rank)  # torchrun: one GPU per local rank
+        index = int(spec.split(":", 1)[1]) if ":" in spec else 0
+        if index >= torch.cuda.device_count():
+            raise ValueError(f"device {spec!r} requested but only {torch.cuda.device_count()} GPU(s) are visible")
+        return torch.device("cuda", index)
+    raise ValueError(f"unknown device {spec!r}; expected auto, cpu, cuda or cuda:N")
+
+
+def init_distributed(device_spec: str) -> tuple[DistEnv, torch.device]:
+    """Process group from torchrun's environment when ``WORLD_SIZE > 1``."""
+    world_size = int(os.environ.get("WORLD_SIZE", "1"))
+    if world_size <= 1:
+        return DistEnv(), resolve_device(device_spec)
+    env = DistEnv(int(os.environ["RANK"]), world_size, int(os.environ.get("LOCAL_RANK", "0")))
+    device = resolve_device(device_spec, env.local_rank, distributed=True)
+    if device.type == "cuda":
+        torch.cuda.set_device(device)
+    if not dist.is_initialized():
+        dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
+    return env, device
+
+
+# --- model and teacher ------------------------------------------------------------------
+def student_config(spec: str) -> StudentConfig:
+    """``tiny`` | ``default`` | path to a config JSON | checkpoint folder (its config.json)."""
+    if spec == "tiny":
+        return StudentConfig.tiny()
+    if spec == "default":
+        return StudentConfig.default()
+    path = Path(spec).expanduser()
+    if path.is_dir():
+        return load_config(path)
+    if path.is_file():
+        try:
+            return StudentConfig.from_json(path.read_text())
+        except ValueError as err:
+            raise ValueError(f"{path}: {err}") from None
+    raise FileNotFoundError(f"student config {spec!r}: expected tiny, default, a config JSON or a checkpoint folder")
+
+
+class FeatureTeacher(nn.Module):
+    """A frozen Depth Anything V2 (transformers) giving multi-scale features.
+
+    The teacher features are the neck's reassembled maps (the DPT pyramid built
+    from four ViT layers, before fusion). The padded student input is resized by
+    ``patch / 16`` (518 -> 14 px patches cover 16 student pixels), so the maps
+    of reassemble factor ``f`` land at student stride ``16 / f``: factors
+    (4, 2, 1, 0.5) give strides 4, 8, 16, 32, exactly the student's pyramid.
+
+    Input (N, 3, H, W) 0–255 RGB with H, W multiples of 32; output
+    ``{stride: (N, C_stride, H / stride, W / stride)}``. Always in eval mode, no gradients.
+    """
+
+    def __init__(self, model: nn.Module, mean: tuple[float, ...] = IMAGENET_MEAN, std: tuple[float, ...] = IMAGENET_STD):
+        super().__init__()
+        config = model.config
+        patch = config.patch_size
+        self.patch = int(patch if isinstance(patch, int) else patch[0])
+        strides = [16 / f for f in config.reassemble_factors]
+        if any(s not in (4, 8, 16, 32) for s in strides):
+            raise ValueError(f"reassemble_factors {config.reassemble_factors} do not map onto strides 4, 8, 16, 32")
+        self.strides = tuple(int(s) for s in strides)
+        self.channels = dict(zip(self.strides, (int(c) for c in config.neck_hidden_sizes)))
+        self.model = model.eval().requires_grad_(False)
+        self.register_buffer("mean", torch.tensor(mean).view(1, 3, 1, 1) * 255, persistent=False)
+        self.register_buffer("std", torch.tensor(std).view(1, 3, 1, 1) * 255, persistent=False)
+
+    def train(self, mode: bool = True) -> "FeatureTeacher":
+        return super().train(False)  # frozen: BatchNorm/Dropout stay in eval
+
+    @torch.no_grad()
+    def forward(self, images: torch.Tensor) -> dict[int, torch.Tensor]:
+        h, w = images.shape[-2:]
+        if h % 32 or w % 32:
+            raise ValueError(f"teacher input must be padded to multiples of 32, got {h}x{w}")
+        ph, pw = h // 16, w // 16
+        x = F.interpolate(images, size=(ph * self.patch, pw * self.patch), mode="bilinear", align_corners=False,
+                          antialias=True)
+        maps = self.model.backbone((x - self.mean) / self.std).feature_maps
+        feats = self.model.neck.reassemble_stage(list(maps), ph, pw)
+        return dict(zip(self.strides, feats))
+
+
+def load_feature_teacher(spec: str) -> FeatureTeacher:
+    """``hf:DIR`` -> :class:`FeatureTeacher`; DIR is a local transformers folder, never downloaded."""
+    if not spec.startswith("hf:") or len(spec) == 3:
+        raise ValueError(f"--feature-teacher must be hf:DIR (a local Depth Anything V2 folder), got {spec!r}")
+    path = Path(spec[3:]).expanduser()
+    if not path.is_dir():
+        raise FileNotFoundError(f"feature teacher folder {path} does not exist")
+    config_file = path / "config.json"
+    if not config_file.is_file():
+        raise FileNotFoundError(f"feature teacher {path} is not a transformers model folder (no config.json)")
+    try:
+        model_type = json.loads(config_file.read_text()).get("model_type")
+    except (json.JSONDecodeError, AttributeError):
+        raise ValueError(f"feature teacher {config_file} is not a JSON object") from None
+    if model_type != "depth_anything":
+        raise ValueError(
+            f"feature teacher {path} holds a {model_type!r} model; expected a Depth Anything V2 checkpoint "
+            "(model_type 'depth_anything')"
+        )
+    try:
+        from transformers import AutoModelForDepthEstimation
+    except ImportError as exc:
+        raise ImportError(f"the feature teacher needs transformers ({exc}); pip install '.[models]'") from exc
+    try:
+        model = AutoModelForDepthEstimation.from_pretrained(str(path), local_files_only=True)
+    except (OSError, ValueError) as exc:
+        raise ValueError(f"feature teacher {path}: cannot load the model ({str(exc).splitlines()[0]})") from None
+    mean, std = IMAGENET_MEAN, IMAGENET_STD
+    processor = path / "preprocessor_config.json"
+    if processor.is_file():  # the normalisation the checkpoint was trained with
+        pre = json.loads(processor.read_text())
+        mean, std = tuple(pre.get("image_mean", mean)), tuple(pre.get("image_std", std))
+    return FeatureTeacher(model, mean, std)
+
+
+class DistillModule(nn.Module):
+    """The trained parameters: the student and, with a feature teacher, the 1×1
+    projections of its features (one module, so DDP and the optimizer see both)."""
+
+    def __init__(self, student: StudentStereo, projections: nn.ModuleDict | None = None) -> None:
+        super().__init__()
+        self.student = student
+        self.projections = projections
+
+    def forward(self, left: torch.Tensor, right: torch.Tensor, iters: int | None = None):
+        return self.student(left, right, iters=iters, return_features=self.projections is not None)
+
+
+# --- schedule, checkpoints, RNG ---------------------------------------------------------
+def lr_factor(step: int, cfg: DistillConfig) -> float:
+    """Multiplier of ``cfg.lr`` for 0-based ``step`` (module doc)."""
+    if step < cfg.warmup_steps:
+        return (step + 1) / cfg.warmup_steps
+    if cfg.schedule == "step":
+        return cfg.decay_factor if step >= cfg.decay_at * cfg.steps else 1.0
+    progress = min(1.0, (step - cfg.warmup_steps) / max(1, cfg.steps - 1 - cfg.warmup_steps))
+    return cfg.min_lr_ratio + (1 - cfg.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * progress))
+
+
+def make_optimizer(module: nn.Module, cfg: DistillConfig) -> torch.optim.AdamW:
+    decay, no_decay = [], []
+    for param in module.parameters():
+        if param.requires_grad:
+            (decay if param.ndim >= 2 else no_decay).append(param)  # biases and norms: no decay
+    groups = [{"params": decay, "weight_decay": cfg.weight_decay}, {"params": no_decay, "weight_decay": 0.0}]
+    return torch.optim.AdamW(groups, lr=cfg.lr)
+
+
+def rng_state() -> dict:
+    keys = np.random.get_state()
+    return {
+        "torch": torch.get_rng_state(),
+        "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else [],
+        "numpy": {"keys": torch.from_numpy(keys[1].astype(np.int64)), "pos": int(keys[2]),
+                  "has_gauss": int(keys[3]), "cached_gaussian": float(keys[4])},
+        "python": random.getstate(),
+    }
+
+
+def set_rng_state(state: dict) -> None:
+    torch.set_rng_state(state["torch"])
+    if state["cuda"] and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
+    n = state["numpy"]
+    np.random.set_state(("MT19937", n["keys"].numpy().astype(np.uint32), n["pos"], n["has_gauss"], n["cached_gaussian"]))
+    version, internal, gauss = state["python"]
+    random.setstate((version, tuple(internal), gauss))
+
+
+def checkpoint_dir(run: Path) -> Path:
+    return run / "checkpoints"
+
+
+def find_latest_checkpoint(run: str | Path) -> Path | None:
+    """The complete checkpoint with the highest step under ``RUN/checkpoints`` (None if none)."""
+    root = checkpoint_dir(Path(run))
+    found = []
+    if root.is_dir():
+        for path in root.glob("step-*"):
+            if path.suffix == "" and (path / CONFIG_FILE).is_file() and (path / TRAINING_STATE_FILE).is_file():
+                try:
+                    found.append((int(path.name.removeprefix("step-")), path))
+                except ValueError:
+                    continue
+    return max(found)[1] if found else None
+
+
+def _save_atomic(student: StudentStereo, final: Path, training_state: dict | None) -> Path:
+    tmp = final.with_name(final.name + ".tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    save_student(student, tmp, training_state)
+    if final.exists():
+        shutil.rmtree(final)
+    os.replace(tmp, final)  # a checkpoint directory is complete or absent
+    return final
+
+
+def _prune(run: Path, keep: int) -> None:
+    paths = sorted(checkpoint_dir(run).glob("step-*[0-9]"))
+    for old in paths[:-keep]:
+        shutil.rmtree(old, ignore_errors=True)
+
+
+def _unwrap(module: nn.Module) -> DistillModule:
+    return module.module if isinstance(module, nn.parallel.DistributedDataParallel) else module
+
+
+def _gather_states(state: StreamState, env: DistEnv) -> list[dict]:
+    if not env.distributed:
+        return [state.to_dict()]
+    out: list[Any] = [None] * env.world_size
+    dist.all_gather_object(out, state.to_dict())
+    return out
+
+
+def _config_mismatch(saved: dict, current: dict) -> list[str]:
+    return sorted(k for k in set(saved) | set(current) if k not in RESUMABLE_CHANGES and saved.get(k) != current.get(k))
+
+
+# --- one step, evaluation ---------------------------------------------------------------
+def train_one_step(
+    module: nn.Module,
+    teacher: FeatureTeacher | None,
+    batch: dict,
+    optimizer: torch.optim.Optimizer,
+    scheduler: torch.optim.lr_scheduler.LRScheduler,
+    scaler: torch.amp.GradScaler | None,
+    cfg: DistillConfig,
+    device: torch.device,
+    amp_dtype: torch.dtype | None = None,
+) -> dict[str, torch.Tensor]:
+    """One optimisation step on a loader batch; returns detached scalar tensors
+    (no host sync except the finiteness check of the gradient norm)."""
+    raw = _unwrap(module)
+    left = batch["left"].to(device, non_blocking=True)
+    right = batch["right"].to(device, non_blocking=True)
+    target = batch["disparity"].to(device, non_blocking=True)
+    max_disp = cfg.max_disparity if cfg.max_disparity is not None else raw.student.config.max_disparity
+    valid = batch["valid"].to(device, non_blocking=True) & (target < max_disp)
+
+    autocast = torch.autocast(device.type, dtype=amp_dtype) if amp_dtype is not None else contextlib.nullcontext()
+    with autocast:
+        output = module(left, right, iters=cfg.train_iters)
+        if teacher is not None:
+            teacher_feats = teacher(pad_to_multiple(torch.cat([left, right], 0))[0])  # both eyes, as the student
+            loss_feat = feature_distillation_loss(output.features, teacher_feats, raw.projections)
+        else:
+            loss_feat = torch.zeros((), device=device)
+    init = output.init_disparity.float()
+    iterations = [d.float() for d in output.disparities]
+    loss_disp = sequence_loss(output._replace(init_disparity=init, disparities=iterations), target, valid, cfg.gamma)
+    loss = loss_disp + cfg.feature_weight * loss_feat
+
+    optimizer.zero_grad(set_to_none=True)
+    lr = torch.tensor(optimizer.param_groups[0]["lr"])
+    params = [p for group in optimizer.param_groups for p in group["params"]]
+    if scaler is not None:
+        scaler.scale(loss).backward()
+        scaler.unscale_(optimizer)
+    else:
+        loss.backward()
+    max_norm = cfg.grad_clip if cfg.grad_clip > 0 else float("inf")
+    grad_norm = torch.nn.utils.clip_grad_norm_(params, max_norm)
+    finite = bool(torch.isfinite(grad_norm))
+    if scaler is not None:
+        scaler.step(optimizer)  # skips the update itself on inf/NaN gradients
+        scaler.update()
+    elif finite:
+        optimizer.step()
+    scheduler.step()  # also on a skipped update: the schedule stays a function of the step
+
+    final = (iterations[-1] if iterations else init).detach()
+    return {
+        "loss": loss.detach(),
+        "loss_disp": loss_disp.detach(),
+        "loss_feat": loss_feat.detach().float(),
+        "epe": epe(final, target, valid),
+        "bad_3": bad_pixel_rate(final, target, valid, 3.0),
+        "grad_norm": grad_norm.detach().float(),
+        "skipped": torch.tensor(0.0 if finite else 1.0, device=device),
+        "lr": lr.to(device),
+    }
+
+
+@torch.no_grad()
+def evaluate(student: StudentStereo, batches: Iterable[dict], device: torch.device, iters: int | None = None,
+             max_batches: int = 64) -> dict[str, float]:
+    """EPE (px) and bad-1 / bad-3 (%) of the final disparity, pooled over every valid
+    pixel of ``max_batches`` batches, in eval mode (the model is put back in train mode).
+    None when no pixel is valid."""
+    was_training = student.training
+    student.eval()
+    err_sum, count, bad1, bad3 = 0.0, 0, 0, 0
+    for batch in islice(batches, max_batches):
+        target = batch["disparity"].to(device)
+        valid = batch["valid"].to(device)
+        pred = student(batch["left"].to(device), batch["right"].to(device), iters=iters).disparity.float()
+        err = (pred - target).abs()[valid]
+        err_sum += float(err.sum())
+        count += int(err.numel())
+        bad1 += int((err > 1).sum())
+        bad3 += int((err > 3).sum())
+    student.train(was_training)
+    if not count:
+        return {"val_epe": None, "val_bad_1": None, "val_bad_3": None, "val_pixels": 0}
+    return {"val_epe": err_sum / count, "val_bad_1": 100 * bad1 / count, "val_bad_3": 100 * bad3 / count,
+            "val_pixels": count}
+
+
+def validation_batches(stream: CuratedShards) -> Iterable[dict]:
+    """One pass over every validation shard (no rank split: rank 0 validates alone),
+    batches of one full-size sample."""
+    for sample, (epoch, _) in stream.reader_samples(Reader(0, 1, 0, 1), (0, 0)):
+        if epoch > 0:
+            return
+        yield {k: v[None] if isinstance(v, torch.Tensor) else [v] for k, v in sample.items()}
+
+
+# --- the run ----------------------------------------------------------------------------
+class _Logger:
+    """metrics.jsonl (+ TensorBoard when installed), rank 0 only."""
+
+    def __init__(self, run: Path, resumed_step: int | None) -> None:
+        self.path = run / "metrics.jsonl"
+        if resumed_step is not None and self.path.is_file():
+            # Lines written after the checkpoint we resume from would be duplicated.
+            kept = [ln for ln in self.path.read_text().splitlines() if ln.strip() and json.loads(ln)["step"] <= resumed_step]
+            self.path.write_text("".join(ln + "\n" for ln in kept))
+        elif resumed_step is None:
+            self.path.write_text("")
+        try:
+            from torch.utils.tensorboard import SummaryWriter
+
+            self.tb = SummaryWriter(str(run / "tensorboard"))
+        except ImportError:  # TensorBoard is optional
+            self.tb = None
+
+    def log(self, record: dict) -> None:
+        with self.path.open("a") as fh:
+            fh.write(json.dumps(record) + "\n")
+        if self.tb is not None:
+            for key, value in record.items():
+                if key != "step" and isinstance(value, (int, float)):
+                    self.tb.add_scalar(key, value, record["step"])
+
+    def close(self) -> None:
+        if self.tb is not None:
+            self.tb.close()
+
+
+def train(cfg: DistillConfig, on_progress: Callable[[int, dict | None], None] | None = None) -> dict:
+    """Run (or resume) a distillation run; returns a summary (run, step, checkpoint,
+    student, last metrics). ``on_progress(step, metrics_or_None)`` is called on rank 0
+    once at the start step and after every step (metrics on log steps)."""
+    env, device = init_distributed(cfg.device)
+    try:
+        return _train(cfg, env, device, on_progress)
+    finally:
+        if env.distributed and dist.is_initialized():
+            dist.destroy_process_group()
+
+
+def _train(cfg: DistillConfig, env: DistEnv, device: torch.device, on_progress) -> dict:
+    run = Path(cfg.out)
+    if cfg.deterministic:
+        torch.use_deterministic_algorithms(True, warn_only=True)
+        torch.backends.cudnn.benchmark = False
+    elif device.type == "cuda":
+        torch.backends.cudnn.benchmark = True  # fixed crop size: the autotuned kernels are reused
+    random.seed(cfg.seed)
+    np.random.seed(cfg.seed)
+    torch.manual_seed(cfg.seed)  # identical initialisation on every rank
+
+    # Inputs first: a bad path fails before anything is built or written.
+    stream = CuratedShards(cfg.shards, supervision=cfg.supervision, augment=cfg.augment_config(),
+                           shuffle_buffer=cfg.shuffle_buffer, seed=cfg.seed)
+    readers = env.world_size * logical_workers(cfg.num_workers)
+    if len(stream.urls) < readers:
+        raise ValueError(
+            f"{len(stream.urls)} shard(s) for {readers} readers ({env.world_size} rank(s) x "
+            f"{logical_workers(cfg.num_workers)} worker(s)); every reader needs a shard: use fewer --num-workers"
+        )
+    teacher = load_feature_teacher(cfg.feature_teacher).to(device) if cfg.feature_teacher else None
+
+    student = StudentStereo(student_config(cfg.student))
+    if cfg.backbone_weights:
+        load_backbone_weights(student.features.backbone, cfg.backbone_weights)
+    projections = None
+    if teacher is not None:
+        projections = make_projections(dict(zip((4, 8, 16, 32), student.config.feature_channels)), teacher.channels)
+    module: nn.Module = DistillModule(student, projections).to(device).train()
+    optimizer = make_optimizer(module, cfg)
+    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda step: lr_factor(step, cfg))
+    amp_dtype = None
+    if cfg.amp and device.type == "cuda":
+        amp_dtype = torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float16
+    scaler = torch.amp.GradScaler("cuda") if amp_dtype == torch.float16 else None
+
+    start_step, data_state = 0, None
+    latest = find_latest_checkpoint(run)
+    if latest is not None and not cfg.resume:
+        raise FileExistsError(f"{run} already holds checkpoints (latest {latest.name}); resume, or choose a new --out")
+    if latest is not None:
+        start_step, data_state = _resume(latest, cfg, env, device, module, optimizer, scheduler, scaler, stream)
+    if env.is_main:
+        run.mkdir(parents=True, exist_ok=True)
+        (run / "run.json").write_text(json.dumps(cfg.to_dict(), indent=1) + "\n")
+    logger = _Logger(run, start_step if latest is not None else None) if env.is_main else None
+
+    if env.distributed:
+        # With no refinement iterations the GRU takes no part in the loss.
+        module = nn.parallel.DistributedDataParallel(module, device_ids=[device.index] if device.type == "cuda" else None,
+                                                     find_unused_parameters=cfg.train_iters == 0)
+    position = data_state or StreamState(logical_workers(cfg.num_workers))
+    batches = iter(make_loader(stream.resume(data_state), cfg.batch_size, cfg.num_workers,
+                               pin_memory=device.type == "cuda"))
+
+    def save(step: int) -> Path:
+        states = _gather_states(position, env)  # every rank takes part
+        if not env.is_main:
+            return checkpoint_dir(run) / f"step-{step:08d}"
+        raw = _unwrap(module)
+        state = {
+            "format": TRAINING_STATE_FORMAT,
+            "step": step,
+            "optimizer": optimizer.state_dict(),
+            "scheduler": scheduler.state_dict(),
+            "scaler": scaler.state_dict() if scaler is not None else None,
+            "projections": raw.projections.state_dict() if raw.projections is not None else None,
+            "rng": rng_state(),
+            "data": {"fingerprint": stream.fingerprint(), "world_size": env.world_size, "ranks": states},
+            "config": cfg.to_dict(),
+        }
+        checkpoint_dir(run).mkdir(parents=True, exist_ok=True)
+        path = _save_atomic(raw.student, checkpoint_dir(run) / f"step-{step:08d}", state)
+        _prune(run, cfg.keep_checkpoints)
+        return path
+
+    if env.is_main and on_progress is not None:
+        on_progress(start_step, None)
+    # Per-step metrics averaged over the log interval (and the ranks), on the device
+    # until a log step; NaN (a batch without a valid pixel) is left out of the mean.
+    sums: dict[str, torch.Tensor] = {}
+    counts: dict[str, torch.Tensor] = {}
+    interval_steps, interval_start, last, last_ckpt = 0, time.perf_counter(), {}, latest
+    val_stream = None
+    for step in range(start_step, cfg.steps):
+        batch = next(batches)
+        metrics = train_one_step(module, teacher, batch, optimizer, scheduler, scaler, cfg, device, amp_dtype)
+        position.update(batch)
+        for key, value in metrics.items():
+            finite = torch.isfinite(value)
+            sums[key] = sums.get(key, 0) + torch.where(finite, value, 0).float()
+            counts[key] = counts.get(key, 0) + finite.float()
+        interval_steps += 1
+        done = step + 1
+        record = None
+        if done % cfg.log_every == 0 or done == cfg.steps:
+            names = sorted(sums)
+            totals = torch.stack([torch.stack([sums[k] for k in names]), torch.stack([counts[k] for k in names])])
+            if env.distributed:
+                dist.all_reduce(totals)
+            means = [v if math.isfinite(v) else None for v in (totals[0] / totals[1]).tolist()]  # strict JSON
+            elapsed = time.perf_counter() - interval_start
+            record = {"step": done, **dict(zip(names, means)),
+                      "samples_per_s": interval_steps * cfg.batch_size * env.world_size / max(elapsed, 1e-9)}
+            record["skipped"] = round(record["skipped"] * interval_steps * env.world_size)  # a count, not a mean
+            sums, counts, interval_steps, interval_start = {}, {}, 0, time.perf_counter()
+        if cfg.val_shards and cfg.val_every and (done % cfg.val_every == 0 or done == cfg.steps) and env.is_main:
+            if val_stream is None:
+                val_stream = CuratedShards(cfg.val_shards, supervision=cfg.supervision,
+                                           augment=AugmentConfig.off(crop=None), shuffle_buffer=0, seed=cfg.seed)
+            val = evaluate(_unwrap(module).student, validation_batches(val_stream), device, cfg.train_iters,
+                           cfg.val_samples)
+            record = {**(record or {"step": done}), **val}
+        if record is not None and env.is_main:
+            logger.log(record)
+            last = record
+        if done % cfg.ckpt_every == 0 or done == cfg.steps:
+            last_ckpt = save(done)
+        if env.is_main and on_progress is not None:
+            on_progress(done, record)
+
+    if latest is not None and start_step >= cfg.steps:
+        last_ckpt = latest
+    student_dir = run / "student"
+    if env.is_main:
+        _save_atomic(_unwrap(module).student, student_dir, None)
+        logger.close()
+    del batches  # stops the loader's workers
+    return {"run": str(run), "step": cfg.steps, "checkpoint": str(last_ckpt) if last_ckpt else None,
+            "student": str(student_dir), "metrics": last}
+
+
+def _resume(path: Path, cfg: DistillConfig, env: DistEnv, device: torch.device, module: DistillModule,
+            optimizer, scheduler, scaler, stream: CuratedShards) -> tuple[int, StreamState]:
+    state = load_training_state(path)  # on the CPU: RNG states must stay there; the optimizer moves its own
+    if state.get("format") != TRAINING_STATE_FORMAT:
+        raise ValueError(f"{path}: unknown training-state format {state.get('format')!r}")
+    changed = _config_mismatch(state["config"], cfg.to_dict())
+    if changed:
+        raise ValueError(
+            f"cannot resume {path}: the run was started with different {changed}; "
+            "use the same options or a new --out"
+        )
+    data = state["data"]
+    if data["fingerprint"] != stream.fingerprint():
+        raise ValueError(f"cannot resume {path}: the shard list differs from the one the run was started with")
+    if data["world_size"] != env.world_size:
+        raise ValueError(f"cannot resume {path}: saved with {data['world_size']} rank(s), now {env.world_size}")
+    loaded = load_student(path)
+    if loaded.config != module.student.config:
+        raise ValueError(f"cannot resume {path}: its student config differs from --config")
+    module.student.load_state_dict(loaded.state_dict())
+    if module.projections is not None:
+        module.projections.load_state_dict(state["projections"])
+    optimizer.load_state_dict(state["optimizer"])
+    scheduler.load_state_dict(state["scheduler"])
+    if scaler is not None and state["scaler"] is not None:
+        scaler.load_state_dict(state["scaler"])
+    set_rng_state(state["rng"])
+    return int(state["step"]), StreamState.from_dict(data["ranks"][env.rank])
