@@ -144,6 +144,9 @@ def epe(pred: torch.Tensor, target: torch.Tensor, valid: torch.Tensor) -> torch.
     """End-point error in pixels: mean ``|pred − target|`` over the valid pixels of
     the batch (pooled). ``NaN`` when no pixel is valid.
 
+    A training-time monitor on device tensors; it follows the definition of
+    :func:`train.metrics.epe_px`, the reference used by ``sde eval``.
+
     Args:
         pred, target: (B, 1, H, W) disparities in pixels.
         valid: (B, 1, H, W) bool.
@@ -159,6 +162,9 @@ def epe(pred: torch.Tensor, target: torch.Tensor, valid: torch.Tensor) -> torch.
 def bad_pixel_rate(pred: torch.Tensor, target: torch.Tensor, valid: torch.Tensor, thresh: float) -> torch.Tensor:
     """Percentage (0–100) of valid pixels with ``|pred − target| > thresh`` px (pooled over
     the batch; BP-1 is ``thresh=1``). ``NaN`` when no pixel is valid.
+
+    A training-time monitor; the evaluation definition is
+    :func:`train.metrics.bad_pixel_pct`.
 
     Args:
         pred, target: (B, 1, H, W) disparities in pixels.
