@@ -10,6 +10,7 @@ from typing import List, Optional
 
 import typer
 from rich.console import Console
+from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
@@ -25,14 +26,14 @@ out_console = Console()
 
 
 def _fail(message: str, code: int = 2) -> None:
-    console.print(f"[bold red]error:[/] {message}", highlight=False)
+    console.print(f"[bold red]error:[/] {escape(message)}", highlight=False)
     raise typer.Exit(code)
 
 
 @app.command()
 def curate(
     sources: List[str] = typer.Argument(..., help="Video files, image-pair folders (with left/ and right/), or manifests (.csv, .txt, .parquet)."),
-    out: Path = typer.Option(..., "--out", "-o", help="Output folder for shards, sidecars and index.json."),
+    out: str = typer.Option(..., "--out", "-o", help="Output folder for shards, sidecars and index.json: a local path or an fsspec URL (s3://bucket/prefix, gs://..., file://...)."),
     layout: str = typer.Option("sbs", help="Packed video layout: sbs, sbs-half, tb, tb-half (half layouts are stretched back to full size)."),
     swap_eyes: bool = typer.Option(False, "--swap-eyes", help="The file holds the right eye first."),
     right: Optional[str] = typer.Option(None, "--right", help="Right-eye video for a single SOURCE holding the left eye."),
@@ -81,7 +82,7 @@ def curate(
     rest), 2 for unusable options."""
     from stereo_data_engine.backends import BackendConfigError
     from stereo_data_engine.config import CurateConfig
-    from stereo_data_engine.executor import run_curation
+    from stereo_data_engine.executor import CurationError, run_curation
     from stereo_data_engine.plan import PlanMismatchError
     from stereo_data_engine.sources import SourceError, resolve_sources
 
@@ -128,6 +129,8 @@ def curate(
                                    on_plan=on_plan, on_shard_done=on_shard_done)
     except (BackendConfigError, PlanMismatchError, SourceError) as exc:
         _fail(str(exc))
+    except CurationError as exc:  # e.g. the output is full: finished shards are kept, re-run to go on
+        _fail(str(exc), 1)
     result = {
         "out": str(summary.out_dir), "shards_total": summary.shards_total, "shards_run": summary.shards_run,
         "shards_skipped": summary.shards_skipped, "frames_total": summary.frames_total,

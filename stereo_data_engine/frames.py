@@ -12,7 +12,8 @@ near-duplicate check (static camera) and the blur check.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from contextlib import ExitStack, contextmanager
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Iterator
 
@@ -108,12 +109,39 @@ def split_packed(frame_rgb: np.ndarray, layout: str, swap_eyes: bool = False) ->
     return (b, a) if swap_eyes else (a, b)
 
 
+@contextmanager
+def _local_source(spec: SourceSpec) -> Iterator[SourceSpec]:
+    """``spec`` with remote (fsspec URL) paths replaced by local copies for
+    the duration of the block; a source that cannot be fetched is a
+    :class:`SourceReadError`."""
+    from .storage import is_output_full, is_url, local_copy
+
+    if not is_url(spec.path) and not (spec.right and is_url(spec.right)):
+        yield spec
+        return
+    with ExitStack() as stack:
+        try:
+            path = str(stack.enter_context(local_copy(spec.path)))
+            right = str(stack.enter_context(local_copy(spec.right))) if spec.right else None
+        except OSError as exc:
+            if is_output_full(exc):
+                raise
+            raise SourceReadError(f"{spec.path}: cannot fetch ({exc})") from None
+        yield replace(spec, path=path, right=right)
+
+
 def probe_source(spec: SourceSpec) -> SourceInfo:
-    """Frame count, fps and eye size, without decoding the whole source.
+    """Frame count, fps and eye size, without decoding the whole source
+    (a remote source is fetched to a local temporary copy first).
 
     Raises :class:`SourceReadError` with a one-line reason for sources that
     cannot be read at all.
     """
+    with _local_source(spec) as local:
+        return _probe_local(local)
+
+
+def _probe_local(spec: SourceSpec) -> SourceInfo:
     if spec.kind == "image-folder":
         pairs = list_image_pairs(Path(spec.path))
         return SourceInfo(num_frames=len(pairs), fps=None, eye_size=None)
@@ -171,10 +199,11 @@ def iter_frames(
     """
     if len(frame_indices) == 0:
         return
-    if spec.kind == "image-folder":
-        yield from _iter_image_pairs(spec, frame_indices)
-    else:
-        yield from _iter_video(spec, frame_indices, expected_end)
+    with _local_source(spec) as local:
+        if local.kind == "image-folder":
+            yield from _iter_image_pairs(local, frame_indices)
+        else:
+            yield from _iter_video(local, frame_indices, expected_end)
 
 
 def _iter_image_pairs(spec: SourceSpec, frame_indices: range) -> Iterator[StereoFrame | FrameReadError]:

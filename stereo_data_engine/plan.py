@@ -35,7 +35,7 @@ class PlanMismatchError(RuntimeError):
     """OUT already holds a run made with other sources or options."""
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)
 class Segment:
     """Frames ``range(start, stop, stride)`` of source ``source_index``.
 
@@ -55,7 +55,7 @@ class Segment:
         return range(self.start, self.stop if self.stop is not None else hard_limit, self.stride)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)
 class ShardUnit:
     shard_id: int
     segments: tuple[Segment, ...]
@@ -79,6 +79,14 @@ class WorkPlan:
             ],
         }
 
+    def for_shard(self, index: int) -> "WorkPlan":
+        """The plan of one shard, as handed to a worker: that shard and the
+        sources it reads (indexed as in the full plan), nothing else, so a
+        worker's memory does not grow with the plan."""
+        unit = self.shards[index]
+        return WorkPlan(_SourceSubset({s.source_index: self.sources[s.source_index] for s in unit.segments}),
+                        (unit,), self.fingerprint, self.sources_digest)
+
     @classmethod
     def from_json(cls, obj: dict) -> "WorkPlan":
         if obj.get("plan_version") != PLAN_VERSION:
@@ -91,6 +99,10 @@ class WorkPlan:
             fingerprint=obj["fingerprint"],
             sources_digest=obj["sources_digest"],
         )
+
+
+class _SourceSubset(dict):
+    """``plan.sources[i]`` for the few sources of one shard."""
 
 
 def sources_digest(sources: Iterable[SourceSpec]) -> str:
@@ -163,6 +175,37 @@ def make_plan(sources: Iterable[SourceSpec], cfg: CurateConfig) -> WorkPlan:
     return WorkPlan(sources, tuple(shards), cfg.output_fingerprint(), sources_digest(sources))
 
 
+def check_stored_plan(stored: WorkPlan, sources: list[SourceSpec], cfg: CurateConfig, where: str) -> None:
+    """Raise :class:`PlanMismatchError` unless ``stored`` was made from these
+    sources with these output options."""
+    if stored.fingerprint != cfg.output_fingerprint():
+        raise PlanMismatchError(
+            f"{where} holds a run made with other options (fingerprint {stored.fingerprint}, "
+            f"now {cfg.output_fingerprint()}); use --overwrite to start afresh or choose another --out"
+        )
+    if stored.sources_digest != sources_digest(sources):
+        raise PlanMismatchError(
+            f"{where} holds a run over other sources; use --overwrite to start afresh or choose another --out"
+        )
+
+
+def plan_file_bytes(plan: WorkPlan, cfg: CurateConfig) -> bytes:
+    """The contents of ``plan.json``: one JSON object, written a source or
+    a shard per line (readable, and encoded item by item: no giant
+    intermediate even for 100k sources). The options are stored for people
+    reading the plan; resume compares the fingerprint."""
+    head = {"plan_version": PLAN_VERSION, "fingerprint": plan.fingerprint, "sources_digest": plan.sources_digest,
+            "options": cfg.output_options()}
+    dump = lambda o: json.dumps(o, sort_keys=True)  # noqa: E731
+    parts = ["{" + ", ".join(f"{dump(k)}: {dump(v)}" for k, v in head.items()) + ",\n", '"sources": [\n']
+    parts.append(",\n".join(dump(s.to_json()) for s in plan.sources))
+    parts.append('\n],\n"shards": [\n')
+    parts.append(",\n".join(
+        dump({"shard_id": u.shard_id, "segments": [asdict(seg) for seg in u.segments]}) for u in plan.shards))
+    parts.append("\n]}\n")
+    return "".join(parts).encode("utf-8")
+
+
 def load_or_make_plan(out_dir: Path, sources: list[SourceSpec], cfg: CurateConfig) -> tuple[WorkPlan, bool]:
     """Reuse ``OUT/plan.json`` when it matches these sources and options.
 
@@ -171,19 +214,10 @@ def load_or_make_plan(out_dir: Path, sources: list[SourceSpec], cfg: CurateConfi
     path = out_dir / PLAN_FILE
     if path.exists():
         stored = WorkPlan.from_json(json.loads(path.read_text(encoding="utf-8")))
-        if stored.fingerprint != cfg.output_fingerprint():
-            raise PlanMismatchError(
-                f"{out_dir} holds a run made with other options (fingerprint {stored.fingerprint}, "
-                f"now {cfg.output_fingerprint()}); use --overwrite to start afresh or choose another --out"
-            )
-        if stored.sources_digest != sources_digest(sources):
-            raise PlanMismatchError(
-                f"{out_dir} holds a run over other sources; use --overwrite to start afresh or choose another --out"
-            )
+        check_stored_plan(stored, sources, cfg, str(out_dir))
         return stored, True
-    from .writer import write_json_atomic
+    from .writer import write_bytes_atomic
 
     plan = make_plan(sources, cfg)
-    # The options are stored for people reading the plan; resume compares the fingerprint.
-    write_json_atomic(path, {**plan.to_json(), "options": cfg.output_options()})
+    write_bytes_atomic(path, plan_file_bytes(plan, cfg))
     return plan, False

@@ -14,11 +14,13 @@ from __future__ import annotations
 
 import csv
 import hashlib
-from dataclasses import dataclass, replace
-from pathlib import Path
+from contextlib import contextmanager
+from dataclasses import dataclass, fields, replace
+from pathlib import Path, PurePosixPath
 from typing import Iterable, Iterator, Literal
 
 from .conventions import sanitize_name
+from .storage import is_url
 
 Layout = Literal["sbs", "sbs-half", "tb", "tb-half"]
 LAYOUTS: tuple[str, ...] = ("sbs", "sbs-half", "tb", "tb-half")
@@ -33,7 +35,7 @@ class SourceError(ValueError):
     """A source or manifest cannot be used at all (bad manifest, bad column)."""
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)  # slots: a plan holds one per source (100k+)
 class SourceSpec:
     """One stereo source, fully resolved.
 
@@ -51,11 +53,19 @@ class SourceSpec:
     fov_deg: float | None = None  # None: the run's --fov-deg
 
     def to_json(self) -> dict:
-        return dict(self.__dict__)
+        return {f.name: getattr(self, f.name) for f in fields(self)}
 
 
 def _is_image_folder(path: Path) -> bool:
     return path.is_dir() and (path / "left").is_dir() and (path / "right").is_dir()
+
+
+def _is_remote_image_folder(url: str) -> bool:
+    from .storage import filesystem
+
+    fs, root = filesystem(url)
+    root = root.rstrip("/")
+    return fs.isdir(f"{root}/left") and fs.isdir(f"{root}/right")
 
 
 def _parse_bool(value: object, where: str) -> bool:
@@ -82,10 +92,12 @@ def _make_spec(
 ) -> SourceSpec:
     if layout not in LAYOUTS:
         raise SourceError(f"{where}: unknown layout {layout!r} (choose from {', '.join(LAYOUTS)})")
-    p = Path(path)
+    remote = is_url(path)
+    p = PurePosixPath(path.rstrip("/")) if remote else Path(path)
     if right:
         kind: SourceKind = "video-pair"
-    elif _is_image_folder(p):
+    # A remote name with a suffix is taken as a file: no listing per source.
+    elif (not p.suffix and _is_remote_image_folder(path)) if remote else _is_image_folder(p):
         kind = "image-folder"
     else:
         # Missing paths stay "video": the frame reader reports them as an
@@ -93,7 +105,7 @@ def _make_spec(
         kind = "video"
     stem = p.name if kind == "image-folder" else p.stem
     return SourceSpec(
-        path=str(p),
+        path=path.rstrip("/") if remote else str(p),
         kind=kind,
         name=sanitize_name(name or stem),
         layout=layout,  # type: ignore[arg-type]
@@ -104,14 +116,33 @@ def _make_spec(
     )
 
 
-def _resolve(base: Path, value: str | None) -> str | None:
+def _resolve(base: Path | str, value: str | None) -> str | None:
+    """A manifest entry as a path or URL: URLs and absolute paths as given,
+    relative ones against the manifest's folder (local or remote)."""
     if value is None or str(value).strip() == "":
         return None
-    p = Path(str(value).strip())
+    text = str(value).strip()
+    if is_url(text):
+        return text
+    if isinstance(base, str):  # a remote manifest's folder URL
+        return text if text.startswith("/") else f"{base.rstrip('/')}/{text}"
+    p = Path(text)
     return str(p if p.is_absolute() else base / p)
 
 
-def read_manifest(path: Path, *, default_layout: str = "sbs") -> Iterator[SourceSpec]:
+@contextmanager
+def _open_text(path: Path | str, newline: str | None = None):
+    if isinstance(path, str) and is_url(path):
+        import fsspec
+
+        with fsspec.open(path, "rt", encoding="utf-8", newline=newline) as fh:
+            yield fh
+    else:
+        with open(path, encoding="utf-8", newline=newline) as fh:
+            yield fh
+
+
+def read_manifest(path: Path | str, *, default_layout: str = "sbs") -> Iterator[SourceSpec]:
     """Yield one :class:`SourceSpec` per manifest row, streaming.
 
     Formats: ``.txt`` (one path per line, ``#`` comments), ``.csv`` with a
@@ -120,10 +151,14 @@ def read_manifest(path: Path, *, default_layout: str = "sbs") -> Iterator[Source
     columns. Relative paths resolve against the manifest's folder. Names are
     not yet made unique; :func:`resolve_sources` does that.
     """
-    base = path.parent
-    suffix = path.suffix.lower()
+    if isinstance(path, str) and is_url(path):
+        base: Path | str = path.rsplit("/", 1)[0]
+        suffix = PurePosixPath(path).suffix.lower()
+    else:
+        path = Path(path)
+        base, suffix = path.parent, path.suffix.lower()
     if suffix == ".txt":
-        with path.open(encoding="utf-8") as fh:
+        with _open_text(path) as fh:
             for line_no, line in enumerate(fh, 1):
                 text = line.strip()
                 if not text or text.startswith("#"):
@@ -134,7 +169,7 @@ def read_manifest(path: Path, *, default_layout: str = "sbs") -> Iterator[Source
                 )
         return
     if suffix == ".csv":
-        with path.open(encoding="utf-8", newline="") as fh:
+        with _open_text(path, newline="") as fh:
             reader = csv.DictReader(fh)
             _check_columns(path, reader.fieldnames or [])
             for row_no, row in enumerate(reader, 2):
@@ -143,7 +178,12 @@ def read_manifest(path: Path, *, default_layout: str = "sbs") -> Iterator[Source
     if suffix == ".parquet":
         import pyarrow.parquet as pq
 
-        pf = pq.ParquetFile(path)
+        if isinstance(path, str):  # remote
+            import fsspec
+
+            pf = pq.ParquetFile(fsspec.open(path, "rb").open())
+        else:
+            pf = pq.ParquetFile(path)
         _check_columns(path, pf.schema_arrow.names)
         row_no = 0
         for batch in pf.iter_batches(batch_size=4096):
@@ -206,9 +246,18 @@ def resolve_sources(
         raise SourceError("--right needs exactly one SOURCE that is a video file (use a manifest for many pairs)")
     seen: set[str] = set()
     for item in inputs:
+        if is_url(item):
+            suffix = PurePosixPath(item).suffix.lower()
+            if suffix in MANIFEST_EXTENSIONS:
+                specs: Iterable[SourceSpec] = read_manifest(item, default_layout=layout)  # type: ignore[arg-type]
+            else:
+                specs = [_make_spec(item, right=right, layout=layout, swap_eyes=False, calib=None, fov_deg=None,
+                                    name=None, where=item)]
+            yield from _unique(specs, seen, calib, swap_eyes)
+            continue
         p = Path(item)
         if p.suffix.lower() in MANIFEST_EXTENSIONS and p.is_file():
-            specs: Iterable[SourceSpec] = read_manifest(p, default_layout=layout)
+            specs = read_manifest(p, default_layout=layout)
         elif p.suffix.lower() in MANIFEST_EXTENSIONS and p.suffix.lower() != ".txt" and not p.exists():
             raise SourceError(f"{p}: manifest not found")
         else:
@@ -216,19 +265,23 @@ def resolve_sources(
                 _make_spec(item, right=right, layout=layout, swap_eyes=False, calib=None, fov_deg=None,
                            name=None, where=item)
             ]
-        for spec in specs:
-            spec = replace(
-                spec,
-                calib=spec.calib or calib,
-                swap_eyes=spec.swap_eyes or swap_eyes,
-            )
-            name = spec.name
-            if name in seen:
-                name = f"{name[:55]}-{hashlib.sha256(spec.path.encode()).hexdigest()[:8]}"
-                while name in seen:  # identical paths given twice
-                    name = f"{name[:55]}-{hashlib.sha256(name.encode()).hexdigest()[:8]}"
-            seen.add(name)
-            yield replace(spec, name=name)
+        yield from _unique(specs, seen, calib, swap_eyes)
+
+
+def _unique(specs: Iterable[SourceSpec], seen: set[str], calib: str | None, swap_eyes: bool) -> Iterator[SourceSpec]:
+    for spec in specs:
+        spec = replace(
+            spec,
+            calib=spec.calib or calib,
+            swap_eyes=spec.swap_eyes or swap_eyes,
+        )
+        name = spec.name
+        if name in seen:
+            name = f"{name[:55]}-{hashlib.sha256(spec.path.encode()).hexdigest()[:8]}"
+            while name in seen:  # identical paths given twice
+                name = f"{name[:55]}-{hashlib.sha256(name.encode()).hexdigest()[:8]}"
+        seen.add(name)
+        yield replace(spec, name=name)
 
 
 def list_image_pairs(folder: Path) -> list[tuple[Path, Path]]:

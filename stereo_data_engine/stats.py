@@ -1,17 +1,20 @@
 """Run statistics from the frames parquet sidecars.
 
-All numbers come from ``shard-*.frames.parquet`` read as one pyarrow dataset,
-so they are the same whether the run finished or is half done (only finished
+All numbers come from ``shard-*.frames.parquet`` read as one pyarrow table
+and reduced column-wise, so they are the same whether the run finished or is half done (only finished
 shards have sidecars).
 """
 
 from __future__ import annotations
 
+import os
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
-import pyarrow.dataset as ds
+import pyarrow.compute as pc
+import pyarrow.parquet as pq
 
 from .writer import FRAMES_SCHEMA
 
@@ -27,11 +30,37 @@ DISTRIBUTIONS = (
 QUANTILES = (0.05, 0.25, 0.5, 0.75, 0.95)
 
 
-def read_frames(out_dir: Path, columns: list[str] | None = None) -> pa.Table:
+def _sidecars(out_dir: Path) -> list[str]:
     files = sorted(str(p) for p in Path(out_dir).glob("shard-*.frames.parquet"))
     if not files:
         raise FileNotFoundError(f"{out_dir}: no shard-*.frames.parquet files (not a curation output, or nothing finished)")
-    return ds.dataset(files, schema=FRAMES_SCHEMA, format="parquet").to_table(columns=columns)
+    return files
+
+
+def read_frames(out_dir: Path, columns: list[str] | None = None) -> pa.Table:
+    """The frames of every sidecar as one table (one chunk per column).
+
+    Files are read in a few threads (parquet decoding releases the GIL),
+    string columns as dictionaries (they are low-cardinality and stored
+    dictionary-encoded) and decoded once at the end: with many small
+    sidecars the per-file cost is what counts."""
+    files = _sidecars(out_dir)
+    columns = list(columns or FRAMES_SCHEMA.names)
+    strings = [c for c in columns if FRAMES_SCHEMA.field(c).type == pa.string()]
+
+    def one(path: str) -> pa.Table:
+        try:
+            return pq.ParquetFile(path, read_dictionary=strings).read(columns=columns, use_threads=False)
+        except (pa.ArrowInvalid, OSError, KeyError) as exc:
+            raise ValueError(f"{path}: unreadable frames sidecar ({exc})") from None
+
+    with ThreadPoolExecutor(max_workers=min(8, os.cpu_count() or 1)) as pool:
+        tables = list(pool.map(one, files, chunksize=64))
+    try:
+        table = pa.concat_tables(tables).unify_dictionaries().combine_chunks()
+    except pa.ArrowInvalid as exc:
+        raise ValueError(f"{out_dir}: sidecars with different columns ({exc})") from None
+    return pa.table({c: pc.cast(table.column(c), FRAMES_SCHEMA.field(c).type) for c in columns})
 
 
 def _distribution(values: np.ndarray) -> dict | None:
@@ -48,47 +77,59 @@ def _distribution(values: np.ndarray) -> dict | None:
     }
 
 
-def _column(table: pa.Table, name: str, mask: np.ndarray | None = None) -> np.ndarray:
-    arr = table.column(name).to_numpy(zero_copy_only=False)
-    arr = np.array([np.nan if v is None else v for v in arr], dtype=np.float64) if arr.dtype == object else arr.astype(np.float64)
-    return arr if mask is None else arr[mask]
+def _floats(column: pa.ChunkedArray) -> np.ndarray:
+    """float64 numpy array, nulls as NaN."""
+    return pc.fill_null(pc.cast(column, pa.float64()), float("nan")).to_numpy()
+
+
+def _counts(table: pa.Table, keys: list[str]) -> list[dict]:
+    """Rows per distinct ``keys`` combination, in order of first appearance."""
+    grouped = table.group_by(keys, use_threads=False).aggregate([([], "count_all")])
+    return grouped.to_pylist()
 
 
 def summarize(out_dir: Path) -> dict:
     """One JSON-able object: totals, rejections by reason, distributions over
-    all frames that reached the masks, and per-source counts."""
-    table = read_frames(out_dir)
-    status = np.asarray(table.column("status").to_pylist())
-    codes = table.column("reason_code").to_pylist()
-    sources = table.column("source").to_pylist()
-    frame_idx = np.asarray(table.column("frame_index").to_pylist())
+    all frames that reached the masks, and per-source counts.
+
+    Computed column-wise with pyarrow (group-by and masks), never row by row
+    in Python: 10,000 sidecars answer in seconds."""
+    columns = ["status", "reason_code", "source", "frame_index"] + [name for name, _ in DISTRIBUTIONS]
+    table = read_frames(out_dir, columns)
+    status = table.column("status")
+    is_frame = pc.greater_equal(table.column("frame_index"), 0)
+
+    def count(mask) -> int:
+        return int(pc.sum(pc.cast(mask, pa.int64())).as_py() or 0)
 
     def by_reason(which: str) -> dict[str, int]:
-        out: dict[str, int] = {}
-        for s, c in zip(status, codes):
-            if s == which:
-                out[c] = out.get(c, 0) + 1
-        return dict(sorted(out.items(), key=lambda kv: (-kv[1], kv[0])))
+        rows = _counts(table.filter(pc.equal(status, which)).select(["reason_code"]), ["reason_code"])
+        return dict(sorted(((r["reason_code"], r["count_all"]) for r in rows), key=lambda kv: (-kv[1], str(kv[0]))))
 
-    measured = np.isin(status, ["kept", "rejected"])
+    measured = pc.is_in(status, value_set=pa.array(["kept", "rejected"]))
+    measured_np = pc.fill_null(measured, False).to_numpy(zero_copy_only=False)
     distributions = {}
     for name, unit in DISTRIBUTIONS:
-        d = _distribution(_column(table, name, measured))
+        d = _distribution(_floats(table.column(name))[measured_np])
         if d is not None:
             distributions[name] = {"unit": unit, **d}
+
     per_source: dict[str, dict] = {}
-    for src, s, fi in zip(sources, status, frame_idx):
-        entry = per_source.setdefault(src, {"frames": 0, "kept": 0, "rejected": 0, "error": 0})
-        if fi >= 0:
-            entry["frames"] += 1
-        entry[s] += 1
-    total = int(np.count_nonzero(frame_idx >= 0))
-    kept = int(np.count_nonzero(status == "kept"))
+    for src in pc.unique(table.column("source")).to_pylist():  # order of first appearance
+        per_source[src] = {"frames": 0, "kept": 0, "rejected": 0, "error": 0}
+    slim = table.select(["source", "status"]).append_column("is_frame", is_frame)
+    for r in _counts(slim, ["source", "status"]):
+        per_source[r["source"]][r["status"]] += r["count_all"]
+    for r in _counts(slim.filter(is_frame).select(["source"]), ["source"]):
+        per_source[r["source"]]["frames"] += r["count_all"]
+
+    total = count(is_frame)
+    kept = count(pc.equal(status, "kept"))
     return {
         "frames_total": total,
         "frames_kept": kept,
-        "frames_rejected": int(np.count_nonzero(status == "rejected")),
-        "frames_error": int(np.count_nonzero(status == "error")),
+        "frames_rejected": count(pc.equal(status, "rejected")),
+        "frames_error": count(pc.equal(status, "error")),
         "keep_rate": (kept / total) if total else None,
         "rejected_by_reason": by_reason("rejected"),
         "errors_by_reason": by_reason("error"),

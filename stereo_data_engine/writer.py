@@ -66,10 +66,20 @@ def _fsync_rename(tmp: Path, final: Path) -> None:
     os.replace(tmp, final)
 
 
-def write_json_atomic(path: Path, obj: Any) -> None:
+def write_bytes_atomic(path: Path, data: bytes) -> None:
+    """Write ``path`` under a temporary name, fsync, rename; no temporary
+    file is left when writing fails (a full disk)."""
     tmp = path.with_name(path.name + TMP_SUFFIX)
-    tmp.write_text(json.dumps(obj, indent=1, sort_keys=True) + "\n", encoding="utf-8")
-    _fsync_rename(tmp, path)
+    try:
+        tmp.write_bytes(data)
+        _fsync_rename(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def write_json_atomic(path: Path, obj: Any) -> None:
+    write_bytes_atomic(path, (json.dumps(obj, indent=1, sort_keys=True) + "\n").encode("utf-8"))
 
 
 def encode_image(image_rgb: np.ndarray, fmt: str, jpeg_quality: int = 95) -> bytes:
@@ -130,13 +140,19 @@ class ShardWriter:
         return self
 
     def __exit__(self, exc_type, exc, tb) -> None:
-        if self._tar is not None:
-            self._tar.close()
-            self._tar = None
-        if self._fh is not None and not self._fh.closed:
-            self._fh.close()
-        if exc_type is not None:
-            self.discard()
+        # Temp files go even when closing fails too (a full disk fails the
+        # close as well as the write that raised).
+        try:
+            if self._tar is not None:
+                tar, self._tar = self._tar, None
+                tar.close()
+        finally:
+            try:
+                if self._fh is not None and not self._fh.closed:
+                    self._fh.close()
+            finally:
+                if exc_type is not None:
+                    self.discard()
 
     def add_row(self, row: dict) -> None:
         unknown = set(row) - set(FRAMES_SCHEMA.names)
@@ -168,8 +184,8 @@ class ShardWriter:
     def finish(self, stats: dict) -> dict:
         """Close the tar, write parquet, then the stats file (the done marker).
         Returns the stats as written (with bytes and sha256 of the tar)."""
-        self._tar.close()
-        self._tar = None
+        tar, self._tar = self._tar, None
+        tar.close()
         self._fh.close()
         digest = hashlib.sha256()
         with open(self._tmp_tar, "rb") as fh:

@@ -1,0 +1,379 @@
+"""Faults injected for real into the local executor: a worker killed with
+SIGKILL, a source that blocks the decoder past the unit timeout, an output
+whose files may not grow. After each: nothing partial under a final name,
+no frame twice, no frame lost, and `sde validate` agrees."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import re
+import resource
+import signal
+import subprocess
+import sys
+import tarfile
+import threading
+import time
+from pathlib import Path
+
+import cv2
+import pyarrow.parquet as pq
+import pytest
+
+from stereo_data_engine.config import CurateConfig
+from stereo_data_engine.executor import run_curation, worker_device
+from stereo_data_engine.sources import resolve_sources
+from stereo_data_engine.synthetic import write_demo_clip, write_image_pair_folder
+from stereo_data_engine.validate import validate_output
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def clip(tmp_path_factory):
+    # 12 frames, 4 per shard -> 3 shards.
+    return write_demo_clip(tmp_path_factory.mktemp("clip"), width=256, height=160, num_frames=12, seed=7,
+                           duplicate_frames=(), blurred_frames=())
+
+
+def _cfg(clip, **kw) -> CurateConfig:
+    base = dict(stride=1, fov_deg=clip.rig.fov_deg, samples_per_shard=4, min_consistent=0.0, mono="none")
+    base.update(kw)
+    return CurateConfig(**base)
+
+
+def _curate(clip, out, **kw):
+    return run_curation(list(resolve_sources([str(clip.video)])), _cfg(clip, **kw), out)
+
+
+def _digests(out: Path) -> dict[str, str]:
+    return {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(out.iterdir())
+            if p.suffix == ".tar" or p.name == "index.json"}
+
+
+def _rows(path: Path) -> list[dict]:
+    return pq.read_table(path).to_pylist()
+
+
+@pytest.fixture(scope="module")
+def reference(clip, tmp_path_factory):
+    out = tmp_path_factory.mktemp("ref")
+    summary = _curate(clip, out)
+    assert summary.exit_code == 0 and summary.shards_total == 3 and summary.frames_kept > 0
+    return out
+
+
+def _worker_pids() -> list[int]:
+    """This process's curation workers, found in /proc (no hook in the code under test)."""
+    me, pids = os.getpid(), []
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit():
+            continue
+        try:
+            stat = Path(f"/proc/{entry}/stat").read_text()
+            cmdline = Path(f"/proc/{entry}/cmdline").read_bytes()
+        except OSError:
+            continue
+        ppid = int(stat.rsplit(")", 1)[1].split()[1])
+        if ppid == me and b"worker_entry" in cmdline:
+            pids.append(int(entry))
+    return pids
+
+
+class Killer(threading.Thread):
+    """Kills the worker (SIGKILL) each time ``trigger`` appears, up to ``times``."""
+
+    def __init__(self, trigger: Path, times: int):
+        super().__init__(daemon=True)
+        self.trigger, self.times, self.killed, self.stop = trigger, times, [], threading.Event()
+
+    def run(self) -> None:
+        deadline = time.monotonic() + 90
+        while len(self.killed) < self.times and not self.stop.is_set() and time.monotonic() < deadline:
+            if self.trigger.exists():
+                pids = [p for p in _worker_pids() if p not in self.killed]
+                if len(pids) == 1:
+                    os.kill(pids[0], signal.SIGKILL)
+                    self.killed.append(pids[0])
+                    while self.trigger.exists() and not self.stop.is_set():  # until the driver cleans up
+                        time.sleep(0.002)
+            time.sleep(0.002)
+
+
+def test_worker_killed_mid_shard_is_retried_to_identical_output(clip, reference, tmp_path):
+    out = tmp_path / "out"
+    killer = Killer(out / "shard-000001.tar.tmp", times=1)
+    killer.start()
+    try:
+        summary = _curate(clip, out, workers=1)
+    finally:
+        killer.stop.set()
+        killer.join()
+    assert len(killer.killed) == 1, "the fault was not injected"
+    assert not Path(f"/proc/{killer.killed[0]}").exists()
+    assert summary.exit_code == 0 and summary.retries == 1 and summary.failed_shards == ()
+    assert _digests(out) == _digests(reference)
+    assert not list(out.glob("*.tmp"))
+    report = validate_output(out)
+    assert report["ok"], report["problems"]
+
+
+def test_shard_that_always_kills_its_worker_is_recorded_then_retried_alone(clip, reference, tmp_path):
+    out = tmp_path / "out"
+    killer = Killer(out / "shard-000001.tar.tmp", times=2)
+    killer.start()
+    try:
+        summary = _curate(clip, out, workers=1, max_retries=1)
+    finally:
+        killer.stop.set()
+        killer.join()
+    assert len(killer.killed) == 2
+    assert summary.failed_shards == (1,) and summary.exit_code == 1
+    rows = _rows(out / "shard-000001.frames.parquet")
+    assert [r["frame_index"] for r in rows] == [4, 5, 6, 7]  # every planned frame, once
+    assert {r["status"] for r in rows} == {"error"}
+    assert {r["reason"] for r in rows} == {"unit_failed: worker died (signal SIGKILL) after 2 attempts"}
+    assert tarfile.open(out / "shard-000001.tar").getmembers() == []
+    stats = json.loads((out / "shard-000001.stats.json").read_text())
+    assert stats["failed"] is True and stats["frames_error"] == 4
+    index = json.loads((out / "index.json").read_text())
+    assert index["failed_shards"] == [1] and index["num_frames"] == 12
+    report = validate_output(out)
+    assert report["ok"], report["problems"]  # index, parquet and tar agree, failed shard included
+
+    # The re-run retries only the failed shard and ends as an undisturbed run.
+    untouched = {n: os.stat(out / n).st_ino for n in ("shard-000000.tar", "shard-000002.tar")}
+    again = _curate(clip, out, workers=1)
+    assert again.resumed and again.shards_run == 1 and again.exit_code == 0
+    assert {n: os.stat(out / n).st_ino for n in untouched} == untouched
+    assert _digests(out) == _digests(reference)
+    assert validate_output(out)["ok"]
+
+
+def _blocks_reading(fifo: Path) -> bool:
+    """Check the injected fault for real: cv2.imread on the FIFO blocks."""
+    t = threading.Thread(target=cv2.imread, args=(str(fifo),), daemon=True)
+    t.start()
+    t.join(0.5)
+    blocked = t.is_alive()
+    fd = os.open(fifo, os.O_WRONLY | os.O_NONBLOCK)  # a writer that closes at once: the reader sees EOF
+    os.close(fd)
+    t.join(5)
+    return blocked
+
+
+def test_hanging_source_times_out_and_is_recorded(tmp_path):
+    folder = write_image_pair_folder(tmp_path / "pairs", num_pairs=6, width=192, height=128, seed=2)
+    good = (folder / "left" / "pair_003.png").read_bytes()
+    (folder / "left" / "pair_003.png").unlink()
+    os.mkfifo(folder / "left" / "pair_003.png")  # no writer ever: open() blocks inside the decoder
+    assert _blocks_reading(folder / "left" / "pair_003.png")
+    cfg = CurateConfig(samples_per_shard=2, min_consistent=0.0, unit_timeout_s=4, max_retries=1, workers=2)
+    out = tmp_path / "out"
+    specs = list(resolve_sources([str(folder)]))
+    t0 = time.monotonic()
+    summary = run_curation(specs, cfg, out)
+    assert time.monotonic() - t0 < 60
+    assert summary.failed_shards == (1,) and summary.exit_code == 1 and summary.retries == 1
+    rows = _rows(out / "shard-000001.frames.parquet")
+    assert [(r["frame_index"], r["reason"]) for r in rows] == [
+        (2, "unit_failed: timed out (4 s limit) after 2 attempts"),
+        (3, "unit_failed: timed out (4 s limit) after 2 attempts"),
+    ]
+    for sid in (0, 2):  # the other shards finished normally
+        assert {r["status"] for r in _rows(out / f"shard-00000{sid}.frames.parquet")} <= {"kept", "rejected"}
+    assert validate_output(out)["ok"]
+    from stereo_data_engine.stats import summarize
+
+    assert summarize(out)["errors_by_reason"] == {"unit_failed": 2}
+
+    # The input is fixed; the same command retries only that shard.
+    (folder / "left" / "pair_003.png").unlink()
+    (folder / "left" / "pair_003.png").write_bytes(good)
+    again = run_curation(specs, cfg, out)
+    assert again.shards_run == 1 and again.exit_code == 0
+    assert [r["frame_index"] for r in _rows(out / "shard-000001.frames.parquet")] == [2, 3]
+    assert summarize(out)["frames_error"] == 0
+    assert validate_output(out)["ok"]
+
+
+def _limit_file_size(limit: int):
+    def apply() -> None:
+        resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))  # inherited by the workers
+    return apply
+
+
+def test_output_that_cannot_grow_stops_the_run_cleanly_then_resumes(clip, reference, tmp_path):
+    """RLIMIT_FSIZE makes every write past 64 KiB fail with EFBIG (Python
+    ignores SIGXFSZ), as a full disk fails with ENOSPC: the first shard tar
+    cannot be written."""
+    out = tmp_path / "out"
+    cmd = [sys.executable, "-m", "cli.main", "curate", str(clip.video), "--out", str(out), "--stride", "1",
+           "--fov-deg", str(clip.rig.fov_deg), "--samples-per-shard", "4", "--min-consistent", "0", "--workers", "2"]
+    full = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=120,
+                          preexec_fn=_limit_file_size(64 * 1024))
+    assert full.returncode != 0
+    assert "output full" in full.stderr and "re-run the same command" in full.stderr, full.stderr[-2000:]
+    assert sorted(p.name for p in out.iterdir()) == ["plan.json"]  # nothing partial, nothing temporary
+    again = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert again.returncode == 0, again.stderr[-2000:]
+    assert _digests(out) == _digests(reference)
+    assert validate_output(out)["ok"]
+
+
+def test_full_tmpfs_gives_enospc_and_the_same_clean_stop(clip, reference, tmp_path):
+    """A real 128 KiB tmpfs (needs mount privileges; skipped without them)."""
+    mnt = tmp_path / "small"
+    mnt.mkdir()
+    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=128k", "tmpfs", str(mnt)], capture_output=True).returncode:
+        pytest.skip("cannot mount a tmpfs here")
+    try:
+        from stereo_data_engine.executor import OutputFullError
+
+        out = mnt / "out"
+        with pytest.raises(OutputFullError, match=r"No space left on device \(errno 28\)"):
+            _curate(clip, out, workers=1)
+        names = {p.name for p in out.iterdir()}
+        partial = [n for n in names if n.startswith("shard-") and f"{n[:12]}.stats.json" not in names]
+        assert not partial and not [n for n in names if n.endswith(".tmp")], names
+        done = sorted(p.name for p in out.glob("*.stats.json"))
+        subprocess.run(["cp", "-a", str(out), str(tmp_path / "moved")], check=True)
+    finally:
+        subprocess.run(["umount", str(mnt)], check=False)
+    moved = tmp_path / "moved"
+    assert sorted(p.name for p in moved.glob("*.stats.json")) == done
+    summary = _curate(clip, moved, workers=1)
+    assert summary.exit_code == 0 and summary.shards_run == 3 - len(done)
+    assert _digests(moved) == _digests(reference)
+    assert validate_output(moved)["ok"]
+
+
+def test_sgbm_workers_never_import_torch(clip, tmp_path):
+    code = (
+        "import sys; from stereo_data_engine.config import CurateConfig; "
+        "from stereo_data_engine.executor import UnitRunner; from stereo_data_engine.plan import make_plan; "
+        "from stereo_data_engine.sources import resolve_sources; "
+        f"cfg = CurateConfig(stride=1, samples_per_shard=4, mono='none'); specs = list(resolve_sources([{str(clip.video)!r}])); "
+        f"r = UnitRunner(cfg, {str(tmp_path)!r}, 1); r.run(make_plan(specs, cfg).for_shard(0)); print('torch' in sys.modules)"
+    )
+    result = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr[-2000:]
+    assert result.stdout.strip() == "False"
+
+
+def test_one_gpu_per_worker_when_several():
+    assert worker_device("auto", 0, 4) == "cuda:0" and worker_device("cuda", 5, 4) == "cuda:1"
+    assert worker_device("auto", 3, 1) == "auto"  # one GPU: every worker uses it
+    assert worker_device("cpu", 3, 4) == "cpu" and worker_device("cuda:2", 3, 4) == "cuda:2"
+
+
+def test_a_worker_that_cannot_load_its_backends_stops_the_run_with_that_error(clip, tmp_path):
+    """Not a fault to retry: the backend's own error reaches the caller (and
+    the CLI's handling of it), no shard is written."""
+    import shutil
+
+    from stereo_data_engine.backends import BackendConfigError
+
+    maps = tmp_path / "maps"
+    maps.mkdir()
+    out = tmp_path / "out"
+    with pytest.raises(BackendConfigError, match="does not exist"):
+        # The folder exists when the SPEC is checked and is gone when the worker loads it.
+        run_curation(list(resolve_sources([str(clip.video)])), _cfg(clip, teacher=f"files:{maps}"), out,
+                     on_plan=lambda plan, todo: shutil.rmtree(maps))
+    assert sorted(p.name for p in out.iterdir()) == ["plan.json"]
+
+
+# ------------------------------------------------------------ hostile inputs
+HOSTILE_NAMES = ["../../x", "a.b.c", "a-b-c", "x/y/../z", "ünï cødé", "n" * 300, "..", ".hidden", "/etc/passwd"]
+
+
+def test_hostile_source_names_cannot_escape_out_or_forge_members(tmp_path):
+    from stereo_data_engine.validate import MEMBER_RE
+
+    rows = ["source,name"]
+    for i, name in enumerate(HOSTILE_NAMES):
+        folder = write_image_pair_folder(tmp_path / "in" / f"s{i}", num_pairs=1, width=128, height=96, seed=i)
+        rows.append(f'{folder},"{name}"')
+    manifest = tmp_path / "in" / "list.csv"
+    manifest.write_text("\n".join(rows) + "\n", encoding="utf-8")
+    before = sorted(p.name for p in tmp_path.iterdir())
+    out = tmp_path / "out"
+    summary = run_curation(list(resolve_sources([str(manifest)])), CurateConfig(min_consistent=0.0, min_valid=0.0), out)
+    assert summary.exit_code == 0
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(before + ["out"])  # nothing written beside OUT
+    assert all(p.is_file() and p.parent == out for p in out.rglob("*"))  # no sub-folders in OUT either
+    keys = [r["key"] for p in sorted(out.glob("*.frames.parquet")) for r in _rows(p)]
+    assert len(keys) == len(set(keys)) == len(HOSTILE_NAMES)  # no key forged onto another source's
+    for key in keys:
+        assert re.fullmatch(r"[A-Za-z0-9-]+_[0-9]{6}", key) and len(key) <= 64 + 7, key
+    members = [m for p in sorted(out.glob("*.tar")) for m in tarfile.open(p).getmembers()]
+    assert members and all(MEMBER_RE.match(m.name) and m.isfile() for m in members)
+    assert validate_output(out)["ok"]
+
+
+class _Bomb:
+    """Unpickling this creates a marker file: proof that something unpickled."""
+
+    def __init__(self, marker: Path):
+        self.marker = marker
+
+    def __reduce__(self):
+        return (open, (str(self.marker), "w"))
+
+
+def test_hostile_shard_members_are_reported_never_extracted_or_unpickled(clip, reference, tmp_path):
+    import io
+    import pickle
+    import shutil
+
+    from typer.testing import CliRunner
+
+    from cli.main import app
+
+    out = tmp_path / "out"
+    shutil.copytree(reference, out)
+    marker = tmp_path / "UNPICKLED"
+    kept = next(r["key"] for r in _rows(out / "shard-000001.frames.parquet") if r["status"] == "kept")
+    bomb = pickle.dumps(_Bomb(marker))
+    with tarfile.open(out / "shard-000001.tar", "a") as tf:
+        for name, payload in (("../evil.json", b"{}"), (f"{kept}.model.pth", bomb), ("/tmp/abs.json", b"{}"),
+                              (f"{kept}.weights.pkl", bomb)):
+            info = tarfile.TarInfo(name)
+            info.size = len(payload)
+            tf.addfile(info, io.BytesIO(payload))
+        link = tarfile.TarInfo(f"{kept}.link.json")
+        link.type, link.linkname = tarfile.SYMTYPE, "/etc/passwd"
+        tf.addfile(link)
+    runner = CliRunner()
+    result = runner.invoke(app, ["validate", str(out)])
+    assert result.exit_code == 1
+    for bad in ("'../evil.json'", f"{kept}.model.pth", "'/tmp/abs.json'", f"{kept}.weights.pkl", f"{kept}.link.json"):
+        assert bad in result.output, bad
+    panel = tmp_path / "panel.png"
+    shown = runner.invoke(app, ["inspect", str(out), kept, "-o", str(panel)])
+    assert shown.exit_code == 0, shown.output  # the real members still draw; the others are only bytes
+    hostile = runner.invoke(app, ["inspect", str(out), "../evil", "-o", str(panel)])
+    assert hostile.exit_code == 1 and "not a sample key" in hostile.output
+    assert not marker.exists()
+    assert not (reference.parent / "evil.json").exists() and not (out.parent / "evil.json").exists()
+    assert not Path("/tmp/abs.json").exists()
+
+
+def test_no_reader_in_the_project_unpickles():
+    """Source scan: no pickle/marshal loads, torch.load only with
+    weights_only=True, numpy loads never allow pickles, YAML only safe."""
+    bad = []
+    patterns = [r"\bpickle\.loads?\(", r"\bmarshal\.loads?\(", r"\bdill\.", r"allow_pickle\s*=\s*True",
+                r"yaml\.load\((?![^)]*SafeLoader)", r"\bjoblib\.load\("]
+    for folder in ("stereo_data_engine", "train", "cli"):
+        for path in (ROOT / folder).rglob("*.py"):
+            text = path.read_text(encoding="utf-8")
+            for pat in patterns:
+                bad += [f"{path.relative_to(ROOT)}: {m.group(0)}" for m in re.finditer(pat, text)]
+            for m in re.finditer(r"torch\.load\(([^)]*)\)", text):
+                if "weights_only=True" not in m.group(1):
+                    bad.append(f"{path.relative_to(ROOT)}: {m.group(0)}")
+    assert not bad, bad

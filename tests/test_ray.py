@@ -1,0 +1,129 @@
+"""``--executor ray`` on a real local Ray instance (2 CPUs) started here:
+same bytes as the local pool, actors killed mid-shard are replaced, the
+install hint without Ray."""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from stereo_data_engine.config import CurateConfig
+from stereo_data_engine.executor import run_curation
+from stereo_data_engine.sources import resolve_sources
+from stereo_data_engine.synthetic import write_demo_clip
+from stereo_data_engine.validate import validate_output
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def ray_local():
+    ray = pytest.importorskip("ray")
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False,
+             runtime_env={"env_vars": {"PYTHONPATH": str(ROOT)}})
+    yield ray
+    ray.shutdown()
+
+
+@pytest.fixture(scope="module")
+def clip(tmp_path_factory):
+    return write_demo_clip(tmp_path_factory.mktemp("clip"), width=256, height=160, num_frames=12, seed=13,
+                           duplicate_frames=(5,), blurred_frames=())
+
+
+def _cfg(clip, **kw) -> CurateConfig:
+    base = dict(stride=1, fov_deg=clip.rig.fov_deg, samples_per_shard=4, min_consistent=0.3,
+                mono=f"files:{clip.mono_dir}", mono_output="inverse")
+    base.update(kw)
+    return CurateConfig(**base)
+
+
+def _digests(out: Path) -> dict[str, str]:
+    return {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(out.iterdir())
+            if p.suffix == ".tar" or p.name == "index.json"}
+
+
+@pytest.fixture(scope="module")
+def reference(clip, tmp_path_factory):
+    out = tmp_path_factory.mktemp("local")
+    summary = run_curation(list(resolve_sources([str(clip.video)])), _cfg(clip, workers=2), out)
+    assert summary.exit_code == 0 and summary.frames_kept > 0
+    return out
+
+
+def test_ray_run_is_byte_identical_to_the_local_pool(ray_local, clip, reference, tmp_path):
+    out = tmp_path / "ray"
+    summary = run_curation(list(resolve_sources([str(clip.video)])), _cfg(clip, workers=2, executor="ray"), out,
+                           threads_per_worker=1)
+    assert summary.exit_code == 0 and summary.shards_run == 3
+    assert _digests(out) == _digests(reference)  # same shard ids, same tar bytes, same index
+    assert sorted(p.name for p in out.iterdir()) == sorted(p.name for p in reference.iterdir())
+    assert validate_output(out)["ok"]
+
+
+def _actor_pids() -> list[int]:
+    pids = []
+    for entry in os.listdir("/proc"):
+        if entry.isdigit():
+            try:
+                if b"ray::ShardActor" in Path(f"/proc/{entry}/cmdline").read_bytes():
+                    pids.append(int(entry))
+            except OSError:
+                continue
+    return pids
+
+
+def test_ray_actor_killed_mid_shard_is_replaced_and_the_shard_retried(ray_local, clip, reference, tmp_path):
+    out = tmp_path / "ray"
+    trigger, killed, stop = out / "shard-000001.tar.tmp", [], threading.Event()
+
+    def killer():
+        deadline = time.monotonic() + 90
+        while not killed and not stop.is_set() and time.monotonic() < deadline:
+            if trigger.exists():
+                pids = _actor_pids()
+                if len(pids) == 1:
+                    os.kill(pids[0], signal.SIGKILL)
+                    killed.append(pids[0])
+            time.sleep(0.002)
+
+    t = threading.Thread(target=killer, daemon=True)
+    t.start()
+    try:
+        summary = run_curation(list(resolve_sources([str(clip.video)])), _cfg(clip, workers=1, executor="ray"), out,
+                               threads_per_worker=1)
+    finally:
+        stop.set()
+        t.join()
+    assert len(killed) == 1, "the fault was not injected"
+    assert summary.exit_code == 0 and summary.retries == 1
+    assert _digests(out) == _digests(reference)
+    assert validate_output(out)["ok"]
+
+
+def test_without_ray_the_option_says_how_to_install(clip, tmp_path):
+    code = ("import sys; sys.modules['ray'] = None; from cli.main import app; "
+            f"app(['curate', {str(clip.video)!r}, '--out', {str(tmp_path / 'out')!r}, '--executor', 'ray'])")
+    result = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert result.returncode == 2, result.stderr[-2000:]
+    assert "needs Ray, which is not installed: pip install 'ray>=2.9'" in " ".join(result.stderr.split())
+    assert not (tmp_path / "out").exists() or not any((tmp_path / "out").iterdir())
+
+
+def test_actor_resources_fractional_gpus_for_models_only():
+    from stereo_data_engine.ray_executor import actor_resources
+
+    model = CurateConfig(teacher="onnx:/models/teacher.onnx", workers=4)
+    assert actor_resources(model, 2, cluster_gpus=2) == {"num_cpus": 2, "num_gpus": 0.5}
+    assert actor_resources(model, 1, cluster_gpus=8)["num_gpus"] == 1.0  # never more than one GPU per actor
+    assert actor_resources(model, 1, cluster_gpus=0)["num_gpus"] == 0.0
+    assert actor_resources(CurateConfig(workers=4), 1, cluster_gpus=2)["num_gpus"] == 0.0  # sgbm: CPU
+    assert actor_resources(CurateConfig(teacher="onnx:/m.onnx", device="cpu"), 1, cluster_gpus=2)["num_gpus"] == 0.0

@@ -1,0 +1,242 @@
+"""Object storage, against a real S3-compatible server on loopback (moto's
+server mode) reached through s3fs: outputs, resume from the remote listing,
+uploads that fail (a loopback proxy answering HTTP 500), remote sources,
+manifests and backend folders."""
+
+from __future__ import annotations
+
+import hashlib
+import http.client
+import json
+import logging
+import os
+import re
+import threading
+from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+from pathlib import Path
+
+import pyarrow.parquet as pq
+import pytest
+
+pytest.importorskip("s3fs")
+moto_server = pytest.importorskip("moto.server")
+
+from stereo_data_engine.config import CurateConfig  # noqa: E402
+from stereo_data_engine.executor import run_curation  # noqa: E402
+from stereo_data_engine.sources import resolve_sources  # noqa: E402
+from stereo_data_engine.storage import UPLOAD_ATTEMPTS, OutputStore, is_url, normalize_location  # noqa: E402
+from stereo_data_engine.synthetic import write_demo_clip  # noqa: E402
+from stereo_data_engine.validate import validate_output  # noqa: E402
+
+BUCKET = "sde-test"
+
+
+class FaultProxy:
+    """An HTTP proxy on 127.0.0.1 in front of the S3 server that answers
+    the next ``n`` PUTs whose path matches a pattern with HTTP 500."""
+
+    def __init__(self, upstream: tuple[str, int]):
+        self.upstream = upstream
+        self.pattern: re.Pattern | None = None
+        self.left = 0
+        self.injected: list[str] = []
+        self.lock = threading.Lock()
+        proxy = self
+
+        class Handler(BaseHTTPRequestHandler):
+            protocol_version = "HTTP/1.1"
+
+            def log_message(self, *args):  # quiet
+                pass
+
+            def _forward(self):
+                length = int(self.headers.get("Content-Length") or 0)
+                body = self.rfile.read(length) if length else None
+                with proxy.lock:
+                    fail = (self.command == "PUT" and proxy.pattern is not None and proxy.left > 0
+                            and proxy.pattern.search(self.path) is not None)
+                    if fail:
+                        proxy.left -= 1
+                        proxy.injected.append(self.path)
+                if fail:
+                    data = b"<Error><Code>InternalError</Code><Message>injected by the test</Message></Error>"
+                    self.send_response(500)
+                    self.send_header("Content-Type", "application/xml")
+                    self.send_header("Content-Length", str(len(data)))
+                    self.end_headers()
+                    self.wfile.write(data)
+                    return
+                conn = http.client.HTTPConnection(*proxy.upstream, timeout=60)
+                headers = {k: v for k, v in self.headers.items() if k.lower() != "connection"}
+                conn.request(self.command, self.path, body=body, headers=headers)
+                resp = conn.getresponse()
+                data = resp.read()
+                self.send_response(resp.status)
+                for k, v in resp.getheaders():
+                    if k.lower() not in ("transfer-encoding", "connection", "content-length", "server", "date"):
+                        self.send_header(k, v)
+                # HEAD: the size of what a GET would return.
+                size = resp.getheader("Content-Length", "0") if self.command == "HEAD" else str(len(data))
+                self.send_header("Content-Length", size)
+                self.end_headers()
+                if self.command != "HEAD":
+                    self.wfile.write(data)
+                conn.close()
+
+            do_GET = do_PUT = do_POST = do_DELETE = do_HEAD = _forward
+
+        self.server = ThreadingHTTPServer(("127.0.0.1", 0), Handler)
+        self.server.daemon_threads = True
+        self.thread = threading.Thread(target=self.server.serve_forever, daemon=True)
+        self.thread.start()
+
+    @property
+    def port(self) -> int:
+        return self.server.server_address[1]
+
+    def fail(self, pattern: str, times: int) -> None:
+        with self.lock:
+            self.pattern, self.left, self.injected = re.compile(pattern), times, []
+
+    def stop(self) -> None:
+        self.server.shutdown()
+
+
+@pytest.fixture(scope="module")
+def s3(tmp_path_factory):
+    logging.getLogger("werkzeug").setLevel(logging.ERROR)
+    server = moto_server.ThreadedMotoServer(ip_address="127.0.0.1", port=0, verbose=False)
+    server.start()
+    proxy = FaultProxy(server.get_host_and_port())
+    env = {
+        "AWS_ACCESS_KEY_ID": "testing", "AWS_SECRET_ACCESS_KEY": "testing", "AWS_DEFAULT_REGION": "us-east-1",
+        "AWS_ENDPOINT_URL": f"http://127.0.0.1:{proxy.port}",
+        "AWS_MAX_ATTEMPTS": "1",  # botocore's own retries off: the engine's retries are what is tested
+    }
+    saved = {k: os.environ.get(k) for k in env}
+    os.environ.update(env)
+    import s3fs
+
+    s3fs.S3FileSystem.clear_instance_cache()
+    fs = s3fs.S3FileSystem()
+    fs.mkdir(BUCKET)
+    try:
+        yield fs, proxy
+    finally:
+        proxy.stop()
+        server.stop()
+        s3fs.S3FileSystem.clear_instance_cache()
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
+@pytest.fixture(scope="module")
+def clip(tmp_path_factory):
+    return write_demo_clip(tmp_path_factory.mktemp("clip"), width=256, height=160, num_frames=12, seed=11,
+                           duplicate_frames=(), blurred_frames=())
+
+
+def _cfg(clip, **kw) -> CurateConfig:
+    base = dict(stride=1, fov_deg=clip.rig.fov_deg, samples_per_shard=4, min_consistent=0.0, mono="none")
+    base.update(kw)
+    return CurateConfig(**base)
+
+
+def _specs(clip):
+    return list(resolve_sources([str(clip.video)]))
+
+
+@pytest.fixture(scope="module")
+def reference(clip, tmp_path_factory):
+    out = tmp_path_factory.mktemp("ref")
+    assert run_curation(_specs(clip), _cfg(clip), out).exit_code == 0
+    return out
+
+
+def _digests(folder: Path) -> dict[str, str]:
+    return {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(folder.iterdir())
+            if p.suffix == ".tar" or p.name == "index.json"}
+
+
+def _download(fs, prefix: str, dest: Path) -> Path:
+    dest.mkdir(parents=True, exist_ok=True)
+    fs.invalidate_cache()
+    for key in fs.ls(prefix, detail=False):
+        fs.get_file(key, str(dest / key.rsplit("/", 1)[1]))
+    return dest
+
+
+def test_urls_survive_pathlib_and_file_urls_are_local(tmp_path):
+    assert normalize_location(Path("s3://bucket/run")) == "s3://bucket/run"
+    assert is_url(Path("s3://bucket/run")) and is_url("gs://b/x")
+    assert not is_url(f"file://{tmp_path}") and OutputStore(f"file://{tmp_path}").local == tmp_path
+    assert not is_url(tmp_path / "x:/y")  # a local folder that merely looks like one
+
+
+def test_remote_output_equals_local_and_resumes_from_the_listing(s3, clip, reference, tmp_path):
+    fs, _ = s3
+    url = f"s3://{BUCKET}/run1"
+    summary = run_curation(_specs(clip), _cfg(clip, workers=2), Path(url))  # as the CLI passes --out
+    assert summary.exit_code == 0 and summary.shards_run == 3
+    names = sorted(k.rsplit("/", 1)[1] for k in fs.ls(f"{BUCKET}/run1", detail=False))
+    assert names == sorted(p.name for p in reference.iterdir())  # same files, no temporary names
+    copy = _download(fs, f"{BUCKET}/run1", tmp_path / "copy")
+    assert _digests(copy) == _digests(reference)
+    assert validate_output(copy)["ok"]
+
+    # An upload interrupted after the tar and parquet, before the done marker.
+    fs.rm(f"{BUCKET}/run1/shard-000001.stats.json")
+    fs.rm(f"{BUCKET}/run1/index.json")
+    again = run_curation(_specs(clip), _cfg(clip), url)
+    assert again.resumed and again.shards_run == 1 and again.shards_skipped == 2
+    assert _digests(_download(fs, f"{BUCKET}/run1", tmp_path / "copy2")) == _digests(reference)
+    assert run_curation(_specs(clip), _cfg(clip), url).shards_run == 0
+
+
+def test_an_upload_that_fails_once_is_retried_in_place(s3, clip, reference, tmp_path):
+    fs, proxy = s3
+    proxy.fail(r"/run2/shard-000001\.stats\.json", times=1)
+    summary = run_curation(_specs(clip), _cfg(clip), f"s3://{BUCKET}/run2")
+    assert proxy.injected == [f"/{BUCKET}/run2/shard-000001.stats.json"]
+    assert summary.exit_code == 0 and summary.retries == 0
+    assert _digests(_download(fs, f"{BUCKET}/run2", tmp_path / "copy")) == _digests(reference)
+
+
+def test_an_upload_that_keeps_failing_retries_the_shard(s3, clip, reference, tmp_path):
+    fs, proxy = s3
+    proxy.fail(r"/run3/shard-000000\.tar$", times=UPLOAD_ATTEMPTS)
+    summary = run_curation(_specs(clip), _cfg(clip, max_retries=1), f"s3://{BUCKET}/run3")
+    assert len(proxy.injected) == UPLOAD_ATTEMPTS
+    assert summary.exit_code == 0 and summary.retries == 1 and summary.failed_shards == ()
+    copy = _download(fs, f"{BUCKET}/run3", tmp_path / "copy")
+    assert _digests(copy) == _digests(reference)
+    assert validate_output(copy)["ok"]
+
+
+def test_remote_sources_manifest_and_backend_folder(s3, clip, reference, tmp_path):
+    fs, _ = s3
+    fs.put_file(str(clip.video), f"{BUCKET}/in/clip.mp4")
+    fs.put(str(clip.mono_dir) + "/", f"{BUCKET}/in/mono", recursive=True)
+    fs.pipe_file(f"{BUCKET}/in/list.csv", b"source\nclip.mp4\nmissing.mp4\n")  # relative to the manifest
+    specs = list(resolve_sources([f"s3://{BUCKET}/in/list.csv"]))
+    assert [s.path for s in specs] == [f"s3://{BUCKET}/in/clip.mp4", f"s3://{BUCKET}/in/missing.mp4"]
+    out = tmp_path / "out"
+    cache = tmp_path / "cache"
+    os.environ["SDE_CACHE_DIR"] = str(cache)
+    try:
+        summary = run_curation(specs, _cfg(clip, mono=f"files:s3://{BUCKET}/in/mono", mono_output="inverse"), out)
+    finally:
+        del os.environ["SDE_CACHE_DIR"]
+    assert summary.exit_code == 1  # the missing one
+    rows = [r for p in sorted(out.glob("*.frames.parquet")) for r in pq.read_table(p).to_pylist()]
+    missing = [r for r in rows if r["source"].endswith("missing.mp4")]
+    assert len(missing) == 1 and missing[0]["reason"].startswith("source_unreadable:") and "cannot fetch" in missing[0]["reason"]
+    ours = [r for r in rows if r["source"] == f"s3://{BUCKET}/in/clip.mp4"]
+    assert [r["frame_index"] for r in ours] == list(range(12))
+    assert {r["normal_check"] for r in ours if r["status"] == "kept"} == {"done"}
+    index = json.loads((out / "index.json").read_text())
+    assert index["backends"]["mono"]["spec"] == f"files:s3://{BUCKET}/in/mono"  # the SPEC as given
+    assert validate_output(out)["ok"]
