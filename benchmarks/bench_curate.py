@@ -37,13 +37,14 @@ from stereo_data_engine.synthetic import write_demo_clip  # noqa: E402
 STAGES = ("decode", "rectify", "teacher", "mono", "sky", "normals", "encode")
 
 
-def _curate(clip, out: Path, workers: int, shards: int, frames: int) -> dict:
+def _curate(clip, out: Path, workers: int, shards: int, frames: int, teacher: str = "sgbm", threads: int = 1) -> dict:
     """Run `sde curate` in a child process; returns wall seconds and peak RSS (MiB)."""
     cmd = [
         sys.executable, "-m", "cli.main", "curate", str(clip.video), "--out", str(out), "--overwrite",
         "--stride", "1", "--fov-deg", str(clip.rig.fov_deg), "--mono", f"files:{clip.mono_dir}",
         "--mono-output", "inverse", "--samples-per-shard", str(max(1, -(-frames // shards))),
-        "--workers", str(workers), "--threads-per-worker", "1",
+        "--workers", str(workers), "--threads-per-worker", str(threads), "--teacher", teacher,
+        "--min-consistent", "0",
     ]
     t0 = time.perf_counter()
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
@@ -69,6 +70,10 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=48, help="frames of the long clip")
     ap.add_argument("--short", type=int, default=16, help="frames of the short clip (memory comparison)")
     ap.add_argument("--out", type=Path, default=None, help="working folder (default: a temp folder)")
+    ap.add_argument("--model-teacher", choices=("none", "tiny", "default"), default="default",
+                    help="also curate with a student checkpoint as the teacher (torch: backend, random weights) "
+                         "and report the share of wall time inside model calls")
+    ap.add_argument("--model-frames", type=int, default=4, help="frames of the model-teacher clip")
     args = ap.parse_args()
     work = args.out or Path(tempfile.mkdtemp(prefix="sde-bench-"))
     work.mkdir(parents=True, exist_ok=True)
@@ -96,6 +101,25 @@ def main() -> None:
         "wall_s": {"1_worker": one["wall_s"], "2_workers": two["wall_s"]},
         "peak_rss_mib": {f"{args.short}_frames": short["peak_rss_mib"], f"{args.frames}_frames": one["peak_rss_mib"]},
     }
+    if args.model_teacher != "none":
+        from train.checkpoint import save_student
+        from train.config import StudentConfig
+        from train.model import StudentStereo
+
+        config = StudentConfig.default() if args.model_teacher == "default" else StudentConfig.tiny()
+        ckpt = work / f"student-{args.model_teacher}"
+        save_student(StudentStereo(config).eval(), ckpt)
+        model_clip = write_demo_clip(work / "model", width=960, height=540, num_frames=args.model_frames, seed=2, **no_gates)
+        run = _curate(model_clip, work / "out-model", workers=1, shards=1, frames=args.model_frames,
+                      teacher=f"torch:{ckpt}", threads=os.cpu_count() or 1)
+        m_medians, m_totals, m_rows = _stage_ms(work / "out-model")
+        m_engine = sum(json.loads(p.read_text())["elapsed_s"] for p in (work / "out-model").glob("shard-*.stats.json"))
+        result["model_teacher"] = {
+            "teacher": f"torch: student ({args.model_teacher} config, random weights), {m_rows} frames",
+            "stage_median_ms": m_medians,
+            "model_share_of_wall": (m_totals["teacher"] + m_totals["mono"] + m_totals["sky"]) / m_engine,
+            "wall_s": run["wall_s"],
+        }
     print(json.dumps(result, indent=1))
 
 
