@@ -126,3 +126,10 @@ def distill(
         sys.stdout.write(json.dumps(summary, indent=1) + "\n")
     else:
         console.print(f"done: {summary['step']} steps; student → {summary['student']}", highlight=False)
+
+
+# Blockwise search and refiner pruning (Fast-FoundationStereo's 2nd and 3rd acceleration steps).
+from cli.train_search_cmd import prune, search  # noqa: E402
+
+train_app.command("search")(search)
+train_app.command("prune")(prune)
