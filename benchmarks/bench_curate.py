@@ -52,7 +52,7 @@ def _curate(clip, out: Path, workers: int, shards: int, frames: int, teacher: st
     wall = time.perf_counter() - t0
     if os.waitstatus_to_exitcode(status) != 0:
         raise SystemExit(f"curate failed: {proc.stderr.read().decode()[-2000:]}")
-    return {"wall_s": wall, "peak_rss_mib": usage.ru_maxrss / 1024.0}
+    return {"wall_s": wall, "peak_rss_mib": usage.ru_maxrss / 1024.0, "cpu_s": usage.ru_utime + usage.ru_stime}
 
 
 def _stage_ms(out: Path) -> tuple[dict, dict, int]:
@@ -99,6 +99,9 @@ def main() -> None:
         "overhead_ratio": (engine_s - model_s) / totals["teacher"],
         "overhead_ratio_incl_startup": (one["wall_s"] - model_s) / totals["teacher"],
         "wall_s": {"1_worker": one["wall_s"], "2_workers": two["wall_s"]},
+        # A single worker already overlaps decode/encode with the teacher in threads,
+        # so it uses more than one core: its CPU seconds over wall seconds say how much.
+        "cores_used": {"1_worker": one["cpu_s"] / one["wall_s"], "2_workers": two["cpu_s"] / two["wall_s"]},
         "peak_rss_mib": {f"{args.short}_frames": short["peak_rss_mib"], f"{args.frames}_frames": one["peak_rss_mib"]},
     }
     if args.model_teacher != "none":
