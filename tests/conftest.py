@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import socket
 from pathlib import Path
 
 import cv2
@@ -52,3 +53,18 @@ def moving_plane_video(tmp_path: Path) -> Path:
         left, right = textured_pair(96, 200, 8, seed=1)
         frames.append((np.ascontiguousarray(left[:, i * 3 : i * 3 + 128]), np.ascontiguousarray(right[:, i * 3 : i * 3 + 128])))
     return write_sbs_video(tmp_path / "plane.avi", frames)
+
+
+def _refuse_connection(*args, **kwargs):
+    raise OSError("a test tried to open a network connection")
+
+
+@pytest.fixture(scope="module")
+def offline():
+    """Hub libraries offline and every socket connection refused, for the
+    tests of model loaders (which must never download anything)."""
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("HF_HUB_OFFLINE", "1")
+        mp.setenv("TRANSFORMERS_OFFLINE", "1")
+        mp.setattr(socket.socket, "connect", _refuse_connection)
+        yield

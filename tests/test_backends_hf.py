@@ -8,7 +8,6 @@ from __future__ import annotations
 import hashlib
 import json
 import shutil
-import socket
 import sys
 
 import numpy as np
@@ -24,17 +23,8 @@ REF = FrameRef(key="clip_000000")
 SKY_ID = 17  # in the second chunk of 16 classes: exercises the chunked argmax
 
 
-def _refuse(*args, **kwargs):
-    raise OSError("a test tried to open a network connection")
-
-
-@pytest.fixture(scope="module", autouse=True)
-def offline():
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setenv("HF_HUB_OFFLINE", "1")
-        mp.setenv("TRANSFORMERS_OFFLINE", "1")
-        mp.setattr(socket.socket, "connect", _refuse)
-        yield
+# No test here may reach a network: hub variables off, sockets refused (see conftest).
+pytestmark = pytest.mark.usefixtures("offline")
 
 
 # --- tiny checkpoints ----------------------------------------------------------------------------

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import socket
 
 import numpy as np
 import pytest
@@ -19,17 +18,8 @@ from train.model import StudentStereo
 REF = FrameRef(key="clip_000000")
 
 
-def _refuse(*args, **kwargs):
-    raise OSError("a test tried to open a network connection")
-
-
-@pytest.fixture(scope="module", autouse=True)
-def offline():
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setenv("HF_HUB_OFFLINE", "1")
-        mp.setenv("TRANSFORMERS_OFFLINE", "1")
-        mp.setattr(socket.socket, "connect", _refuse)
-        yield
+# No test here may reach a network: hub variables off, sockets refused (see conftest).
+pytestmark = pytest.mark.usefixtures("offline")
 
 
 @pytest.fixture(scope="module")
