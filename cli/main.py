@@ -54,7 +54,7 @@ def curate(
     min_valid: float = typer.Option(0.3, "--min-valid", help="Reject frames where the teacher labels less than this fraction of non-sky pixels."),
     max_sky: float = typer.Option(0.9, "--max-sky", help="Reject frames with more than this fraction of sky."),
     min_sharpness: float = typer.Option(15.0, "--min-sharpness", help="Blur gate: minimum variance of the Laplacian at 480 px width."),
-    min_relative_sharpness: float = typer.Option(0.4, "--min-relative-sharpness", help="Blur gate: reject frames sharper than --min-sharpness but below this fraction of the median sharpness of the source's last 15 sampled frames (0 disables)."),
+    min_relative_sharpness: float = typer.Option(0.4, "--min-relative-sharpness", help="Blur gate: reject frames sharper than --min-sharpness but below this fraction of the median sharpness of the source's previous (up to 15) sampled frames in the same shard (0 disables)."),
     min_frame_change: float = typer.Option(0.5, "--min-frame-change", help="Duplicate gate: minimum mean grey change (0-255) to the previous sampled frame."),
     max_vertical_error: float = typer.Option(1.0, "--max-vertical-error", help="Reject frames whose residual vertical disparity exceeds this (px)."),
     min_matches: int = typer.Option(30, "--min-matches", help="Reject frames with fewer sparse matches for the rectification check."),

@@ -133,7 +133,7 @@ def prepare_frame(frame: StereoFrame, ctx: SourceContext, cfg: CurateConfig, sha
         change = frame_change(ctx.previous_thumb, thumb)
         ctx.previous_thumb = thumb
         p.row.update(sharpness=sharp, frame_change=change)
-        typical = float(np.median(ctx.recent_sharpness)) if len(ctx.recent_sharpness) >= 3 else None
+        typical = float(np.median(ctx.recent_sharpness)) if ctx.recent_sharpness else None
         ctx.recent_sharpness.append(sharp)
         if sharp < cfg.min_sharpness:
             p.close(FrameStatus.REJECTED, f"blurred: sharpness {sharp:.1f} < {cfg.min_sharpness:g}")

@@ -252,3 +252,19 @@ def test_a_bug_in_a_backend_propagates_and_leaves_no_partial_files(clip, tmp_pat
     with pytest.raises(ZeroDivisionError):
         process_shard(plan.shards[0], plan, backends, cfg, tmp_path)
     assert list(tmp_path.iterdir()) == []
+
+
+def test_relative_blur_gate_needs_only_one_earlier_frame(clip):
+    """A blurred frame right after the first frame of a unit is still caught."""
+    from stereo_data_engine.backends import build_backends
+    from stereo_data_engine.frames import iter_frames
+    from stereo_data_engine.pipeline import SourceContext, label_frame
+
+    cfg = _cfg(clip)
+    (spec,) = resolve_sources([str(clip.video)])
+    backends = build_backends(cfg.teacher, cfg.mono, cfg.sky, cfg.mono_output)
+    ctx = SourceContext(spec, None, cfg.fov_deg)
+    sharp, blurred = iter_frames(spec, range(7, 9), expected_end=14)  # frame 8 is the blurred one
+    assert label_frame(sharp, ctx, backends, cfg, 0).row["reason_code"] != "blurred"
+    row = label_frame(blurred, ctx, backends, cfg, 0).row
+    assert row["reason_code"] == "blurred" and "recent median" in row["reason"]
