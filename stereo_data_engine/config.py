@@ -43,8 +43,8 @@ class CurateConfig:
     sky: str = "heuristic"
     sky_label: str | None = None  # class name or id of sky for segmentation models (default: id2label's "sky")
     # masks and keep decision
-    normal_threshold_deg: float = 30.0
-    normal_smoothing: float = 4.0
+    normal_threshold_deg: float = 40.0
+    normal_smoothing: float = 6.0
     min_consistent: float = 0.6
     min_valid: float = 0.3
     max_sky: float = 0.9

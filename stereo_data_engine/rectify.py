@@ -468,7 +468,7 @@ class RectificationCheck:
     vertical_error_px: median of ``|y_right - y_left|`` over the matches.
     vertical_offset_px: median of the signed ``y_right - y_left`` (a global
         vertical offset shows as ``|offset| ~ error``; a rotation as offset ~ 0).
-    disp_min_px, disp_max_px: the ``percentiles`` (default 2nd and 98th: a few false matches on repetitive texture must not widen the range) of
+    disp_min_px, disp_max_px: the ``percentiles`` (default 5th and 98th: false matches on repetitive texture, a few percent of all, must neither shift the pair nor widen the range) of
         ``x_left - x_right``.
     """
 
@@ -502,7 +502,7 @@ def check_rectification(
     detect_width: int = 480,
     refine_width: int = 1920,
     fast_threshold: int = 12,
-    percentiles: tuple[float, float] = (2.0, 98.0),
+    percentiles: tuple[float, float] = (5.0, 98.0),
 ) -> RectificationCheck:
     """Measure the residual vertical misalignment and the disparity range of
     a pair taken as rectified, from sparse ORB matches refined to sub-pixel.
@@ -533,7 +533,7 @@ def check_rectification(
     6. Over the surviving matches, with ``dy = y_right - y_left`` and
        ``dx = x_left - x_right``: ``vertical_error_px = median |dy|``,
        ``vertical_offset_px = median dy``, ``disp_min_px, disp_max_px`` = the
-       ``percentiles`` (2nd, 98th) of ``dx``.
+       ``percentiles`` (5th, 98th) of ``dx``.
 
     If fewer than ``min_matches`` (30) survive, the statistics are ``NaN`` and
     ``enough_matches`` is False; the caller rejects the frame with reason
