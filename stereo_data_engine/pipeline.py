@@ -257,11 +257,9 @@ def finish_frame(p: PendingFrame, cfg: CurateConfig, identities: dict) -> FrameR
         return p.result
     disparity, sky, K, row = p.disparity, p.sky, p.K, p.row
     angle = mono_known = None
-    # Shape is judged on the pair as filmed: a shift of the right view adds a
-    # constant to every disparity, which would flatten the implied depth and
-    # make any two normal maps look alike.
-    geometry = disparity - p.shift_px if p.shift_px else disparity
-    geometry = np.where(geometry > 0, geometry, np.nan).astype(np.float32)
+    # Normals use the disparity of the stored pair. For shifted (converged)
+    # footage the parallel-rig disparity is that plus an unknown constant, so
+    # shape is judged up to that offset (see README, --negative-disparity).
     if p.mono is not None:
         values = np.where(np.isfinite(p.mono.values) & (p.mono.values > 0), p.mono.values, np.nan).astype(np.float32)
         if not np.isfinite(values).any():
@@ -269,14 +267,14 @@ def finish_frame(p: PendingFrame, cfg: CurateConfig, identities: dict) -> FrameR
         with _Timer(p.timings, "normals"):
             if p.mono.kind == "inverse":
                 try:
-                    fit = fit_scale_shift(values, geometry, valid=np.isfinite(geometry) & ~sky)
+                    fit = fit_scale_shift(values, disparity, valid=np.isfinite(disparity) & ~sky)
                 except ValueError as exc:
                     return p.close(FrameStatus.REJECTED, f"mono_fit_failed: {exc}")
                 row.update(mono_fit_scale=fit.scale, mono_fit_shift=fit.shift, mono_fit_residual_px=fit.residual_px)
                 mono_normals = nrm.normals_from_disparity(apply_scale_shift(values, fit), K, cfg.normal_smoothing)
             else:
                 mono_normals = nrm.normals_from_depth(values, K, cfg.normal_smoothing)
-            teacher_normals = nrm.normals_from_disparity(geometry, K, cfg.normal_smoothing)
+            teacher_normals = nrm.normals_from_disparity(disparity, K, cfg.normal_smoothing)
             angle = nrm.normal_angle_deg(teacher_normals, mono_normals)
             mono_known = np.isfinite(mono_normals[..., 0])
 

@@ -268,3 +268,38 @@ def test_relative_blur_gate_needs_only_one_earlier_frame(clip):
     assert label_frame(sharp, ctx, backends, cfg, 0).row["reason_code"] != "blurred"
     row = label_frame(blurred, ctx, backends, cfg, 0).row
     assert row["reason_code"] == "blurred" and "recent median" in row["reason"]
+
+
+def test_converged_footage_is_shifted_and_judged_as_filmed(clip, tmp_path):
+    """Move the right eye so that far things get negative disparity: curation
+    shifts the right view back (recorded), labels the stored pair exactly, and
+    the consistency check still works (close to the parallel original)."""
+    from conftest import write_sbs_video
+    from stereo_data_engine.frames import iter_frames
+
+    (spec,) = resolve_sources([str(clip.video)])
+    frames = list(iter_frames(spec, range(0, 4), expected_end=14))
+    converge = 12  # px: x_right moves right, so d becomes d - 12
+    shifted_pairs = [(f.left, np.ascontiguousarray(np.roll(f.right, converge, axis=1))) for f in frames]
+    video = write_sbs_video(tmp_path / "converged.avi", shifted_pairs, fps=30)
+    mono = tmp_path / "mono"
+    mono.mkdir()
+    for i in range(4):
+        np.save(mono / f"converged_{i:06d}.npy", np.load(clip.mono_dir / f"clip_{i:06d}.npy"))
+    cfg = _cfg(clip, mono=f"files:{mono}", min_consistent=0.0, min_valid=0.0)
+    out = tmp_path / "out"
+    run_curation(list(resolve_sources([str(video)])), cfg, out)
+    rows = [r for p in sorted(out.glob("*.frames.parquet")) for r in pq.read_table(p).to_pylist()]
+    shifted = [r for r in rows if r["status"] == "kept"]
+    assert shifted and all(r["disp_shift_px"] >= converge - 1 for r in shifted)
+    ref = tmp_path / "ref"
+    run_curation(list(resolve_sources([str(clip.video)])), _cfg(clip, max_frames=4, min_consistent=0.0, min_valid=0.0), ref)
+    ref_rows = {r["frame_index"]: r for p in sorted(ref.glob("*.frames.parquet")) for r in pq.read_table(p).to_pylist()}
+    for r in shifted:
+        assert r["consistent_fraction"] > ref_rows[r["frame_index"]]["consistent_fraction"] - 0.15
+    for s in iter_samples(sorted(str(p) for p in out.glob("*.tar"))):
+        gt = np.load(clip.gt_dir / f"clip_{s['meta']['frame_index']:06d}.npy")
+        ok = ((s["flags"] & MaskFlag.NORMAL_CONSISTENT) > 0) & (gt > 0)
+        # label = disparity of the stored pair = true disparity - convergence + shift
+        expected = gt - converge + s["meta"]["disp_shift_px"]
+        assert np.median(np.abs(s["disparity"][ok] - expected[ok])) < 1.0
