@@ -215,6 +215,17 @@ def check_image(img, name: str, label: str) -> None:
         raise ValueError(f"{label}: {name} must be uint8 (H, W, 3) RGB, got {what}")
 
 
+def check_pairs(lefts: Sequence[np.ndarray], rights: Sequence[np.ndarray], label: str) -> None:
+    """Stereo batch inputs: as many rights as lefts, each a valid image of its partner's shape."""
+    if len(lefts) != len(rights):
+        raise ValueError(f"{label}: {len(lefts)} left images but {len(rights)} right images")
+    for i, (left, right) in enumerate(zip(lefts, rights)):
+        check_image(left, f"left[{i}]", label)
+        check_image(right, f"right[{i}]", label)
+        if left.shape != right.shape:
+            raise ValueError(f"{label}: left {left.shape} and right {right.shape} differ in shape (pair {i})")
+
+
 def group_by_shape(images: Sequence[np.ndarray]) -> dict[tuple, list[int]]:
     """Indices of ``images`` grouped by ``shape`` (a batch needs one size)."""
     groups: dict[tuple, list[int]] = {}

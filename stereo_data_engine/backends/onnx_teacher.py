@@ -33,7 +33,7 @@ from . import _onnx
 from ._util import (
     ceil_to,
     check_batch_size,
-    check_image,
+    check_pairs,
     chunks,
     content_hash,
     group_by_shape,
@@ -149,13 +149,7 @@ class OnnxTeacher:
     def predict_batch(self, lefts: Sequence[np.ndarray], rights: Sequence[np.ndarray]) -> list[TeacherOutput]:
         """Many pairs at once (any mix of sizes; equal sizes share a run).
         Returns one :class:`TeacherOutput` per pair, in order."""
-        if len(lefts) != len(rights):
-            raise ValueError(f"{self.label}: {len(lefts)} left images but {len(rights)} right images")
-        for i, (l, r) in enumerate(zip(lefts, rights)):
-            check_image(l, f"left[{i}]", self.label)
-            check_image(r, f"right[{i}]", self.label)
-            if l.shape != r.shape:
-                raise ValueError(f"{self.label}: left {l.shape} and right {r.shape} differ in shape (pair {i})")
+        check_pairs(lefts, rights, self.label)
         results: list[TeacherOutput | None] = [None] * len(lefts)
         step = self.fixed_batch or self.batch_size
         for indices in group_by_shape(lefts).values():

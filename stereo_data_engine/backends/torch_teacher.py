@@ -24,7 +24,7 @@ from typing import Sequence
 
 import numpy as np
 
-from ._util import check_batch_size, check_image, chunks, content_hash, group_by_shape, require
+from ._util import check_batch_size, check_pairs, chunks, content_hash, group_by_shape, require
 from .base import BackendConfigError, BackendError, BackendIdentity, FrameRef, TeacherOutput
 from .device import amp_dtype, torch_device
 
@@ -112,13 +112,7 @@ class TorchTeacher:
 
     def predict_batch(self, lefts: Sequence[np.ndarray], rights: Sequence[np.ndarray]) -> list[TeacherOutput]:
         """Many pairs; equal sizes share a forward pass of up to ``batch_size``."""
-        if len(lefts) != len(rights):
-            raise ValueError(f"{self.label}: {len(lefts)} left images but {len(rights)} right images")
-        for i, (l, r) in enumerate(zip(lefts, rights)):
-            check_image(l, f"left[{i}]", self.label)
-            check_image(r, f"right[{i}]", self.label)
-            if l.shape != r.shape:
-                raise ValueError(f"{self.label}: left {l.shape} and right {r.shape} differ in shape (pair {i})")
+        check_pairs(lefts, rights, self.label)
         results: list[TeacherOutput | None] = [None] * len(lefts)
         for indices in group_by_shape(lefts).values():
             for part in chunks(indices, self.batch_size):
