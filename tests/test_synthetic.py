@@ -24,7 +24,7 @@ from stereo_data_engine.synthetic import (
     write_demo_clip,
     write_image_pair_folder,
 )
-from stereo_data_engine.synthetic import _VideoSink
+from stereo_data_engine.synthetic.video import VideoSink
 
 CAMERA_HEIGHT_M = 1.5  # default trajectory start: y = -1.5, ground y = 0
 
@@ -245,7 +245,7 @@ def test_video_falls_back_to_mjpg_avi_and_says_so(tmp_path):
     """A codec this build cannot write (no such fourcc) makes the sink move on
     to MJPG in AVI, with a warning; the file reads back frame for frame."""
     frames = [np.full((48, 128, 3), 40 * i, np.uint8) for i in range(5)]
-    sink = _VideoSink(tmp_path, (128, 48), 10, candidates=(("clip.mp4", "XXXX"), ("clip.avi", "MJPG")))
+    sink = VideoSink(tmp_path, (128, 48), 10, candidates=(("clip.mp4", "XXXX"), ("clip.avi", "MJPG")))
     for f in frames:
         sink.write(f)
     with pytest.warns(RuntimeWarning, match="clip.avi"):
