@@ -1,0 +1,171 @@
+"""Measurement of a candidate: Δerror end to end on held-out batches, Δtime of the block's own forward inside the full model."""
+
+from __future__ import annotations
+
+import statistics
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from ..model import StudentStereo
+from .batches import Batch, to_device
+from .blocks import swapped_block
+
+
+@torch.inference_mode()
+def evaluate_epe(model: StudentStereo, batches: Sequence[Batch], iters: int | None = None) -> float:
+    """End-point error (px) of the final disparity: mean ``|d − d̄|`` over the valid
+    pixels of *all* batches pooled (the :func:`train.losses.epe` definition, pooled
+    across batches rather than averaged per batch). Eval mode, all refinement iterations."""
+    device = next(model.parameters()).device
+    was_training = model.training
+    model.eval()
+    total, count = 0.0, 0
+    try:
+        for batch in batches:
+            b = to_device(batch, device)
+            pred = model(b["left"], b["right"], iters=iters).disparity
+            err = (pred.float() - b["disparity"].float()).abs()[b["valid"]]
+            total += float(err.sum())
+            count += err.numel()
+    finally:
+        model.train(was_training)
+    if count == 0:
+        raise ValueError("the held-out batches have no valid pixel")
+    return total / count
+
+
+def _sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+class _BlockClock:
+    """Times one module's own forward inside a larger pass.
+
+    CUDA: events recorded by forward pre/post hooks (no sync inside the pass, so the
+    model runs as it would); read after the pass. Elsewhere: ``perf_counter`` in the
+    hooks (CPU kernels run synchronously).
+    """
+
+    def __init__(self, module: nn.Module, device: torch.device) -> None:
+        self.device, self.samples, self._pending = device, [], None
+        self._handles = [module.register_forward_pre_hook(self._start), module.register_forward_hook(self._stop)]
+
+    def _start(self, *_):
+        if self.device.type == "cuda":
+            self._pending = [torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)]
+            self._pending[0].record()
+        else:
+            self._pending = time.perf_counter()
+
+    def _stop(self, *_):
+        if self.device.type == "cuda":
+            self._pending[1].record()
+        else:
+            self.samples.append(1000.0 * (time.perf_counter() - self._pending))
+            self._pending = None
+
+    def collect(self) -> None:
+        """Call after the pass (and a device sync)."""
+        if self.device.type == "cuda" and self._pending is not None:
+            self.samples.append(self._pending[0].elapsed_time(self._pending[1]))
+            self._pending = None
+
+    def remove(self) -> None:
+        for h in self._handles:
+            h.remove()
+
+
+@torch.inference_mode()
+def measure_delta_time(
+    reference_model: StudentStereo,
+    block_index: int,
+    module: nn.Module,
+    size: tuple[int, int] = (480, 640),
+    *,
+    warmup: int = 3,
+    repeats: int = 10,
+) -> tuple[float, float]:
+    """Median own time (ms) of the reference block and of ``module`` at ``block_index``,
+    each measured inside a full forward of the model (refinement skipped: it runs after
+    the filter and does not change a block's own time) at ``size`` (H, W), batch 1, on
+    the model's device.
+
+    Reference and candidate passes alternate (paired), so drift in a shared machine's
+    speed affects both alike; ``warmup`` pairs are discarded. Weights do not matter
+    for the time, so untrained candidates can be timed before any training.
+    Returns ``(reference_ms, candidate_ms)``.
+    """
+    device = next(reference_model.parameters()).device
+    model = reference_model.eval()
+    ref_block = model.cost_filter.blocks[block_index]
+    module = module.to(device).eval()
+    h, w = size
+    gen = torch.Generator(device="cpu").manual_seed(0)
+    left = (torch.rand(1, 3, h, w, generator=gen) * 255).to(device)
+    right = torch.roll(left, shifts=-8, dims=-1)
+    clocks = {"ref": _BlockClock(ref_block, device), "cand": _BlockClock(module, device)}
+    try:
+        for r in range(warmup + repeats):
+            for which, block in (("ref", ref_block), ("cand", module)):
+                with swapped_block(model, block_index, block):
+                    model(left, right, iters=0)
+                _sync(device)
+                clocks[which].collect()
+                if r < warmup:
+                    clocks[which].samples.clear()
+    finally:
+        for clock in clocks.values():
+            clock.remove()
+    return statistics.median(clocks["ref"].samples), statistics.median(clocks["cand"].samples)
+
+
+def measure_delta_error(
+    reference_model: StudentStereo,
+    block_index: int,
+    module: nn.Module,
+    batches: Sequence[Batch],
+    *,
+    reference_epe: float | None = None,
+    iters: int | None = None,
+) -> tuple[float, float]:
+    """``(Δerror, epe)``: EPE (px) on ``batches`` with ``module`` swapped into the full
+    reference model, minus the reference's own EPE."""
+    if reference_epe is None:
+        reference_epe = evaluate_epe(reference_model, batches, iters)
+    with swapped_block(reference_model, block_index, module.eval()):
+        epe = evaluate_epe(reference_model, batches, iters)
+    return epe - reference_epe, epe
+
+
+@dataclass(frozen=True)
+class Measurement:
+    delta_error: float  # px of EPE, candidate minus reference
+    delta_time_ms: float  # candidate block minus reference block, own time inside the model
+    epe: float
+    block_ms: float
+    reference_block_ms: float
+
+
+def measure_candidate(
+    reference_model: StudentStereo,
+    block_index: int,
+    module: nn.Module,
+    batches: Sequence[Batch],
+    *,
+    reference_epe: float | None = None,
+    size: tuple[int, int] = (480, 640),
+    warmup: int = 3,
+    repeats: int = 10,
+    iters: int | None = None,
+) -> Measurement:
+    """Δerror (:func:`measure_delta_error`) and Δtime (:func:`measure_delta_time`) of one candidate."""
+    ref_ms, cand_ms = measure_delta_time(reference_model, block_index, module, size, warmup=warmup, repeats=repeats)
+    delta_error, epe = measure_delta_error(
+        reference_model, block_index, module, batches, reference_epe=reference_epe, iters=iters
+    )
+    return Measurement(delta_error, cand_ms - ref_ms, epe, cand_ms, ref_ms)

@@ -1,0 +1,249 @@
+"""The whole search, resumable from its run directory: time, train, measure, select, assemble; the table and the Pareto plot."""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import json
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from ..checkpoint import WEIGHTS_FILE, load_student, save_student
+from ..model import StudentStereo
+from .batches import Batch, batches_fingerprint, file_sha256, load_batches, save_batches
+from .blockwise import build_candidate, train_candidates
+from .knapsack import Selection, pareto_front, select_architecture
+from .measure import evaluate_epe, measure_delta_error, measure_delta_time
+from .space import REFERENCE, Candidate, search_space
+from .store import MEASURE_FILE, candidate_dir, load_candidate
+
+Log = Callable[[str], None]
+
+
+def _quiet(_: str) -> None:
+    pass
+
+
+def assemble(reference_model: StudentStereo, selection: Selection, run: str | Path) -> StudentStereo:
+    """A copy of the reference with every chosen candidate's trained block swapped in;
+    its ``config`` records the new blocks (a regular student checkpoint once saved)."""
+    model = copy.deepcopy(reference_model)
+    for block, name in zip(selection.blocks, selection.choice):
+        if name == REFERENCE:
+            continue
+        directory = Path(run) / "candidates" / f"{block:02d}_{name}"
+        spec, module = load_candidate(directory, model)
+        model.replace_cost_block(block, spec)
+        model.cost_filter.blocks[block].load_state_dict(module.state_dict())
+    return model
+
+
+@dataclass(frozen=True)
+class SearchSettings:
+    """Knobs of :func:`run_search` (the CLI maps its options onto these)."""
+
+    steps: int = 300  # training steps per candidate
+    lr: float = 1e-3
+    workers: int = 1  # parallel training processes
+    device: str = "cpu"
+    budget_ms: float | None = None  # None: table and Pareto family only, no assembly
+    time_size: tuple[int, int] = (480, 640)  # (H, W) at which blocks are timed
+    warmup: int = 3
+    repeats: int = 10
+    eval_iters: int | None = None  # refinement iterations for Δerror (None: the config's)
+    solver: str = "scipy"
+    require_faster: bool = True  # train only candidates faster than their block (the paper's rule)
+    seed: int = 0
+
+
+def _prepare_data(run: Path, name: str, batches: Sequence[Batch] | None) -> tuple[Path, str]:
+    path = run / "data" / f"{name}.safetensors"
+    if path.is_file():
+        stored = load_batches(path)
+        fp = batches_fingerprint(stored)
+        if batches is not None and batches_fingerprint(batches) != fp:
+            raise RuntimeError(f"{run} was started with other {name} data ({path}); use a new --out")
+        return path, fp
+    if batches is None:
+        raise ValueError(f"no {name} batches given and none stored in {path}")
+    save_batches(batches, path)
+    return path, batches_fingerprint(batches)
+
+
+def _device_name(device: torch.device) -> str:
+    if device.type == "cuda":
+        return torch.cuda.get_device_name(device)
+    return f"{device.type} ({torch.get_num_threads()} threads)"
+
+
+def write_table(rows: Sequence[Mapping], path: str | Path) -> Path:
+    """The candidates table as parquet (columns of :func:`run_search`)."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    columns = ["block", "name", "kind", "spec", "status", "delta_error", "delta_time_ms", "train_loss",
+               "initial_loss", "epe", "block_ms", "reference_block_ms", "chosen"]
+    types = {"block": pa.int32(), "name": pa.string(), "kind": pa.string(), "spec": pa.string(), "status": pa.string(),
+             "chosen": pa.bool_()}
+    arrays = {c: pa.array([r.get(c) for r in rows], type=types.get(c, pa.float64())) for c in columns}
+    pq.write_table(pa.table(arrays), str(path))
+    return Path(path)
+
+
+def plot_pareto(points: Sequence[Selection], rows: Sequence[Mapping], path: str | Path,
+                chosen: Selection | None = None) -> Path | None:
+    """A plot of the Pareto front, only if matplotlib is installed (returns None otherwise)."""
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return None
+    fig, ax = plt.subplots(figsize=(6, 4))
+    single = [r for r in rows if r.get("status") == "trained"]
+    ax.scatter([r["delta_time_ms"] for r in single], [r["delta_error"] for r in single], s=10, c="0.7",
+               label="single-block swaps")
+    ax.step([p.delta_time_ms for p in points], [p.delta_error for p in points], where="post", marker="o",
+            label="Pareto front")
+    if chosen is not None:
+        ax.scatter([chosen.delta_time_ms], [chosen.delta_error], s=80, c="red", zorder=3, label="chosen")
+    ax.set_xlabel("Δtime (ms)")
+    ax.set_ylabel("Δerror (EPE px)")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return Path(path)
+
+
+def run_search(
+    reference: str | Path,
+    out: str | Path,
+    train_batches: Sequence[Batch] | None,
+    val_batches: Sequence[Batch] | None,
+    settings: SearchSettings = SearchSettings(),
+    restriction: Mapping | None = None,
+    log: Log = _quiet,
+) -> dict:
+    """The whole search (module doc), resumable: re-running with the same ``out`` reuses
+    stored data, timings, trained candidates and measurements.
+
+    Args:
+        reference: the reference student checkpoint directory.
+        out: the run directory.
+        train_batches, val_batches: fixed lists of batches (None: those stored in ``out``).
+    Returns:
+        A summary dict (reference EPE, counts, chosen architecture if ``budget_ms`` is set,
+        paths of everything written).
+    """
+    run = Path(out)
+    run.mkdir(parents=True, exist_ok=True)
+    device = torch.device(settings.device)
+    ref_path = Path(reference)
+    ref_sha = file_sha256(ref_path / WEIGHTS_FILE)
+    model = load_student(ref_path, map_location=device).eval()
+    train_file, train_fp = _prepare_data(run, "train", train_batches)
+    val_file, val_fp = _prepare_data(run, "val", val_batches)
+    val = load_batches(val_file)
+    candidates = search_space(model.config, restriction)
+    log(f"{len(candidates)} candidates over {len(model.config.cost_filter)} blocks")
+
+    # Δtime first: it needs no training, and the paper trains only faster candidates.
+    timing_file = run / "timing.json"
+    timing_key = f"{_device_name(device)}|{settings.time_size[0]}x{settings.time_size[1]}"
+    timing = json.loads(timing_file.read_text()) if timing_file.is_file() else {}
+    times = timing.setdefault(timing_key, {})
+    for n, cand in enumerate(candidates, start=1):
+        if cand.key in times:
+            continue
+        module = build_candidate(model, cand.block, cand.spec, settings.seed)
+        ref_ms, cand_ms = measure_delta_time(model, cand.block, module, settings.time_size,
+                                             warmup=settings.warmup, repeats=settings.repeats)
+        times[cand.key] = {"block_ms": cand_ms, "reference_block_ms": ref_ms}
+        timing_file.write_text(json.dumps(timing, indent=1) + "\n")  # after each: resumable mid-way
+        log(f"timed {n}/{len(candidates)} {cand.key}: {cand_ms - ref_ms:+.3f} ms")
+
+    def delta_t(c: Candidate) -> float:
+        return times[c.key]["block_ms"] - times[c.key]["reference_block_ms"]
+
+    eligible = [c for c in candidates if not settings.require_faster or delta_t(c) < 0]
+    tasks = [
+        {
+            "reference": str(ref_path), "reference_sha256": ref_sha, "data": str(train_file), "data_sha256": train_fp,
+            "block": c.block, "spec": dataclasses.asdict(c.spec), "out_dir": str(candidate_dir(run, c)),
+            "steps": settings.steps, "lr": settings.lr, "device": settings.device,
+            "seed": settings.seed, "threads": 0,
+        }
+        for c in eligible
+    ]
+    log(f"training {len(tasks)} candidates{' faster than their block' if settings.require_faster else ''} "
+        f"({settings.workers} worker(s))")
+    records = train_candidates(tasks, settings.workers, log)
+
+    ref_epe = evaluate_epe(model, val, settings.eval_iters)
+    measure_key = {"val_sha256": val_fp, "eval_iters": settings.eval_iters}
+    rows: list[dict] = []
+    for i, spec in enumerate(model.config.cost_filter):
+        rows.append({"block": i, "name": REFERENCE, "kind": spec.kind, "spec": json.dumps(dataclasses.asdict(spec)),
+                     "status": "reference", "delta_error": 0.0, "delta_time_ms": 0.0, "epe": ref_epe})
+    by_key = {Path(t["out_dir"]).name: rec for t, rec in zip(tasks, records)}
+    for cand in candidates:
+        row = {"block": cand.block, "name": cand.name, "kind": cand.spec.kind,
+               "spec": json.dumps(dataclasses.asdict(cand.spec)), "delta_time_ms": delta_t(cand), **times[cand.key]}
+        if cand.key not in by_key:
+            rows.append({**row, "status": "slower", "delta_error": None})
+            continue
+        rec = by_key[cand.key]
+        directory = candidate_dir(run, cand)
+        stored = json.loads((directory / MEASURE_FILE).read_text()) if (directory / MEASURE_FILE).is_file() else None
+        if stored is None or stored.get("key") != measure_key:
+            _, module = load_candidate(directory, model)
+            delta_error, epe = measure_delta_error(model, cand.block, module, val,
+                                                   reference_epe=ref_epe, iters=settings.eval_iters)
+            stored = {"key": measure_key, "delta_error": delta_error, "epe": epe, "reference_epe": ref_epe}
+            (directory / MEASURE_FILE).write_text(json.dumps(stored, indent=2) + "\n")
+        rows.append({**row, "status": "trained", "delta_error": stored["delta_error"], "epe": stored["epe"],
+                     "train_loss": rec["train_loss"], "initial_loss": rec["initial_loss"]})
+
+    selectable = [r for r in rows if r["status"] in ("reference", "trained")]
+    front = pareto_front(selectable, solver=settings.solver, num_blocks=len(model.config.cost_filter))
+    (run / "pareto.json").write_text(json.dumps([p.as_dict() for p in front], indent=2) + "\n")
+    summary: dict[str, Any] = {
+        "reference": str(ref_path),
+        "reference_epe": ref_epe,
+        "device": _device_name(device),
+        "time_size": list(settings.time_size),
+        "candidates": len(candidates),
+        "trained": len(tasks),
+        "trained_now": sum(bool(r["trained_now"]) for r in records),
+        "pareto_points": len(front),
+        "table": str(run / "candidates.parquet"),
+        "pareto": str(run / "pareto.json"),
+    }
+    for r in rows:
+        r["chosen"] = None
+    write_table(rows, run / "candidates.parquet")  # before selecting: an infeasible budget keeps the table
+    chosen = None
+    if settings.budget_ms is not None:
+        chosen = select_architecture(selectable, settings.budget_ms, solver=settings.solver,
+                                     num_blocks=len(model.config.cost_filter))
+        picked = set(zip(chosen.blocks, chosen.choice))
+        for r in rows:
+            r["chosen"] = (r["block"], r["name"]) in picked
+        searched = assemble(model, chosen, run)
+        save_student(searched, run / "searched")
+        architecture = {**chosen.as_dict(), "reference_epe": ref_epe, "config": searched.config.to_dict()}
+        (run / "architecture.json").write_text(json.dumps(architecture, indent=2) + "\n")
+        summary.update(chosen=chosen.as_dict(), checkpoint=str(run / "searched"),
+                       architecture=str(run / "architecture.json"))
+        write_table(rows, run / "candidates.parquet")
+    plot = plot_pareto(front, rows, run / "pareto.png", chosen)
+    if plot is not None:
+        summary["plot"] = str(plot)
+    summary["rows"] = rows
+    return summary
