@@ -36,12 +36,12 @@ PLAN_CHILD = r"""
 import json, pickle, sys, time
 from pathlib import Path
 from stereo_data_engine.config import CurateConfig
-from stereo_data_engine.executor import _load_or_make_plan
+from stereo_data_engine.run_state import open_plan
 from stereo_data_engine.sources import resolve_sources
 from stereo_data_engine.storage import OutputStore
 manifest, out = sys.argv[1], Path(sys.argv[2])
 t0 = time.perf_counter()
-plan, resumed = _load_or_make_plan(OutputStore(out), list(resolve_sources([manifest])), CurateConfig())
+plan, resumed = open_plan(OutputStore(out), list(resolve_sources([manifest])), CurateConfig())
 print(json.dumps({"s": time.perf_counter() - t0, "resumed": resumed, "shards": len(plan.shards),
                   "plan_json_mb": (out / "plan.json").stat().st_size / 1e6,
                   "task_payload_kb": len(pickle.dumps(plan.for_shard(0))) / 1e3}))

@@ -82,8 +82,9 @@ def curate(
     rest), 2 for unusable options."""
     from stereo_data_engine.backends import BackendConfigError
     from stereo_data_engine.config import CurateConfig
-    from stereo_data_engine.executor import CurationError, run_curation
+    from stereo_data_engine.executor import run_curation
     from stereo_data_engine.plan import PlanMismatchError
+    from stereo_data_engine.run_state import CurationError
     from stereo_data_engine.sources import SourceError, resolve_sources
 
     try:

@@ -1,4 +1,4 @@
-"""``--executor ray``: the same work plan on a Ray cluster.
+"""``--executor ray``: the same work plan on a Ray cluster, as a peer of the local executor.
 
 Design: Ray Core actors, one shard per task. Each actor
 (:class:`ShardActor`) builds its backends once -- models load once per
@@ -7,7 +7,7 @@ whose decode | models | encode stages already overlap in threads inside the
 actor, so the model stage is fed while the CPU stages work. The driver keeps
 exactly one task in flight per actor (back-pressure: memory is bounded by
 the number of actors, whatever the plan's size) and does the same
-bookkeeping as the local pool (:class:`~stereo_data_engine.executor.ShardBook`):
+bookkeeping as the local pool (:class:`~stereo_data_engine.run_state.ShardBook`):
 retries after an actor dies or a shard times out, failed shards recorded as
 ``error`` rows, a full output medium stops the run.
 
@@ -38,7 +38,8 @@ import os
 import time
 
 from .backends import BackendConfigError
-from .executor import _PROJECT_ROOT, CurationError, ShardBook, UnitRunner, _all_shard_names, uses_models
+from .run_state import CurationError, ShardBook, all_shard_names
+from .unit_runner import PROJECT_ROOT, UnitRunner, uses_models
 
 log = logging.getLogger(__name__)
 
@@ -96,7 +97,7 @@ def run_on_ray(book: ShardBook, threads_per_worker: int | None) -> None:
     if not ray.is_initialized():
         kwargs = {}
         if cfg.ray_address is None:  # a local instance: its workers import this checkout
-            kwargs["runtime_env"] = {"env_vars": {"PYTHONPATH": _PROJECT_ROOT}}
+            kwargs["runtime_env"] = {"env_vars": {"PYTHONPATH": PROJECT_ROOT}}
         ray.init(address=cfg.ray_address, include_dashboard=False, log_to_driver=True, **kwargs)
         started_here = True
     threads = threads_per_worker or 1
@@ -127,7 +128,7 @@ def run_on_ray(book: ShardBook, threads_per_worker: int | None) -> None:
         for s in list(actors):
             kill(s)
         for _, index, _ in busy.values():
-            book.store.remove(_all_shard_names(book.plan.shards[index].shard_id))
+            book.store.remove(all_shard_names(book.plan.shards[index].shard_id))
         busy.clear()
         ready_refs.clear()
 

@@ -23,9 +23,10 @@ import pyarrow.parquet as pq
 import pytest
 
 from stereo_data_engine.config import CurateConfig
-from stereo_data_engine.executor import run_curation, worker_device
+from stereo_data_engine.executor import run_curation
 from stereo_data_engine.sources import resolve_sources
 from stereo_data_engine.synthetic import write_demo_clip, write_image_pair_folder
+from stereo_data_engine.unit_runner import worker_device
 from stereo_data_engine.validate import validate_output
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -230,7 +231,7 @@ def test_full_tmpfs_gives_enospc_and_the_same_clean_stop(clip, reference, tmp_pa
     if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=128k", "tmpfs", str(mnt)], capture_output=True).returncode:
         pytest.skip("cannot mount a tmpfs here")
     try:
-        from stereo_data_engine.executor import OutputFullError
+        from stereo_data_engine.run_state import OutputFullError
 
         out = mnt / "out"
         with pytest.raises(OutputFullError, match=r"No space left on device \(errno 28\)"):
@@ -253,7 +254,7 @@ def test_full_tmpfs_gives_enospc_and_the_same_clean_stop(clip, reference, tmp_pa
 def test_sgbm_workers_never_import_torch(clip, tmp_path):
     code = (
         "import sys; from stereo_data_engine.config import CurateConfig; "
-        "from stereo_data_engine.executor import UnitRunner; from stereo_data_engine.plan import make_plan; "
+        "from stereo_data_engine.unit_runner import UnitRunner; from stereo_data_engine.plan import make_plan; "
         "from stereo_data_engine.sources import resolve_sources; "
         f"cfg = CurateConfig(stride=1, samples_per_shard=4, mono='none'); specs = list(resolve_sources([{str(clip.video)!r}])); "
         f"r = UnitRunner(cfg, {str(tmp_path)!r}, 1); r.run(make_plan(specs, cfg).for_shard(0)); print('torch' in sys.modules)"

@@ -1,0 +1,137 @@
+"""One worker's side of a run, shared by the local and Ray executors: backends built once, shards run and published, outcomes classified.
+
+A task is the plan of one shard (:meth:`~stereo_data_engine.plan.WorkPlan.for_shard`),
+so a worker never holds the whole plan. Workers are started either as child
+processes of the driver (:mod:`~stereo_data_engine.local_executor`) or as
+Ray actors (:mod:`~stereo_data_engine.ray_executor`); both import this
+checkout from :data:`PROJECT_ROOT` when run on this machine.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import sys
+import tempfile
+from dataclasses import replace
+from pathlib import Path
+
+from .backends import build_backends
+from .config import CurateConfig
+from .pipeline import process_shard
+from .plan import WorkPlan
+from .run_state import shard_file_names
+from .storage import OutputStore, UploadError, is_output_full, is_url, localize
+from .writer import shard_stem
+
+# The folder holding the stereo_data_engine package: put on the workers' PYTHONPATH.
+PROJECT_ROOT = str(Path(__file__).resolve().parents[1])
+# Model kinds: the only ones that use a device (and may import torch).
+MODEL_KINDS = {"teacher": ("onnx", "torch"), "mono": ("hf", "onnx"), "sky": ("hf", "onnx")}
+
+
+def uses_models(cfg: CurateConfig) -> bool:
+    """Whether any backend is a model that runs on a device."""
+    return any(
+        spec.partition(":")[0].strip().lower() in MODEL_KINDS[role]
+        for role, spec in (("teacher", cfg.teacher), ("mono", cfg.mono), ("sky", cfg.sky))
+    )
+
+
+def gpu_count(cfg: CurateConfig) -> int:
+    """CUDA devices visible, counted only when a model backend may use one
+    (torch is imported for that and only then)."""
+    if not uses_models(cfg) or cfg.device.strip().lower().split(":")[0] not in ("auto", "cuda"):
+        return 0
+    if ":" in cfg.device:  # an explicit cuda:N is the user's choice for every worker
+        return 0
+    try:
+        import torch
+    except ImportError:
+        return 0
+    return int(torch.cuda.device_count())
+
+
+def worker_device(device: str, worker_index: int, gpus: int) -> str:
+    """One GPU per local worker when several are visible (``cuda:{i % n}``);
+    otherwise ``device`` unchanged."""
+    if gpus > 1 and device.strip().lower() in ("auto", "cuda"):
+        return f"cuda:{worker_index % gpus}"
+    return device
+
+
+def _set_threads(threads: int) -> None:
+    import cv2
+
+    cv2.setNumThreads(threads)
+    os.environ["OMP_NUM_THREADS"] = str(threads)
+    if "torch" in sys.modules:
+        import torch
+
+        torch.set_num_threads(threads)
+
+
+def _localize_spec(spec: str) -> tuple[str, str | None]:
+    """``files:s3://b/maps`` → (``files:/local/cache/...``, the URL)."""
+    kind, sep, arg = spec.partition(":")
+    if sep and arg and is_url(arg):
+        return f"{kind}:{localize(arg)}", arg
+    return spec, None
+
+
+def build_worker_backends(cfg: CurateConfig, device: str):
+    """The backends of one worker, with remote backend paths fetched into
+    the local cache once. The identities keep the SPEC as the user gave it,
+    so outputs do not depend on where the cache is."""
+    specs = {role: _localize_spec(s) for role, s in (("teacher", cfg.teacher), ("mono", cfg.mono), ("sky", cfg.sky))}
+    backends = build_backends(specs["teacher"][0], specs["mono"][0], specs["sky"][0], cfg.mono_output,
+                              device=device, batch_size=cfg.batch_size, sky_label=cfg.sky_label)
+    for role, original in (("teacher", cfg.teacher), ("mono", cfg.mono), ("sky", cfg.sky)):
+        url = specs[role][1]
+        obj = getattr(backends, role)
+        if url is not None and obj is not None:
+            obj.identity = replace(obj.identity, spec=original, path=url)
+    return backends
+
+
+class UnitRunner:
+    """Runs shards in one worker (a local child process or a Ray actor):
+    backends built once; shards written in place (local OUT) or staged in
+    a local folder and uploaded whole (remote OUT). A task is the plan of
+    one shard (:meth:`WorkPlan.for_shard`), so workers never hold the
+    whole plan."""
+
+    def __init__(self, cfg: CurateConfig, out: str, threads: int, worker_index: int = 0,
+                 gpus: int = 0, staging_root: str | None = None):
+        _set_threads(threads)
+        self.cfg = cfg
+        self.store = OutputStore(out)
+        self.device = worker_device(cfg.device, worker_index, gpus)
+        self.backends = build_worker_backends(cfg, self.device)
+        self.staging_root = Path(staging_root or tempfile.gettempdir()) / f"sde-stage-{os.getpid()}"
+
+    def run(self, task: WorkPlan) -> dict:
+        (unit,) = task.shards
+        if not self.store.remote:
+            return process_shard(unit, task, self.backends, self.cfg, self.store.local)
+        staging = self.staging_root / shard_stem(unit.shard_id)
+        shutil.rmtree(staging, ignore_errors=True)
+        staging.mkdir(parents=True)
+        try:
+            stats = process_shard(unit, task, self.backends, self.cfg, staging)
+            self.store.publish(staging, shard_file_names(unit.shard_id))
+        finally:
+            shutil.rmtree(staging, ignore_errors=True)
+        return stats
+
+    def run_outcome(self, task: WorkPlan) -> tuple[str, object]:
+        """``("done", stats)``, ``("retry", why)`` for a failed upload,
+        ``("full", why)`` for a full output medium; anything else raises."""
+        try:
+            return "done", self.run(task)
+        except UploadError as exc:
+            return "retry", f"upload failed: {exc}"
+        except OSError as exc:
+            if is_output_full(exc):
+                return "full", f"{exc.strerror or exc} (errno {exc.errno})"
+            raise
