@@ -105,9 +105,9 @@ def main() -> None:
         "peak_rss_mib": {f"{args.short}_frames": short["peak_rss_mib"], f"{args.frames}_frames": one["peak_rss_mib"]},
     }
     if args.model_teacher != "none":
-        from train.checkpoint import save_student
-        from train.config import StudentConfig
-        from train.model import StudentStereo
+        from stereo_data_engine.student.checkpoint import save_student
+        from stereo_data_engine.student.config import StudentConfig
+        from stereo_data_engine.student.model import StudentStereo
 
         config = StudentConfig.default() if args.model_teacher == "default" else StudentConfig.tiny()
         ckpt = work / f"student-{args.model_teacher}"

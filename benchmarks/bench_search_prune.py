@@ -43,11 +43,11 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from stereo_data_engine.student.checkpoint import save_student
+from stereo_data_engine.student.config import StudentConfig
+from stereo_data_engine.student.model import StudentStereo
 from stereo_data_engine.synthetic import default_scene, render_frame
-from train.checkpoint import save_student
-from train.config import StudentConfig
 from train.losses import sequence_loss
-from train.model import StudentStereo
 from train.prune import count_parameters, prune_refiner, retrain_refiner, save_pruned
 from train.search import (
     InfeasibleBudget,

@@ -22,8 +22,8 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from train.config import StudentConfig  # noqa: E402
-from train.model import StudentStereo  # noqa: E402
+from stereo_data_engine.student.config import StudentConfig  # noqa: E402
+from stereo_data_engine.student.model import StudentStereo  # noqa: E402
 
 
 def get_args_parser() -> argparse.ArgumentParser:

@@ -43,7 +43,7 @@ def _fail(message: str, code: int = 2) -> None:
 def _user_errors() -> tuple[type[BaseException], ...]:
     from stereo_data_engine.backends import BackendConfigError, BackendError
     from stereo_data_engine.mapio import MapFormatError
-    from train.checkpoint import CheckpointError
+    from stereo_data_engine.student.checkpoint import CheckpointError
     from train.datasets import DatasetError
     from train.evaluate import ModelSpecError
 

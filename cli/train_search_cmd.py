@@ -70,7 +70,7 @@ def _fixed_batches(urls: List[str], count: int, batch_size: int, crop: Tuple[int
 
 
 def _reference(path: Path):
-    from train.checkpoint import CheckpointError, load_config
+    from stereo_data_engine.student.checkpoint import CheckpointError, load_config
 
     try:
         load_config(path)
@@ -186,7 +186,7 @@ def prune(
     refiner-only retraining. The result loads like any other student checkpoint."""
     import torch
 
-    from train.checkpoint import load_student
+    from stereo_data_engine.student.checkpoint import load_student
     from train.loader import AugmentConfig, CuratedShards, make_loader
     from train.prune import prune_refiner, retrain_refiner, save_pruned
     from train.search import evaluate_epe

@@ -11,9 +11,9 @@ import torch
 
 from stereo_data_engine.backends import BackendConfigError, FrameRef, build_teacher
 from stereo_data_engine.backends.torch_teacher import TorchTeacher
-from train.checkpoint import save_student
-from train.config import StudentConfig
-from train.model import StudentStereo
+from stereo_data_engine.student.checkpoint import save_student
+from stereo_data_engine.student.config import StudentConfig
+from stereo_data_engine.student.model import StudentStereo
 
 REF = FrameRef(key="clip_000000")
 

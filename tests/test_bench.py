@@ -11,12 +11,12 @@ import typer
 from rich.console import Console
 from typer.testing import CliRunner
 
+from stereo_data_engine.student.checkpoint import save_student
+from stereo_data_engine.student.config import StudentConfig
+from stereo_data_engine.student.model import StudentStereo
 from train.bench import bench
-from train.checkpoint import save_student
-from train.config import StudentConfig
 from train.evaluate import ModelSpecError
 from train.export import export_onnx
-from train.model import StudentStereo
 
 H, W = 64, 96
 

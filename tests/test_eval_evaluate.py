@@ -15,10 +15,10 @@ from typer.testing import CliRunner
 
 from conftest import textured_pair
 from stereo_data_engine.mapio import write_pfm
-from train.checkpoint import save_student
-from train.config import StudentConfig
+from stereo_data_engine.student.checkpoint import save_student
+from stereo_data_engine.student.config import StudentConfig
+from stereo_data_engine.student.model import StudentStereo
 from train.evaluate import ModelSpecError, evaluate, load_model, row_columns, search_range, summary_table
-from train.model import StudentStereo
 
 H, W = 48, 96
 PAIRS = {"p6": 6, "p9": 9, "p12": 12}  # name -> disparity of the fronto-parallel plane (px)

@@ -18,10 +18,10 @@ from typer.testing import CliRunner
 from conftest import textured_pair
 from stereo_data_engine.backends import build_teacher
 from stereo_data_engine.backends.base import FrameRef
-from train.checkpoint import load_student, save_student
-from train.config import StudentConfig
+from stereo_data_engine.student.checkpoint import load_student, save_student
+from stereo_data_engine.student.config import StudentConfig
+from stereo_data_engine.student.model import StudentStereo
 from train.export import ExportableStereo, check_parity, export_onnx, parity_inputs, read_export_metadata
-from train.model import StudentStereo
 
 ITERS = 2  # = StudentConfig.tiny().refiner.iterations, so torch:CKPT (config default) matches the export
 

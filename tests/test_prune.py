@@ -6,8 +6,8 @@ import pytest
 import torch
 from test_search import calibrated_reference, stereo_batches
 
-from train.checkpoint import load_student
-from train.model import StudentStereo
+from stereo_data_engine.student.checkpoint import load_student
+from stereo_data_engine.student.model import StudentStereo
 from train.prune import (
     WIDTH_ROOTS,
     apply_pruning,
@@ -179,7 +179,7 @@ def test_prune_command_writes_a_loadable_checkpoint(reference, tmp_path):
     from typer.testing import CliRunner
 
     from cli.train_search_cmd import prune
-    from train.checkpoint import save_student
+    from stereo_data_engine.student.checkpoint import save_student
 
     write_shards(tmp_path / "shards", plane_samples(4, 64, 96, 5), per_shard=2)
     ref = save_student(reference, tmp_path / "ref")

@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 import torch
 
-from train.checkpoint import WEIGHTS_FILE, load_student, save_student
-from train.config import BlockSpec, StudentConfig
-from train.model import StudentStereo
+from stereo_data_engine.student.checkpoint import WEIGHTS_FILE, load_student, save_student
+from stereo_data_engine.student.config import BlockSpec, StudentConfig
+from stereo_data_engine.student.model import StudentStereo
 from train.search import (
     REFERENCE,
     InfeasibleBudget,

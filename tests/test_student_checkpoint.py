@@ -7,7 +7,7 @@ import json
 import pytest
 import torch
 
-from train.checkpoint import (
+from stereo_data_engine.student.checkpoint import (
     CONFIG_FILE,
     WEIGHTS_FILE,
     CheckpointError,
@@ -15,8 +15,8 @@ from train.checkpoint import (
     load_training_state,
     save_student,
 )
-from train.config import BlockSpec, StudentConfig
-from train.model import StudentStereo
+from stereo_data_engine.student.config import BlockSpec, StudentConfig
+from stereo_data_engine.student.model import StudentStereo
 
 
 def _pair():

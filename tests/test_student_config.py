@@ -7,7 +7,7 @@ import json
 
 import pytest
 
-from train.config import CONFIG_VERSION, BlockSpec, RefinerConfig, StudentConfig
+from stereo_data_engine.student.config import CONFIG_VERSION, BlockSpec, RefinerConfig, StudentConfig
 
 
 @pytest.mark.parametrize("config", [StudentConfig.default(), StudentConfig.tiny()], ids=["default", "tiny"])

@@ -7,9 +7,9 @@ from pathlib import Path
 import pytest
 import torch
 
-from train.config import StudentConfig
-from train.features import build_backbone, load_backbone_weights
-from train.model import StudentStereo, pad_to_multiple, unpad
+from stereo_data_engine.student.config import StudentConfig
+from stereo_data_engine.student.features import build_backbone, load_backbone_weights
+from stereo_data_engine.student.model import StudentStereo, pad_to_multiple, unpad
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -106,7 +106,7 @@ def test_timm_backbones_build_offline(backbone, channels, monkeypatch):
 def test_load_backbone_weights_from_a_timm_checkpoint(tmp_path):
     from safetensors.torch import save_file
 
-    from train.features import import_timm
+    from stereo_data_engine.student.features import import_timm
 
     torch.manual_seed(1)
     full = import_timm().create_model("edgenext_small", pretrained=False)  # a classifier checkpoint

@@ -6,11 +6,11 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from train.config import BlockSpec, StudentConfig
-from train.cost_filter import CostFilter, build_block
-from train.model import StudentStereo
-from train.refiner import convex_upsample, disparity_pyramid, lookup, soft_argmin
-from train.volume import concat_volume, groupwise_correlation
+from stereo_data_engine.student.config import BlockSpec, StudentConfig
+from stereo_data_engine.student.cost_filter import CostFilter, build_block
+from stereo_data_engine.student.model import StudentStereo
+from stereo_data_engine.student.refiner import convex_upsample, disparity_pyramid, lookup, soft_argmin
+from stereo_data_engine.student.volume import concat_volume, groupwise_correlation
 
 
 def test_groupwise_correlation_equals_a_direct_loop():

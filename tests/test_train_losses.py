@@ -8,8 +8,8 @@ import pytest
 import torch
 from torch import nn
 
+from stereo_data_engine.student.model import StereoOutput
 from train.losses import bad_pixel_rate, epe, feature_distillation_loss, make_projections, sequence_loss
-from train.model import StereoOutput
 
 
 def _const(value: float, shape=(2, 1, 4, 5)) -> torch.Tensor:

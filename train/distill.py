@@ -10,7 +10,7 @@ Run directory::
 
     RUN/run.json                      the DistillConfig of the run
     RUN/metrics.jsonl                 one JSON object per log step (and validation)
-    RUN/checkpoints/step-00005000/    train.checkpoint layout + training_state.pt
+    RUN/checkpoints/step-00005000/    stereo_data_engine.student.checkpoint layout + training_state.pt
     RUN/student/                      the final student (config + weights only)
     RUN/tensorboard/                  when TensorBoard is installed
 
@@ -63,9 +63,18 @@ import torch.distributed as dist
 import torch.nn.functional as F
 from torch import nn
 
-from .checkpoint import CONFIG_FILE, TRAINING_STATE_FILE, load_config, load_student, load_training_state, save_student
-from .config import StudentConfig
-from .features import load_backbone_weights
+from stereo_data_engine.student.checkpoint import (
+    CONFIG_FILE,
+    TRAINING_STATE_FILE,
+    load_config,
+    load_student,
+    load_training_state,
+    save_student,
+)
+from stereo_data_engine.student.config import StudentConfig
+from stereo_data_engine.student.features import load_backbone_weights
+from stereo_data_engine.student.model import StudentStereo, pad_to_multiple
+
 from .loader import (
     DEFAULT_CROP,
     AugmentConfig,
@@ -77,7 +86,6 @@ from .loader import (
     make_loader,
 )
 from .losses import bad_pixel_rate, epe, feature_distillation_loss, make_projections, sequence_loss
-from .model import StudentStereo, pad_to_multiple
 
 TRAINING_STATE_FORMAT = 1
 SCHEDULES = ("cosine", "step")

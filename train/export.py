@@ -15,7 +15,7 @@ Sizes. The network works on multiples of 32 (its coarsest feature is at
 1/32). The graph takes **any** ``H, W``: it pads both images to the next
 multiple of 32 by repeating the last row/column (bottom and right only, so
 every pixel keeps its x and its disparity) and crops the output back -- the
-exact padding :func:`train.model.pad_to_multiple` does in PyTorch, written
+exact padding :func:`stereo_data_engine.student.model.pad_to_multiple` does in PyTorch, written
 with traced shape arithmetic so the amount is computed at run time (the
 model's own ``if`` on the padding amount would be frozen by tracing at the
 export size). Inputs that already are multiples of 32 pass through unpadded.
@@ -57,8 +57,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .checkpoint import WEIGHTS_FILE, load_student
-from .model import PAD_MULTIPLE, StudentStereo
+from stereo_data_engine.student.checkpoint import WEIGHTS_FILE, load_student
+from stereo_data_engine.student.model import PAD_MULTIPLE, StudentStereo
 
 INPUT_NAMES = ("left", "right")
 OUTPUT_NAME = "disp"

@@ -25,7 +25,7 @@ from torch import nn
 
 
 class DisparityOutput(Protocol):
-    """What :func:`sequence_loss` reads; :class:`train.model.StereoOutput` is one."""
+    """What :func:`sequence_loss` reads; :class:`stereo_data_engine.student.model.StereoOutput` is one."""
 
     init_disparity: torch.Tensor
     disparities: Sequence[torch.Tensor]
@@ -110,7 +110,7 @@ def feature_distillation_loss(
     """Mean over the teacher's strides of ``MSE(proj_s(student_s), resize(teacher_s))``.
 
     Both eyes are in every tensor (left images first, then right: 2B entries),
-    as :class:`train.model.StereoOutput.features` gives them. The teacher map is
+    as :class:`stereo_data_engine.student.model.StereoOutput.features` gives them. The teacher map is
     resized bilinearly to the student's resolution when the two differ; each
     MSE is a mean over all elements (batch, channels, pixels).
 

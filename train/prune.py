@@ -1,6 +1,6 @@
 """Structured pruning of the ConvGRU refiner (Fast-FoundationStereo §3.3).
 
-The refiner here is everything :class:`train.config.RefinerConfig` sizes: the
+The refiner here is everything :class:`stereo_data_engine.student.config.RefinerConfig` sizes: the
 context network (``model.context``) and the update block (``model.update``).
 
 How (:func:`prune_refiner`):
@@ -64,9 +64,9 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .checkpoint import save_student
-from .config import RefinerConfig
-from .model import StudentStereo
+from stereo_data_engine.student.checkpoint import save_student
+from stereo_data_engine.student.config import RefinerConfig
+from stereo_data_engine.student.model import StudentStereo
 
 # Width field of RefinerConfig -> the convolutions whose *output* channels it counts.
 WIDTH_ROOTS: dict[str, tuple[str, ...]] = {

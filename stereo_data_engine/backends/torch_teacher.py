@@ -1,6 +1,7 @@
 """``torch:DIR`` teacher: a stereo checkpoint written by this project's trainer.
 
-``DIR`` is a checkpoint folder of :mod:`train.checkpoint`::
+``DIR`` is a checkpoint folder of :mod:`stereo_data_engine.student.checkpoint`
+(the format the trainer writes)::
 
     DIR/config.json          StudentConfig (versioned JSON): the architecture
     DIR/model.safetensors    the state dict
@@ -24,16 +25,14 @@ from typing import Sequence
 
 import numpy as np
 
+from ..student.checkpoint import CONFIG_FILE, WEIGHTS_FILE, CheckpointError, load_student
 from ._util import check_batch_size, check_pairs, chunks, content_hash, group_by_shape, require
 from .base import BackendConfigError, BackendError, BackendIdentity, FrameRef, TeacherOutput
 from .device import amp_dtype, torch_device
 
-CONFIG_FILE = "config.json"
-WEIGHTS_FILE = "model.safetensors"
-
 
 class TorchTeacher:
-    """A :class:`train.model.StudentStereo` checkpoint as the teacher.
+    """A :class:`stereo_data_engine.student.model.StudentStereo` checkpoint as the teacher.
 
     path: the checkpoint folder (``config.json`` + ``model.safetensors``).
     device: ``auto`` | ``cpu`` | ``cuda`` | ``cuda:N``.
@@ -72,7 +71,6 @@ class TorchTeacher:
 
         require("safetensors", label)
         from safetensors import SafetensorError
-        from train.checkpoint import CheckpointError, load_student
 
         try:
             model = load_student(self.path, map_location="cpu")

@@ -16,7 +16,6 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from safetensors.torch import load_file, save_file
 
 from .config import StudentConfig
 from .model import StudentStereo
@@ -32,6 +31,8 @@ class CheckpointError(ValueError):
 
 def save_student(model: StudentStereo, path: str | Path, training_state: dict[str, Any] | None = None) -> Path:
     """Write ``config.json`` + ``model.safetensors`` (+ ``training_state.pt``) under ``path``."""
+    from safetensors.torch import save_file  # optional extra: imported where a checkpoint is written
+
     path = Path(path)
     path.mkdir(parents=True, exist_ok=True)
     state = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
@@ -55,6 +56,8 @@ def load_config(path: str | Path) -> StudentConfig:
 
 def load_student(path: str | Path, map_location: str | torch.device = "cpu") -> StudentStereo:
     """Rebuild the model from ``config.json`` and load its weights (strict)."""
+    from safetensors.torch import load_file  # optional extra: imported where a checkpoint is read
+
     path = Path(path)
     config = load_config(path)
     weights = path / WEIGHTS_FILE

@@ -226,7 +226,7 @@ class CostFilter(nn.Module):
     """Hourglass of blocks; ``blocks[i]`` may be swapped with :meth:`replace_block`.
 
     Args:
-        specs: the blocks in order (see :func:`train.config.block_levels` for the rules).
+        specs: the blocks in order (see :func:`stereo_data_engine.student.config.block_levels` for the rules).
         guide_channels: image feature widths at 1/4, 1/8, 1/16, 1/32.
     """
 

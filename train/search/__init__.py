@@ -2,7 +2,7 @@
 
 The reference filter is already split into blocks at its channel transitions:
 ``config.cost_filter`` is that split (the disparity transformer is one block) and
-skips are wiring of :class:`train.cost_filter.CostFilter`, so block ``i`` can be
+skips are wiring of :class:`stereo_data_engine.student.cost_filter.CostFilter`, so block ``i`` can be
 replaced by any spec with the same signature ``(in_channels, out_channels, resample)``.
 
 Pipeline (:func:`run_search`), every stage resumable from ``RUN``::

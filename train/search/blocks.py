@@ -8,8 +8,8 @@ from collections.abc import Iterator, Sequence
 import torch
 from torch import nn
 
-from ..cost_filter import BlockIO, CostFilter
-from ..model import StudentStereo
+from stereo_data_engine.student.cost_filter import BlockIO, CostFilter
+from stereo_data_engine.student.model import StudentStereo
 
 
 class _Captured(Exception):

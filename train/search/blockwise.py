@@ -16,10 +16,11 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ..checkpoint import load_student
-from ..config import BlockSpec
-from ..cost_filter import build_block
-from ..model import StudentStereo
+from stereo_data_engine.student.checkpoint import load_student
+from stereo_data_engine.student.config import BlockSpec
+from stereo_data_engine.student.cost_filter import build_block
+from stereo_data_engine.student.model import StudentStereo
+
 from .batches import Batch, load_batches_cached, to_device
 from .blocks import capture_filter_inputs, compose_blocks
 from .space import candidate_name

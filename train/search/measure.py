@@ -10,7 +10,8 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from ..model import StudentStereo
+from stereo_data_engine.student.model import StudentStereo
+
 from .batches import Batch, to_device
 from .blocks import swapped_block
 

@@ -12,8 +12,9 @@ from typing import Any
 
 import torch
 
-from ..checkpoint import WEIGHTS_FILE, load_student, save_student
-from ..model import StudentStereo
+from stereo_data_engine.student.checkpoint import WEIGHTS_FILE, load_student, save_student
+from stereo_data_engine.student.model import StudentStereo
+
 from .batches import Batch, batches_fingerprint, file_sha256, load_batches, save_batches
 from .blockwise import build_candidate, train_candidates
 from .knapsack import Selection, pareto_front, select_architecture

@@ -2,7 +2,7 @@
 
 The reference filter is already split into blocks at its channel transitions:
 ``config.cost_filter`` is that split (the disparity transformer is one block) and
-skips are wiring of :class:`train.cost_filter.CostFilter`, so block ``i`` can be
+skips are wiring of :class:`stereo_data_engine.student.cost_filter.CostFilter`, so block ``i`` can be
 replaced by any spec with the same signature ``(in_channels, out_channels, resample)``.
 """
 
@@ -13,7 +13,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
-from ..config import BLOCK_KINDS, BlockSpec, StudentConfig
+from stereo_data_engine.student.config import BLOCK_KINDS, BlockSpec, StudentConfig
 
 REFERENCE = "reference"  # name of the zero-Δ candidate of every block
 TRANSFORMER_LAYERS = (1, 2, 3, 4, 5, 6)

@@ -9,9 +9,10 @@ from pathlib import Path
 from safetensors.torch import load_file, save_file
 from torch import nn
 
-from ..config import BlockSpec
-from ..cost_filter import build_block
-from ..model import StudentStereo
+from stereo_data_engine.student.config import BlockSpec
+from stereo_data_engine.student.cost_filter import build_block
+from stereo_data_engine.student.model import StudentStereo
+
 from .space import Candidate, candidate_name
 
 BLOCK_WEIGHTS = "block.safetensors"
