@@ -42,6 +42,43 @@ class SGBMTeacher:
         position rounded to the nearest pixel.
     mode: ``"3way"`` (default), ``"sgbm"`` or ``"hh"``.
 
+    Confidence (applied to both views before the LR check, so an unmatched
+    pixel is ``NaN`` and never LR-consistent, hence never labelled). SGBM
+    answers everywhere, including where nothing can be matched: on a flat
+    surface (a ceiling, a wall, an overcast sky) the two views hold only
+    their own camera noise, and the path smoothing carries values from the
+    bottom of the window into both views alike, so they pass the LR check.
+    Two tests remove those answers:
+
+    min_texture, noise_factor: a pixel is matched only where its matching
+        window has texture above ``max(min_texture, noise_factor * noise)``
+        grey levels (0.3 and 0.8; ``min_texture=0`` turns the test off,
+        ``noise_factor=0`` makes it a fixed threshold). Texture is
+        :func:`texture_energy` (RMS x-gradient of the smoothed luma over the
+        block), ``noise`` the pair's estimated camera noise
+        (:func:`camera_noise`), so the threshold follows the footage: pixel
+        noise cannot be matched (it differs between the eyes) and a weak
+        texture that clean footage matches is noise-level on a noisy camera.
+        Measured at 540x960 (flat grey, Gaussian noise of sigma 1, 2, 3, 4
+        grey levels per channel): texture reaches at most 0.34, 0.55, 0.94,
+        1.20 while the threshold is 0.42, 0.78, 1.16, 1.53, so no pixel
+        survives; on 1/f-noise, wood and foliage scenes 96-99 % of the
+        LR-consistent coverage stays (83 % for wood at sigma 4); a
+        low-contrast painted wall (about 20 grey levels of relief) keeps
+        75 % at sigma 1 and 16-35 % at sigma 2-4, where SGBM's answers there
+        are mostly right but no window test can tell them from noise; the
+        demo keeps 80 % of its pixels against 91 % and its EPE over
+        LR-consistent non-sky pixels falls from 1.35 to 0.51 px (the range
+        test does most of that).
+    range_edge_px: px (1.0; 0 turns the test off). Answers within this of
+        either end of the search window (``d < min_disparity +
+        range_edge_px`` or ``d > min_disparity + num_disparities - 1 -
+        range_edge_px``) are unmatched: the window is the sparse matches'
+        range plus a 16 px margin, so a true match there is rare, while an
+        unmatched pixel ends at the floor. The one true loss is content
+        below 1 px on a window clamped at 0 (parallel footage), which is
+        beyond SGBM's resolution anyway.
+
     Deterministic: the same inputs and options give bit-identical outputs.
     """
 
@@ -57,6 +94,9 @@ class SGBMTeacher:
         pre_filter_cap: int = 63,
         lr_threshold_px: float = 1.0,
         mode: str = "3way",
+        min_texture: float = 0.3,
+        noise_factor: float = 0.8,
+        range_edge_px: float = 1.0,
     ):
         problems = []
         if not (isinstance(block_size, int) and 1 <= block_size <= 11 and block_size % 2 == 1):
@@ -73,6 +113,10 @@ class SGBMTeacher:
             problems.append(f"pre_filter_cap must be an int in [1, 63], got {pre_filter_cap!r}")
         if not (isinstance(lr_threshold_px, (int, float)) and lr_threshold_px > 0):
             problems.append(f"lr_threshold_px must be > 0, got {lr_threshold_px!r}")
+        for name, value in (("min_texture", min_texture), ("noise_factor", noise_factor),
+                            ("range_edge_px", range_edge_px)):
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not (0 <= value < 256):
+                problems.append(f"{name} must be a number in [0, 256), got {value!r}")
         if mode not in _MODES:
             problems.append(f"mode must be one of {', '.join(_MODES)}, got {mode!r}")
         if problems:
@@ -87,6 +131,9 @@ class SGBMTeacher:
         self.pre_filter_cap = pre_filter_cap
         self.lr_threshold_px = float(lr_threshold_px)
         self.mode = mode
+        self.min_texture = float(min_texture)
+        self.noise_factor = float(noise_factor)
+        self.range_edge_px = float(range_edge_px)
         self.identity = BackendIdentity(
             kind="sgbm",
             spec="sgbm",
@@ -100,6 +147,9 @@ class SGBMTeacher:
                 "speckle_range": speckle_range,
                 "pre_filter_cap": pre_filter_cap,
                 "lr_threshold_px": self.lr_threshold_px,
+                "min_texture": self.min_texture,
+                "noise_factor": self.noise_factor,
+                "range_edge_px": self.range_edge_px,
                 "opencv": cv2.__version__,  # results can change between OpenCV releases
             },
         )
@@ -127,8 +177,9 @@ class SGBMTeacher:
         ``num_disparities`` must be a positive multiple of 16.
 
         Returns disparity float32 ``(H, W)`` (``NaN`` where SGBM has no
-        answer: uniqueness or speckle rejection) and ``lr_consistent`` bool
-        ``(H, W)`` (False wherever the disparity is ``NaN``).
+        answer -- uniqueness or speckle rejection -- or where the confidence
+        tests find nothing matched) and ``lr_consistent`` bool ``(H, W)``
+        (False wherever the disparity is ``NaN``).
         """
         for name, img in (("left", left), ("right", right)):
             if not isinstance(img, np.ndarray) or img.dtype != np.uint8:
@@ -157,6 +208,11 @@ class SGBMTeacher:
         # problem with the same (positive) disparities: a point at x_r, x_l
         # lands at W-1-x_r in the new left and W-1-x_l in the new right.
         disp_r = self._disparity(right[:, ::-1], left[:, ::-1], min_d, num_d)[:, ::-1]
+        # Unmatched pixels go before the LR check, in both views: a right
+        # pixel on a flat surface must not vouch for a left one.
+        threshold = self.texture_threshold(left, right)
+        self._drop_unconfident(disp_l, left, min_d, num_d, threshold)
+        self._drop_unconfident(disp_r, right, min_d, num_d, threshold)
         return TeacherOutput(disparity=disp_l, lr_consistent=self._lr_check(disp_l, disp_r))
 
     def _disparity(self, left: np.ndarray, right: np.ndarray, min_d: int, num_d: int) -> np.ndarray:
@@ -181,6 +237,27 @@ class SGBMTeacher:
         disp[raw < min_d * 16] = np.nan
         return np.ascontiguousarray(disp)
 
+    def texture_threshold(self, left: np.ndarray, right: np.ndarray) -> float:
+        """Grey levels: ``max(min_texture, noise_factor * noise)`` with
+        ``noise`` the larger :func:`camera_noise` of the two views (uint8
+        (H, W, 3) RGB); 0 when ``min_texture`` is 0 (test off)."""
+        if self.min_texture <= 0:
+            return 0.0
+        noise = max(camera_noise(left), camera_noise(right)) if self.noise_factor > 0 else 0.0
+        return max(self.min_texture, self.noise_factor * noise)
+
+    def _drop_unconfident(self, disp: np.ndarray, image: np.ndarray, min_d: int, num_d: int, threshold: float) -> None:
+        """Set ``disp`` (float32 (H, W), that view's disparity) to NaN in
+        place where ``image`` (uint8 (H, W, 3) RGB, the same view) has too
+        little texture in the matching window or the answer sits at an end
+        of the search window. See the class docstring."""
+        if self.range_edge_px > 0:
+            with np.errstate(invalid="ignore"):
+                at_edge = (disp < min_d + self.range_edge_px) | (disp > min_d + num_d - 1 - self.range_edge_px)
+            disp[at_edge] = np.nan
+        if threshold > 0:
+            disp[texture_energy(image, self.block_size) < threshold] = np.nan
+
     def _lr_check(self, disp_l: np.ndarray, disp_r: np.ndarray) -> np.ndarray:
         """bool (H, W): ``|dL(x) - dR(round(x - dL(x)))| <= threshold``."""
         h, w = disp_l.shape
@@ -193,3 +270,50 @@ class SGBMTeacher:
         with np.errstate(invalid="ignore"):  # NaN on either side -> inconsistent
             ok = np.abs(disp_l - d_r) <= self.lr_threshold_px
         return valid & ok
+
+
+def texture_energy(image: np.ndarray, block_size: int) -> np.ndarray:
+    """The texture a matching window sees, in grey levels per px.
+
+    ``sqrt(box_b((d/dx (G_1 * Y))**2))``: ``Y`` the BT.601 luma of ``image``
+    (uint8 (H, W, 3) RGB), ``G_1`` a Gaussian of sigma 1 px, ``d/dx`` the
+    central difference ``(Y[x+1] - Y[x-1]) / 2``, ``box_b`` the mean over a
+    ``block_size`` square (borders reflected). Only x-texture counts: the
+    matcher searches along rows. Returns float32 (H, W).
+    """
+    grey = cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_RGB2GRAY).astype(np.float32)
+    grey = cv2.GaussianBlur(grey, (0, 0), 1.0, borderType=cv2.BORDER_REFLECT)
+    gx = cv2.Sobel(grey, cv2.CV_32F, 1, 0, ksize=1, scale=0.5, borderType=cv2.BORDER_REFLECT)
+    energy = cv2.boxFilter(gx * gx, -1, (block_size, block_size), borderType=cv2.BORDER_REFLECT)
+    return np.sqrt(np.maximum(energy, 0.0, out=energy), out=energy)
+
+
+# Immerkaer's noise operator: zero on any locally quadratic image, so mostly
+# noise; white noise of sigma s gives E|Y * N| = 6 s sqrt(2 / pi).
+_NOISE_KERNEL = np.float32([[1, -2, 1], [-2, 4, -2], [1, -2, 1]])
+_NOISE_FLOOR = 0.25  # grey levels: below this a window is clipped, synthetic or wiped by compression
+_NOISE_PERCENTILE = 5.0
+
+
+def camera_noise(image: np.ndarray) -> float:
+    """Estimated camera-noise sigma of ``image`` (uint8 (H, W, 3) RGB), in
+    grey levels of its BT.601 luma.
+
+    Immerkaer's estimator ``sqrt(pi/2) / 6 * mean|Y * N|`` per 7x7 window,
+    then a low percentile (5th) over the windows: texture only adds to the
+    operator's response, so the least textured windows measure the noise.
+    Windows below 0.25 grey levels (clipped highlights, letterbox bars,
+    areas a codec wiped flat) carry no noise to measure and are skipped, so
+    a black border cannot talk the threshold down. 0.0 when fewer than 1 %
+    of the windows remain.
+    """
+    grey = cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_RGB2GRAY).astype(np.float32)
+    response = np.abs(cv2.filter2D(grey, -1, _NOISE_KERNEL, borderType=cv2.BORDER_REFLECT))
+    local = cv2.boxFilter(response, -1, (7, 7), borderType=cv2.BORDER_REFLECT)
+    # Every other window in each direction: they overlap, so the percentile
+    # barely moves, and it costs a quarter.
+    local = local[::2, ::2] * np.float32(np.sqrt(np.pi / 2) / 6)
+    kept = local[local >= _NOISE_FLOOR]
+    if kept.size < 0.01 * local.size:
+        return 0.0
+    return float(np.percentile(kept, _NOISE_PERCENTILE))
