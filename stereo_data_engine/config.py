@@ -12,7 +12,7 @@ import hashlib
 import json
 from dataclasses import asdict, dataclass, fields
 
-from .conventions import DEFAULT_DISP_SCALE
+from .conventions import DEFAULT_DISP_SCALE, RIGS
 
 
 @dataclass(frozen=True)
@@ -28,6 +28,9 @@ class CurateConfig:
     right: str | None = None
     calib: str | None = None
     fov_deg: float = 60.0
+    # "parallel": infinity at disparity 0 (sky supervised there, + disp_shift_px);
+    # "unknown"/"converged": sky flagged, not supervised. Calibrated sources are parallel.
+    rig: str = "unknown"
     # gates
     min_sharpness: float = 15.0
     min_relative_sharpness: float = 0.4
@@ -43,8 +46,12 @@ class CurateConfig:
     sky: str = "heuristic"
     sky_label: str | None = None  # class name or id of sky for segmentation models (default: id2label's "sky")
     # masks and keep decision
-    normal_threshold_deg: float = 40.0
-    normal_smoothing: float = 6.0
+    # Local plane fits over normal_window_px (see normals.compare_local_planes);
+    # a pixel is consistent when the planes' normals differ by < threshold or
+    # the planes themselves by < tolerance px across the window.
+    normal_threshold_deg: float = 30.0
+    normal_window_px: int = 28
+    normal_tolerance_px: float = 1.0
     min_consistent: float = 0.6
     min_valid: float = 0.3
     max_sky: float = 0.9
@@ -75,6 +82,7 @@ class CurateConfig:
                 f"--end ({self.end_s}) must be after --start ({self.start_s})",
             ),
             (1.0 <= self.fov_deg < 179.0, f"--fov-deg must be in [1, 179), got {self.fov_deg}"),
+            (self.rig in RIGS, f"--rig must be one of {', '.join(RIGS)}, got {self.rig!r}"),
             (0.0 < self.normal_threshold_deg < 180.0, f"--normal-threshold must be in (0, 180), got {self.normal_threshold_deg}"),
             (0.0 <= self.min_consistent <= 1.0, f"--min-consistent must be in [0, 1], got {self.min_consistent}"),
             (0.0 <= self.min_valid <= 1.0, f"--min-valid must be in [0, 1], got {self.min_valid}"),
@@ -86,6 +94,14 @@ class CurateConfig:
             (self.image_format in ("jpg", "png"), f"--image-format must be jpg or png, got {self.image_format!r}"),
             (1 <= self.jpeg_quality <= 100, f"--jpeg-quality must be in [1, 100], got {self.jpeg_quality}"),
             (self.disp_scale > 0, f"--disp-scale must be > 0, got {self.disp_scale}"),
+            # disp.png holds round(d * scale) in 16 bits and d stays below --max-disparity.
+            (
+                not self.disp_scale > 0 or self.disp_scale * self.max_disparity <= 65535,
+                f"--disp-scale {self.disp_scale:g} x --max-disparity {self.max_disparity} = "
+                f"{self.disp_scale * self.max_disparity:g} does not fit disp.png's 16 bits (65535): lower --disp-scale "
+                f"to at most {65535 / self.max_disparity:g} or --max-disparity to at most "
+                f"{int(65535 // self.disp_scale // 16 * 16) if self.disp_scale > 0 else 0}",
+            ),
             (self.samples_per_shard >= 1, f"--samples-per-shard must be >= 1, got {self.samples_per_shard}"),
             (self.workers >= 1, f"--workers must be >= 1, got {self.workers}"),
             (self.batch_size >= 1, f"--batch-size must be >= 1, got {self.batch_size}"),
@@ -93,7 +109,9 @@ class CurateConfig:
             (self.max_retries >= 0, f"--max-retries must be >= 0, got {self.max_retries}"),
             (self.unit_timeout_s is None or self.unit_timeout_s > 0, f"--unit-timeout must be > 0, got {self.unit_timeout_s}"),
             (0.0 <= self.min_relative_sharpness < 1.0, f"--min-relative-sharpness must be in [0, 1), got {self.min_relative_sharpness}"),
-            (self.normal_smoothing >= 0, f"--normal-smoothing must be >= 0, got {self.normal_smoothing}"),
+            (isinstance(self.normal_window_px, int) and 3 <= self.normal_window_px <= 256,
+             f"--normal-window must be an integer in [3, 256] px, got {self.normal_window_px}"),
+            (0.0 <= self.normal_tolerance_px <= 16.0, f"--normal-tolerance must be in [0, 16] px, got {self.normal_tolerance_px}"),
         ]
         for ok, message in checks:
             if not ok:

@@ -11,7 +11,10 @@ near-duplicate check (static camera) and the blur check.
 
 from __future__ import annotations
 
+import errno
 import math
+import os
+import tempfile
 from contextlib import ExitStack, contextmanager
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -20,7 +23,7 @@ from typing import Iterator
 import cv2
 import numpy as np
 
-from .sources import SourceSpec, list_image_pairs
+from .sources import SourceSpec, display_path, is_symlink_loop, list_image_pairs
 
 
 class SourceReadError(RuntimeError):
@@ -63,23 +66,48 @@ class FrameReadError:
     stem: str | None = None
 
 
+def _open_by_descriptor(path: str) -> cv2.VideoCapture:
+    fd = os.open(os.fsencode(path), os.O_RDONLY)
+    try:
+        if os.path.isdir("/proc/self/fd"):
+            return cv2.VideoCapture(f"/proc/self/fd/{fd}", cv2.CAP_FFMPEG)
+        with tempfile.TemporaryDirectory() as tmp:  # no /proc: a link with an ASCII name
+            link = os.path.join(tmp, "source" + "".join(c for c in Path(path).suffix if c.isascii()))
+            os.symlink(os.fsencode(path), os.fsencode(link))
+            return cv2.VideoCapture(link, cv2.CAP_FFMPEG)
+    finally:
+        os.close(fd)
+
+
 def _open_video(path: str) -> cv2.VideoCapture:
+    shown = display_path(path)
+    if is_symlink_loop(path):
+        raise SourceReadError(f"{shown}: is a symlink loop (the link points back at itself)")
     if not Path(path).exists():
-        raise SourceReadError(f"{path}: no such file")
+        raise SourceReadError(f"{shown}: no such file")
     if Path(path).is_dir():
-        raise SourceReadError(f"{path}: is a folder without left/ and right/ subfolders")
-    cap = cv2.VideoCapture(path, cv2.CAP_FFMPEG)
+        loops = [f"{side}/" for side in ("left", "right") if is_symlink_loop(Path(path) / side)]
+        if loops:
+            raise SourceReadError(f"{shown}: {' and '.join(loops)} is a symlink loop (the link points back at itself)")
+        raise SourceReadError(f"{shown}: is a folder without left/ and right/ subfolders")
+    try:
+        path.encode("utf-8")
+        cap = cv2.VideoCapture(path, cv2.CAP_FFMPEG)
+    except UnicodeEncodeError:
+        # OpenCV crashes natively on a name that is not UTF-8: hand FFmpeg
+        # the open file through /proc instead (it opens its own descriptor).
+        cap = _open_by_descriptor(path)
     if not cap.isOpened():
-        raise SourceReadError(f"{path}: cannot open as video (unreadable, truncated or not a video file)")
+        raise SourceReadError(f"{shown}: cannot open as video (unreadable, truncated or not a video file)")
     return cap
 
 
 def eye_size_for_layout(frame_w: int, frame_h: int, layout: str, path: str = "") -> tuple[int, int]:
     """(width, height) of one eye of a packed frame; raises on odd sizes."""
     if layout in ("sbs", "sbs-half") and frame_w % 2:
-        raise SourceReadError(f"{path}: odd side-by-side width {frame_w} (each eye must be W/2)")
+        raise SourceReadError(f"{display_path(path)}: odd side-by-side width {frame_w} (each eye must be W/2)")
     if layout in ("tb", "tb-half") and frame_h % 2:
-        raise SourceReadError(f"{path}: odd top-bottom height {frame_h} (each eye must be H/2)")
+        raise SourceReadError(f"{display_path(path)}: odd top-bottom height {frame_h} (each eye must be H/2)")
     return {
         "sbs": (frame_w // 2, frame_h),
         "sbs-half": (frame_w, frame_h),
@@ -110,7 +138,7 @@ def split_packed(frame_rgb: np.ndarray, layout: str, swap_eyes: bool = False) ->
 
 
 @contextmanager
-def _local_source(spec: SourceSpec) -> Iterator[SourceSpec]:
+def local_source(spec: SourceSpec) -> Iterator[SourceSpec]:
     """``spec`` with remote (fsspec URL) paths replaced by local copies for
     the duration of the block; a source that cannot be fetched is a
     :class:`SourceReadError`."""
@@ -126,7 +154,7 @@ def _local_source(spec: SourceSpec) -> Iterator[SourceSpec]:
         except OSError as exc:
             if is_output_full(exc):
                 raise
-            raise SourceReadError(f"{spec.path}: cannot fetch ({exc})") from None
+            raise SourceReadError(f"{display_path(spec.path)}: cannot fetch ({exc})") from None
         yield replace(spec, path=path, right=right)
 
 
@@ -137,7 +165,7 @@ def probe_source(spec: SourceSpec) -> SourceInfo:
     Raises :class:`SourceReadError` with a one-line reason for sources that
     cannot be read at all.
     """
-    with _local_source(spec) as local:
+    with local_source(spec) as local:
         return _probe_local(local)
 
 
@@ -161,7 +189,8 @@ def _probe_local(spec: SourceSpec) -> SourceInfo:
         finally:
             rcap.release()
         if (rw, rh) != (fw, fh):
-            raise SourceReadError(f"{spec.path}: left eye is {fw}x{fh} but right eye file {spec.right} is {rw}x{rh}")
+            raise SourceReadError(f"{display_path(spec.path)}: left eye is {fw}x{fh} but right eye file "
+                                  f"{display_path(spec.right)} is {rw}x{rh}")
         count = min(count, rcount) if count > 0 and rcount > 0 else max(count, rcount)
         size = (fw, fh)
     else:
@@ -169,12 +198,24 @@ def _probe_local(spec: SourceSpec) -> SourceInfo:
     return SourceInfo(num_frames=count if count > 0 else None, fps=fps if fps and fps > 0 else None, eye_size=size)
 
 
+def first_pair_size(spec: SourceSpec) -> tuple[int, int] | None:
+    """(width, height) of the first readable left image of an image-pair
+    folder (a local path), decoding that one image; None if there is none."""
+    for left, _ in list_image_pairs(Path(spec.path)):
+        try:
+            img, _ = _decode_image(left)
+        except ImageReadError:
+            continue
+        return img.shape[1], img.shape[0]
+    return None
+
+
 def frame_range_for_times(info: SourceInfo, start_s: float | None, end_s: float | None, path: str) -> tuple[int, int | None]:
     """[first, end) frame indices for --start/--end seconds (end None = open)."""
     if start_s is None and end_s is None:
         return 0, info.num_frames
     if info.fps is None:
-        raise SourceReadError(f"{path}: --start/--end need a frame rate, and this source has none")
+        raise SourceReadError(f"{display_path(path)}: --start/--end need a frame rate, and this source has none")
     first = max(0, math.ceil((start_s or 0.0) * info.fps - 1e-9))
     end = info.num_frames
     if end_s is not None:
@@ -199,7 +240,7 @@ def iter_frames(
     """
     if len(frame_indices) == 0:
         return
-    with _local_source(spec) as local:
+    with local_source(spec) as local:
         if local.kind == "image-folder":
             yield from _iter_image_pairs(local, frame_indices)
         else:
@@ -213,36 +254,224 @@ def _iter_image_pairs(spec: SourceSpec, frame_indices: range) -> Iterator[Stereo
             return
         lp, rp = pairs[idx]
         stem = lp.stem
-        missing = [p for p in (lp, rp) if not p.exists()]
+        missing = [p for p in (lp, rp) if not _lexists(p)]
         if missing:
-            yield FrameReadError(idx, None, f"missing_pair: {missing[0]} has no partner", stem)
+            yield FrameReadError(idx, None, f"missing_pair: {display_path(missing[0])} has no partner", stem)
             continue
-        left, right = cv2.imread(str(lp), cv2.IMREAD_COLOR), cv2.imread(str(rp), cv2.IMREAD_COLOR)
-        bad = lp if left is None else rp if right is None else None
-        if bad is not None:
-            yield FrameReadError(idx, None, f"unreadable_image: {bad}", stem)
+        try:
+            left, right = read_image_pair(lp, rp)
+        except ImageReadError as exc:
+            yield FrameReadError(idx, None, str(exc), stem)
             continue
         if left.shape != right.shape:
             yield FrameReadError(
                 idx, None,
-                f"size_mismatch: {lp.name} left {left.shape[1]}x{left.shape[0]} vs right {right.shape[1]}x{right.shape[0]}",
+                f"size_mismatch: {display_path(lp.name)} left {left.shape[1]}x{left.shape[0]} vs right "
+                f"{right.shape[1]}x{right.shape[0]}",
                 stem,
             )
             continue
-        yield StereoFrame(idx, None, _bgr_to_rgb(left), _bgr_to_rgb(right), stem)
+        yield StereoFrame(idx, None, left, right, stem)
+
+
+# ----------------------------------------------------------------- images
+class ImageReadError(ValueError):
+    """One image file cannot be used; ``str()`` is ``"<reason_code>: <detail>"``."""
+
+
+_BIT_DEPTHS = (8, 10, 12, 14, 16)  # candidate bit depths of 16-bit samples (see effective_bit_depth)
+
+
+def _lexists(path: Path) -> bool:
+    return os.path.lexists(os.fsencode(path))
+
+
+def _read_bytes(path: Path) -> bytes:
+    """The file's bytes, opened by its byte name (OpenCV's readers cannot
+    take a name that is not UTF-8 and crash natively on one)."""
+    try:
+        with open(os.fsencode(path), "rb") as fh:
+            return fh.read()
+    except OSError as exc:
+        if exc.errno == errno.ELOOP:
+            raise ImageReadError(f"unreadable_image: {display_path(path)} is a symlink loop") from None
+        raise ImageReadError(f"unreadable_image: {display_path(path)}: {exc.strerror or exc}") from None
+
+
+def _jpeg_is_truncated(data: bytes) -> bool:
+    """True when a JPEG's entropy-coded data has no end-of-image marker.
+
+    libjpeg decodes a truncated file and fills the missing rows with grey,
+    with only a warning; a torn image must not become a stereo pair. The
+    marker segments before the first start-of-scan are skipped by their
+    lengths (an EXIF thumbnail carries its own FFD9), then FFD9 is searched
+    for: entropy-coded data never contains it (0xFF is byte-stuffed), and
+    data appended after the image (motion photos) does not matter.
+    """
+    pos = 2
+    n = len(data)
+    while pos + 4 <= n:
+        if data[pos] != 0xFF:
+            return True  # not a marker where one must be
+        marker = data[pos + 1]
+        if marker == 0xFF:  # fill byte
+            pos += 1
+            continue
+        if marker == 0xD9:
+            return True  # end of image before any scan
+        if 0xD0 <= marker <= 0xD7 or marker == 0x01:
+            pos += 2
+            continue
+        length = int.from_bytes(data[pos + 2 : pos + 4], "big")
+        if marker == 0xDA:
+            return data.find(b"\xff\xd9", pos + 2 + length) < 0
+        pos += 2 + length
+    return True
+
+
+def _png_sbit(data: bytes) -> int | None:
+    """The largest significant-bits value of a PNG's ``sBIT`` chunk (read
+    from the chunk list before the image data), or None without one."""
+    pos = 8
+    while pos + 8 <= len(data):
+        length = int.from_bytes(data[pos : pos + 4], "big")
+        kind = data[pos + 4 : pos + 8]
+        if kind == b"sBIT":
+            body = data[pos + 8 : pos + 8 + length]
+            return max(body) if body else None
+        if kind in (b"IDAT", b"IEND"):
+            return None
+        pos += 12 + length
+    return None
+
+
+def effective_bit_depth(max_value: int, sbit: int | None = None) -> int:
+    """Bits that 16-bit samples really use.
+
+    Rule: a PNG ``sBIT`` of ``s < 16`` whose samples all fit in ``s`` bits
+    means the data sit low-aligned in the 16-bit word (what machine-vision
+    cameras write) -> ``s``. Otherwise (no sBIT, or samples above ``2**s``:
+    the PNG-conforming, already full-range case) the depth is the smallest of
+    8, 10, 12, 14, 16 bits that holds ``max_value``. Full-range 16-bit data
+    (any sample >= 2**14) is therefore scaled as 16-bit; a 12-bit sensor's
+    0..4095 as 12-bit instead of being squashed to 0..15.
+    """
+    if sbit is not None and 1 <= sbit < 16 and max_value < (1 << sbit):
+        return int(sbit)
+    for bits in _BIT_DEPTHS:
+        if max_value < (1 << bits):
+            return bits
+    return 16
+
+
+def _to_uint8(img: np.ndarray, bits: int) -> np.ndarray:
+    """uint16 samples of ``bits`` significant bits -> uint8, full range."""
+    scale = 255.0 / ((1 << bits) - 1)
+    return np.clip(np.rint(img.astype(np.float32) * scale), 0, 255).astype(np.uint8)
+
+
+def _decode_image(path: Path) -> tuple[np.ndarray, int | None]:
+    """(image as decoded: uint8 or uint16 (H, W, 3) BGR, PNG sBIT or None).
+
+    Colour: grey images become 3-channel, an alpha channel is dropped
+    (OpenCV's IMREAD_COLOR); depth is kept (IMREAD_ANYDEPTH) so that 16-bit
+    data can be scaled by its real bit depth."""
+    data = _read_bytes(path)
+    shown = display_path(path)
+    if not data:
+        raise ImageReadError(f"unreadable_image: {shown} is empty (0 bytes)")
+    if data[:2] == b"\xff\xd8" and _jpeg_is_truncated(data):
+        raise ImageReadError(f"unreadable_image: {shown} is a truncated JPEG (no end-of-image marker)")
+    try:
+        img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR | cv2.IMREAD_ANYDEPTH)
+    except cv2.error as exc:
+        raise ImageReadError(f"unreadable_image: {shown}: {str(exc).strip().splitlines()[-1]}") from None
+    if img is None:
+        raise ImageReadError(f"unreadable_image: {shown} is not an image OpenCV can decode (corrupt, truncated "
+                             "or not an image)")
+    if img.dtype not in (np.uint8, np.uint16):
+        raise ImageReadError(f"unsupported_image: {shown} has {img.dtype} samples (use 8- or 16-bit integer images)")
+    if img.ndim == 2:
+        img = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
+    return img, _png_sbit(data) if data[:8] == b"\x89PNG\r\n\x1a\n" else None
+
+
+def read_image_pair(left_path: Path, right_path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """Read one stereo pair as uint8 ``(H, W, 3)`` RGB.
+
+    Bytes are read by Python (any file name) and decoded by ``cv2.imdecode``.
+    Grey becomes 3 channels, alpha is dropped. 16-bit images are scaled to 8
+    bits by their effective bit depth (:func:`effective_bit_depth`), one
+    depth for both eyes so that they keep the same brightness. Raises
+    :class:`ImageReadError` (``unreadable_image: ...``/``unsupported_image: ...``).
+    """
+    (left, sbit_l), (right, sbit_r) = _decode_image(left_path), _decode_image(right_path)
+    if left.dtype == np.uint16 or right.dtype == np.uint16:
+        wide = [img for img in (left, right) if img.dtype == np.uint16]
+        sbits = [s for s in (sbit_l, sbit_r) if s is not None]
+        bits = effective_bit_depth(max(int(img.max()) for img in wide), max(sbits) if sbits else None)
+        left, right = (_to_uint8(img, bits) if img.dtype == np.uint16 else img for img in (left, right))
+    return _bgr_to_rgb(left), _bgr_to_rgb(right)
+
+
+def _open_at(path: str, first: int) -> cv2.VideoCapture:
+    """A capture of ``path`` whose next ``grab()`` returns frame ``first``,
+    counted as a decode from the start counts.
+
+    OpenCV's frame seek (``CAP_PROP_POS_FRAMES``) turns the index into a
+    timestamp and lands wherever the demuxer puts it: exact for MP4, MKV,
+    MOV and AVI (B-frames and long GOPs included), but in an MPEG-TS stream
+    it silently lands on a later keyframe. So every seek is verified by
+    timestamp: in a constant-rate video frame ``k`` is at ``t0 + k / fps``
+    (``t0``: the first frame's time). The capture is put on frame
+    ``first - 1`` -- seeking there, or when that overshoots seeking further
+    back (16, 64, 256, ... frames) -- and decoded forward until its
+    timestamp is that frame's, within half a frame period. When no seek
+    verifies (variable frame rate, no frame rate) the frames are counted by
+    a decode from the start: slower, still exact.
+    """
+    cap = _open_video(path)
+    if first <= 0:
+        return cap
+    fps = cap.get(cv2.CAP_PROP_FPS) or 0.0
+    if fps > 0 and cap.grab():
+        period_ms = 1000.0 / fps
+        target_ms = cap.get(cv2.CAP_PROP_POS_MSEC) + (first - 1) * period_ms
+        tolerance_ms = 0.5 * period_ms
+        back = 0
+        while True:
+            start = max(0, first - 1 - back)
+            if start == 0:
+                cap.release()
+                cap = _open_video(path)
+            else:
+                cap.set(cv2.CAP_PROP_POS_FRAMES, start)
+            ok = cap.grab()
+            t = cap.get(cv2.CAP_PROP_POS_MSEC)
+            while ok and t < target_ms - tolerance_ms:  # decode forward to the frame before ``first``
+                ok = cap.grab()
+                t = cap.get(cv2.CAP_PROP_POS_MSEC)
+            if ok and abs(t - target_ms) <= tolerance_ms:
+                return cap
+            if start == 0:
+                break
+            back = max(16, 4 * back)
+    cap.release()
+    cap = _open_video(path)
+    for _ in range(first):  # count frames from the start
+        if not cap.grab():
+            break
+    return cap
 
 
 def _iter_video(spec: SourceSpec, frame_indices: range, expected_end: int | None) -> Iterator[StereoFrame | FrameReadError]:
-    caps = [_open_video(spec.path)]
-    if spec.kind == "video-pair":
-        assert spec.right is not None
-        caps.append(_open_video(spec.right))
+    first = frame_indices.start
+    caps = [_open_at(spec.path, first)]
     try:
+        if spec.kind == "video-pair":
+            assert spec.right is not None
+            caps.append(_open_at(spec.right, first))
         fps = caps[0].get(cv2.CAP_PROP_FPS) or 0.0
-        first = frame_indices.start
-        if first > 0:
-            for cap in caps:
-                cap.set(cv2.CAP_PROP_POS_FRAMES, first)
         pos = first
         for idx in frame_indices:
             # Skip to idx: grab() demuxes/decodes without the colour conversion.

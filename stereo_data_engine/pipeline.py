@@ -19,6 +19,7 @@ import time
 from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Callable, Mapping
 
 import numpy as np
 
@@ -27,8 +28,19 @@ from .align import apply_scale_shift, fit_scale_shift
 from .backends import Backends, BackendError, FrameRef, MonoOutput, TeacherOutput
 from .config import CurateConfig
 from .conventions import SCHEMA_VERSION, FrameStatus, encode_disparity, intrinsics_from_fov, sample_key
+from .frame_events import ABSENT, WRITTEN, FrameEvent
 from .frames import FrameReadError, SourceReadError, StereoFrame, frame_change, iter_frames, sharpness_score, thumbnail
-from .masks import KeepThresholds, reason_token, compute_masks, decide_keep, encode_mask_flags, frame_fractions, label_disparity
+from .masks import (
+    KeepThresholds,
+    SkyOutput,
+    compute_masks,
+    decide_keep,
+    encode_mask_flags,
+    frame_fractions,
+    label_disparity,
+    reason_token,
+    sky_disparity,
+)
 from .plan import ShardUnit, WorkPlan
 from .rectify import (
     CalibrationError,
@@ -36,10 +48,12 @@ from .rectify import (
     Rectifier,
     check_rectification,
     disparity_search_range,
+    frame_size_problem,
     load_calibration,
+    max_disparity_for_width,
     shift_right_image,
 )
-from .sources import SourceSpec
+from .sources import SourceSpec, display_path
 from .writer import Sample, ShardWriter, encode_image, encode_png
 
 
@@ -63,7 +77,8 @@ class FrameResult:
 
 
 def _row(spec: SourceSpec, key: str, frame_index: int, ts: float | None, shard_id: int) -> dict:
-    return {"key": key, "source": spec.path, "source_name": spec.name, "shard_id": shard_id,
+    # display_path: a file name that is not UTF-8 cannot be stored as parquet/JSON text.
+    return {"key": key, "source": display_path(spec.path), "source_name": spec.name, "shard_id": shard_id,
             "frame_index": frame_index, "timestamp_s": ts}
 
 
@@ -99,6 +114,8 @@ class PendingFrame:
     teacher: TeacherOutput | None = None
     disparity: np.ndarray | None = None  # float32 (H, W), NaN unknown
     sky: np.ndarray | None = None
+    sky_undecided: np.ndarray | None = None  # bool (H, W): left unlabelled (see masks.SkyOutput)
+    sky_disparity_px: float | None = None  # infinity in the stored pair; None = unknown (sky unsupervised)
     mono: MonoOutput | None = None
 
     def close(self, status: FrameStatus, reason: str | None, sample: Sample | None = None) -> FrameResult:
@@ -126,6 +143,10 @@ def prepare_frame(frame: StereoFrame, ctx: SourceContext, cfg: CurateConfig, sha
                      ctx, frame.left, frame.right)
     h, w = p.left.shape[:2]
     p.row.update(width=w, height=h)
+    too_small = frame_size_problem(w, h)
+    if too_small is not None:  # before any gate or model: they cannot work on it
+        p.close(FrameStatus.ERROR, too_small)
+        return p
     with _Timer(p.timings, "rectify"):
         # --- gates: cheap, before any model
         sharp = sharpness_score(p.left)
@@ -165,13 +186,17 @@ def prepare_frame(frame: StereoFrame, ctx: SourceContext, cfg: CurateConfig, sha
             p.close(FrameStatus.REJECTED, problem)
             return p
         try:
-            search = disparity_search_range(check, max_disparity=cfg.max_disparity, negative=cfg.negative_disparity)
+            search = disparity_search_range(check, max_disparity=max_disparity_for_width(w, cfg.max_disparity),
+                                            negative=cfg.negative_disparity)
         except RectificationReject as exc:
             p.close(FrameStatus.REJECTED, exc.reason)
             return p
         p.shift_px, p.min_disparity, p.num_disparities = search.shift_px, search.min_disparity, search.num_disparities
+        # Sky is supervised only at the stored pair's known infinity (calibrated or declared parallel).
+        p.sky_disparity_px = sky_disparity(calibrated=ctx.rectifier is not None, rig=spec.rig or cfg.rig,
+                                           shift_px=p.shift_px)
         p.row.update(disp_shift_px=p.shift_px, search_min_disparity=p.min_disparity,
-                     search_num_disparities=p.num_disparities)
+                     search_num_disparities=p.num_disparities, sky_disparity_px=p.sky_disparity_px)
         if p.shift_px:
             p.right = shift_right_image(p.right, p.shift_px)
     return p
@@ -221,8 +246,13 @@ def run_models(batch: list[PendingFrame], backends: Backends) -> None:
         if not np.isfinite(p.disparity).any():
             p.close(FrameStatus.ERROR, "teacher_no_output: the teacher returned no finite positive disparity")
 
-    def store_sky(p: PendingFrame, out: np.ndarray) -> None:
-        p.sky = out
+    def store_sky(p: PendingFrame, out: np.ndarray | SkyOutput) -> None:
+        out = SkyOutput.of(out)
+        p.sky = out.sky
+        if out.undecided is not None and out.undecided.any():
+            # Undecided (maybe-sky, maybe-ceiling) pixels get no label: drop the teacher's value there.
+            p.sky_undecided = out.undecided & ~out.sky
+            p.disparity = np.where(p.sky_undecided, np.float32(np.nan), p.disparity)
 
     def store_mono(p: PendingFrame, out: MonoOutput) -> None:
         p.mono = out
@@ -235,10 +265,11 @@ def run_models(batch: list[PendingFrame], backends: Backends) -> None:
         if hasattr(teacher, "predict_batch") else None,
         store_teacher, "teacher_failed",
     )
-    # Classical sky detectors look for ~0 disparity: give them that of the unshifted pair.
+    # The stored pair's disparity: the heuristic judges "far" against the
+    # frame's robust minimum, right whatever the (possibly unknown) infinity.
     _call_model(
         batch, "sky",
-        lambda p: sky(p.left, p.disparity - p.shift_px, ref=p.ref),
+        lambda p: sky(p.left, p.disparity, ref=p.ref),
         (lambda ps: sky.predict_batch([p.left for p in ps])) if hasattr(sky, "predict_batch") else None,
         store_sky, "sky_failed",
     )
@@ -279,15 +310,16 @@ def finish_frame(p: PendingFrame, cfg: CurateConfig, identities: dict) -> FrameR
             mono_known = np.isfinite(mono_normals[..., 0])
 
     masks = compute_masks(disparity, p.teacher.lr_consistent, sky, angle, threshold_deg=cfg.normal_threshold_deg,
-                          mono_known=mono_known)
+                          mono_known=mono_known, sky_undecided=p.sky_undecided)
     fr = frame_fractions(masks)
-    label = label_disparity(disparity, masks)
-    labelled = label[np.isfinite(label) & (label > 0)]
+    label = label_disparity(disparity, masks, sky_disparity_px=p.sky_disparity_px)
+    labelled = label[np.isfinite(label) & (label > 0) & ~masks.sky]
     p5, p50, p95 = (np.percentile(labelled, [5, 50, 95]).tolist() if labelled.size else (None, None, None))
     normal_check = "skipped" if masks.normal_check_skipped else "done"
     row.update(
         valid_fraction=fr.valid_fraction, lr_consistent_fraction=fr.lr_consistent_fraction,
         sky_fraction=fr.sky_fraction, consistent_fraction=fr.consistent_fraction,
+        sky_undecided_fraction=float(np.count_nonzero(masks.sky_undecided)) / masks.sky_undecided.size,
         normal_check=normal_check, disp_p5=p5, disp_p50=p50, disp_p95=p95,
     )
     reason = decide_keep(fr, KeepThresholds(min_consistent=cfg.min_consistent, min_valid=cfg.min_valid, max_sky=cfg.max_sky))
@@ -299,14 +331,15 @@ def finish_frame(p: PendingFrame, cfg: CurateConfig, identities: dict) -> FrameR
         members = {
             f"left.{ext}": encode_image(p.left, ext, cfg.jpeg_quality),
             f"right.{ext}": encode_image(p.right, ext, cfg.jpeg_quality),
-            "disp.png": encode_png(encode_disparity(label, cfg.disp_scale)),
+            # Sky is stored as 0 ("no label or sky"); its value is the metadata's sky_disparity_px.
+            "disp.png": encode_png(encode_disparity(np.where(masks.sky, np.float32(np.nan), label), cfg.disp_scale)),
             "mask.png": encode_png(encode_mask_flags(masks, lr_checked=p.teacher.lr_consistent is not None)),
         }
     row["disp_clipped_px"] = int(np.count_nonzero((label * cfg.disp_scale > 65535) & np.isfinite(label)))
     ctx, h, w = p.ctx, row["height"], row["width"]
     meta = {
         "key": p.ref.key,
-        "source": ctx.spec.path,
+        "source": display_path(ctx.spec.path),
         "frame_index": row["frame_index"],
         "timestamp_s": row["timestamp_s"],
         "width": w,
@@ -317,6 +350,7 @@ def finish_frame(p: PendingFrame, cfg: CurateConfig, identities: dict) -> FrameR
         "intrinsics_source": "calibration" if ctx.rectifier is not None else "assumed_fov",
         "disp_scale": cfg.disp_scale,
         "disp_shift_px": p.shift_px,
+        "sky_disparity_px": p.sky_disparity_px,
         **identities,
         "normal_check": normal_check,
         "normal_threshold_deg": cfg.normal_threshold_deg,
@@ -397,7 +431,30 @@ def _queue_items(q: queue.Queue, failed: threading.Event):
         yield item
 
 
-def process_shard(unit: ShardUnit, plan: WorkPlan, backends: Backends, cfg: CurateConfig, out_dir: Path) -> dict:
+def _skipped_index(key: str, source_name: str) -> int | None:
+    """The frame index of sample ``key`` when it is a frame of ``source_name``."""
+    _, _, digits = key.rpartition("_")
+    if not digits.isdigit() or sample_key(source_name, int(digits)) != key:
+        return None
+    return int(digits)
+
+
+def _pieces(frames: range, skipped: list[int]) -> list[range | int]:
+    """``frames`` cut around the ``skipped`` indices (sorted, all in
+    ``frames``): the sub-ranges to decode and, between them, each skipped
+    index."""
+    out: list[range | int] = []
+    start = frames.start
+    for s in skipped:
+        out += [range(start, s, frames.step), s]
+        start = s + frames.step
+    out.append(range(start, frames.stop, frames.step))
+    return out
+
+
+def process_shard(unit: ShardUnit, plan: WorkPlan, backends: Backends, cfg: CurateConfig, out_dir: Path, *,
+                  on_event: Callable[[FrameEvent], None] | None = None, skip: Mapping[str, str] | None = None,
+                  serial: bool = False) -> dict:
     """Label every frame of one shard and write its files; returns its stats.
 
     Three stages overlap, each in its own thread, connected by bounded
@@ -405,10 +462,40 @@ def process_shard(unit: ShardUnit, plan: WorkPlan, backends: Backends, cfg: Cura
     ``cfg.batch_size``) | normals + masks + encoding + writing. Order is kept,
     so the output does not depend on timing. Source-level failures
     (unreadable file, bad calibration) become one ``error`` row
-    (frame_index -1) and the shard goes on with its other segments."""
+    (frame_index -1) and the shard goes on with its other segments.
+
+    ``on_event`` receives a :class:`~stereo_data_engine.frame_events.FrameEvent`
+    each time a frame enters a stage and when its row is written (called
+    from the stage threads). ``skip`` maps sample keys to an error reason:
+    those frames are not decoded and get that ``error`` row (a frame that
+    crashed its worker before). ``serial`` runs one frame at a time through
+    all stages in this thread, so at most one frame is in flight (used to
+    find the frame that crashes a worker)."""
     started = time.perf_counter()
     source_errors: list[dict] = []
     identities = backends.identities()
+    skip = dict(skip or {})
+
+    def emit(key: str, frame_index: int, stage: str, row: dict | None = None) -> None:
+        if on_event is not None:
+            on_event(FrameEvent(unit.shard_id, key, frame_index, stage,
+                                None if row is None else row["status"], None if row is None else row["reason_code"]))
+
+    def decoded(spec: SourceSpec, frames: range, expected_end: int | None):
+        """iter_frames over ``frames``, announcing each planned frame before
+        its decode starts (and ``absent`` when the source ends first)."""
+        planned = iter(frames)
+        items = iter_frames(spec, frames, expected_end=expected_end)
+        while True:
+            idx = next(planned, None)
+            if idx is not None:
+                emit(sample_key(spec.name, idx), idx, "decode")
+            item = next(items, None)
+            if item is None:
+                if idx is not None:
+                    emit(sample_key(spec.name, idx), idx, ABSENT)
+                return
+            yield item
 
     def entries():
         """Stage 1's input: parquet rows decided without decoding, and pending frames."""
@@ -416,7 +503,7 @@ def process_shard(unit: ShardUnit, plan: WorkPlan, backends: Backends, cfg: Cura
             spec = plan.sources[seg.source_index]
 
             def source_error(reason: str) -> dict:
-                source_errors.append({"source": spec.path, "reason": reason})
+                source_errors.append({"source": display_path(spec.path), "reason": reason})
                 return _finish(_row(spec, f"{spec.name}_source", -1, None, unit.shard_id), FrameStatus.ERROR, reason)
 
             if seg.error is not None:
@@ -427,21 +514,29 @@ def process_shard(unit: ShardUnit, plan: WorkPlan, backends: Backends, cfg: Cura
             except CalibrationError as exc:
                 yield source_error(f"calibration_invalid: {exc}")
                 continue
+            frames = seg.frame_range()
+            skipped = sorted(i for i in (_skipped_index(k, spec.name) for k in skip) if i is not None and i in frames)
             try:
-                t_dec = time.perf_counter()
-                for item in iter_frames(spec, seg.frame_range(), expected_end=seg.expected_end):
-                    decode_ms = (time.perf_counter() - t_dec) * 1000.0
-                    if isinstance(item, FrameReadError):
-                        idx = item.frame_index
-                        if item.reason.startswith("truncated"):
-                            source_errors.append({"source": spec.path, "reason": item.reason})
-                        yield _finish(_row(spec, sample_key(spec.name, idx), idx, item.timestamp_s, unit.shard_id),
-                                      FrameStatus.ERROR, item.reason)
-                    else:
-                        pending = prepare_frame(item, ctx, cfg, unit.shard_id)
-                        pending.row["decode_ms"] = decode_ms
-                        yield pending
+                for piece in _pieces(frames, skipped):
+                    if isinstance(piece, int):  # crashed a worker before: not decoded again
+                        key = sample_key(spec.name, piece)
+                        yield _finish(_row(spec, key, piece, None, unit.shard_id), FrameStatus.ERROR, skip[key])
+                        continue
                     t_dec = time.perf_counter()
+                    for item in decoded(spec, piece, seg.expected_end):
+                        decode_ms = (time.perf_counter() - t_dec) * 1000.0
+                        if isinstance(item, FrameReadError):
+                            idx = item.frame_index
+                            if item.reason.startswith("truncated"):
+                                source_errors.append({"source": display_path(spec.path), "reason": item.reason})
+                            yield _finish(_row(spec, sample_key(spec.name, idx), idx, item.timestamp_s, unit.shard_id),
+                                          FrameStatus.ERROR, item.reason)
+                        else:
+                            emit(sample_key(spec.name, item.frame_index), item.frame_index, "prepare")
+                            pending = prepare_frame(item, ctx, cfg, unit.shard_id)
+                            pending.row["decode_ms"] = decode_ms
+                            yield pending
+                        t_dec = time.perf_counter()
             except SourceReadError as exc:
                 yield source_error(f"source_unreadable: {exc}")
 
@@ -461,7 +556,11 @@ def process_shard(unit: ShardUnit, plan: WorkPlan, backends: Backends, cfg: Cura
             yield batch
 
     def model_stage(batch: list) -> list:
-        run_models([b for b in batch if isinstance(b, PendingFrame)], backends)
+        frames = [b for b in batch if isinstance(b, PendingFrame)]
+        for p in frames:
+            if p.result is None:
+                emit(p.ref.key, p.row["frame_index"], "models")
+        run_models(frames, backends)
         return batch
 
     with ShardWriter(out_dir, unit.shard_id) as writer:
@@ -473,24 +572,33 @@ def process_shard(unit: ShardUnit, plan: WorkPlan, backends: Backends, cfg: Cura
         def write(item) -> None:
             if isinstance(item, dict):
                 writer.add_row(item)
+                emit(item["key"], item["frame_index"], WRITTEN, item)
                 return
+            emit(item.ref.key, item.row["frame_index"], "finish")
             result = finish_frame(item, cfg, identities)
             writer.add_row(result.row)
             if result.sample is not None:
                 writer.add_sample(result.sample)
+            emit(item.ref.key, result.row["frame_index"], WRITTEN, result.row)
 
-        stages = [
-            _Stage("prepare", entries, lambda x: x, prepared, failed),
-            _Stage("models", batches, model_stage, modelled, failed),
-            _Stage("finish", finish_items, write, None, failed),
-        ]
-        for st in stages:
-            st.start()
-        for st in stages:
-            st.join()
-        for st in stages:
-            if st.error is not None:
-                raise st.error
+        if serial:
+            for item in entries():
+                if isinstance(item, PendingFrame):
+                    model_stage([item])
+                write(item)
+        else:
+            stages = [
+                _Stage("prepare", entries, lambda x: x, prepared, failed),
+                _Stage("models", batches, model_stage, modelled, failed),
+                _Stage("finish", finish_items, write, None, failed),
+            ]
+            for st in stages:
+                st.start()
+            for st in stages:
+                st.join()
+            for st in stages:
+                if st.error is not None:
+                    raise st.error
 
         def by_reason(status: str) -> dict[str, int]:
             out: dict[str, int] = {}

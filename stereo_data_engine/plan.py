@@ -24,8 +24,9 @@ from pathlib import Path
 from typing import Iterable
 
 from .config import CurateConfig
-from .frames import SourceReadError, frame_range_for_times, probe_source
-from .sources import SourceSpec
+from .frames import SourceInfo, SourceReadError, first_pair_size, frame_range_for_times, local_source, probe_source
+from .rectify import CalibrationError, load_calibration
+from .sources import SourceSpec, display_path
 
 PLAN_FILE = "plan.json"
 PLAN_VERSION = 1
@@ -113,7 +114,30 @@ def sources_digest(sources: Iterable[SourceSpec]) -> str:
     return h.hexdigest()[:16]
 
 
-def _source_segments(index: int, spec: SourceSpec, cfg: CurateConfig) -> tuple[int | None, Segment]:
+def _calibration_problem(spec: SourceSpec, info: SourceInfo, sizes: dict) -> str | None:
+    """``calibration_invalid: ...`` / ``calibration_mismatch: ...`` for a
+    calibration that cannot rectify this source's frames, else None. Image
+    folders decode their first left image for its size."""
+    if spec.calib is None:
+        return None
+    try:
+        if spec.calib not in sizes:  # sources of one rig share a calibration file: read it once per plan
+            sizes[spec.calib] = load_calibration(spec.calib).image_size
+        cw, ch = sizes[spec.calib]
+    except CalibrationError as exc:
+        return f"calibration_invalid: {exc}"
+    size = info.eye_size
+    if size is None and spec.kind == "image-folder":
+        with local_source(spec) as local:
+            size = first_pair_size(local)
+    if size is not None and size != (cw, ch):
+        return (f"calibration_mismatch: {spec.calib} is for {cw}x{ch} frames but {display_path(spec.path)} has "
+                f"{size[0]}x{size[1]}; recalibrate, or resize the frames to the calibration size")
+    return None
+
+
+def _source_segments(index: int, spec: SourceSpec, cfg: CurateConfig,
+                     calib_sizes: dict | None = None) -> tuple[int | None, Segment]:
     """(number of sampled frames or None if unknown, the whole-source segment)."""
     stride = cfg.stride_for(spec.kind)
     try:
@@ -121,8 +145,11 @@ def _source_segments(index: int, spec: SourceSpec, cfg: CurateConfig) -> tuple[i
         first, end = frame_range_for_times(info, cfg.start_s, cfg.end_s, spec.path)
         if spec.calib is not None and not Path(spec.calib).is_file():
             raise SourceReadError(f"{spec.calib}: calibration file not found")
+        calib_problem = _calibration_problem(spec, info, {} if calib_sizes is None else calib_sizes)
     except SourceReadError as exc:
         return 0, Segment(index, 0, 0, stride, None, error=f"source_unreadable: {exc}")
+    if calib_problem is not None:  # one error for the source, before any frame is decoded
+        return 0, Segment(index, 0, 0, stride, None, error=calib_problem)
     if end is None:
         stop = None if cfg.max_frames is None else first + cfg.max_frames * stride
         return (cfg.max_frames, Segment(index, first, stop, stride, None))
@@ -139,6 +166,7 @@ def make_plan(sources: Iterable[SourceSpec], cfg: CurateConfig) -> WorkPlan:
     capacity = cfg.samples_per_shard
     shards: list[ShardUnit] = []
     current: list[Segment] = []
+    calib_sizes: dict = {}
     used = 0
 
     def close() -> None:
@@ -148,7 +176,7 @@ def make_plan(sources: Iterable[SourceSpec], cfg: CurateConfig) -> WorkPlan:
         current, used = [], 0
 
     for index, spec in enumerate(sources):
-        n, seg = _source_segments(index, spec, cfg)
+        n, seg = _source_segments(index, spec, cfg, calib_sizes)
         if seg.error is not None or n == 0:
             current.append(seg)  # takes no capacity; still yields its row
             continue

@@ -33,6 +33,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -160,7 +161,40 @@ def load_calibration(path: str | os.PathLike) -> StereoCalibration:
     if missing or malformed:
         raise CalibrationError(_describe_problems(str(path), missing, malformed))
     values["T"] = values["T"] * _UNITS_TO_M[unit]
-    return StereoCalibration(**values)
+    calib = StereoCalibration(**values)
+    problem = baseline_problem(calib.baseline_m, unit)
+    if problem is not None:
+        warnings.warn(CalibrationWarning(f"{path}: {problem}"), stacklevel=2)
+    return calib
+
+
+class CalibrationWarning(UserWarning):
+    """A calibration that loads but looks wrong (an implausible baseline)."""
+
+
+# Stereo rigs worth curating, from phone-sized to wide outdoor rigs.
+PLAUSIBLE_BASELINE_M = (0.01, 2.0)
+
+
+def baseline_problem(baseline_m: float, unit: str = "m") -> str | None:
+    """Why a baseline of ``baseline_m`` metres (``|T|`` after the file's
+    ``translation_unit``) is implausible, with the likely unit mistake; None
+    inside :data:`PLAUSIBLE_BASELINE_M`. Metric depth is ``f * B / d``: a
+    baseline 1000x off makes every metric depth 1000x off."""
+    lo, hi = PLAUSIBLE_BASELINE_M
+    if lo <= baseline_m <= hi:
+        return None
+    text = f"baseline |T| = {baseline_m:.6g} m is outside the plausible {lo * 100:g} cm to {hi:g} m"
+    if baseline_m > hi:
+        for name, factor in (("mm", 0.001), ("cm", 0.01)):
+            if lo <= baseline_m * factor <= hi:
+                return (f"{text}: T looks like {name} read as metres ({baseline_m * factor:.4g} m if so); "
+                        f"add translation_unit: {name}")
+        return text
+    for name, factor in (("mm", 0.001), ("cm", 0.01)):
+        if unit == name and lo <= baseline_m / factor <= hi:
+            return f"{text}: T looks like metres but the file says translation_unit: {name}"
+    return f"{text}: T is too short for a stereo rig (check its unit)"
 
 
 def _read_json(path: Path) -> dict:
@@ -449,6 +483,33 @@ def _check_image(img: np.ndarray, name: str) -> None:
         raise ValueError(f"{name} must be (H, W, 3) RGB or (H, W) gray, got shape {img.shape}")
     if img.shape[0] < 8 or img.shape[1] < 8:
         raise ValueError(f"{name} is too small: {img.shape}")
+
+
+# ---------------------------------------------------------------------------
+# Frame size the pipeline needs
+
+# The rectification check's ORB features keep 31 px (edgeThreshold) from
+# every border, so a side under 2 * 31 + 1 px has no keypoint at all; 64 px
+# also leaves SGBM its smallest window (16 disparities) and a 16 px plane-fit
+# window for normals. Smaller frames cannot be judged: an ``error`` row.
+MIN_FRAME_SIDE_PX = 64
+
+
+def frame_size_problem(width: int, height: int) -> str | None:
+    """``"frame_too_small: ..."`` for a frame the pipeline cannot judge
+    (either side under :data:`MIN_FRAME_SIDE_PX`), else None."""
+    if width < MIN_FRAME_SIDE_PX or height < MIN_FRAME_SIDE_PX:
+        return (f"frame_too_small: {width}x{height} px, the rectification check and the teacher need at least "
+                f"{MIN_FRAME_SIDE_PX}x{MIN_FRAME_SIDE_PX}")
+    return None
+
+
+def max_disparity_for_width(width: int, max_disparity: int, multiple: int = 16) -> int:
+    """The search window's largest end that fits a ``width`` px wide frame:
+    ``max_disparity`` capped at the largest multiple of ``multiple`` below
+    ``width`` (a match beyond the image does not exist, and SGBM refuses a
+    window as wide as the frame)."""
+    return max(multiple, min(max_disparity, (width - 1) // multiple * multiple))
 
 
 # ---------------------------------------------------------------------------
@@ -771,13 +832,18 @@ def shift_right_image(right: np.ndarray, shift_px: int) -> np.ndarray:
 
 __all__ = [
     "CalibrationError",
+    "CalibrationWarning",
+    "baseline_problem",
     "RectificationCheck",
     "RectificationReject",
     "Rectifier",
     "SearchRange",
     "StereoCalibration",
+    "MIN_FRAME_SIDE_PX",
     "check_rectification",
     "disparity_search_range",
+    "frame_size_problem",
+    "max_disparity_for_width",
     "load_calibration",
     "shift_right_image",
 ]

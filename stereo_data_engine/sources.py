@@ -13,13 +13,15 @@ Nothing here decodes pixels; :mod:`stereo_data_engine.frames` does.
 from __future__ import annotations
 
 import csv
+import errno
 import hashlib
+import os
 from contextlib import contextmanager
 from dataclasses import dataclass, fields, replace
 from pathlib import Path, PurePosixPath
 from typing import Iterable, Iterator, Literal
 
-from .conventions import sanitize_name
+from .conventions import RIGS, sanitize_name
 from .storage import is_url
 
 Layout = Literal["sbs", "sbs-half", "tb", "tb-half"]
@@ -28,7 +30,7 @@ SourceKind = Literal["video", "video-pair", "image-folder"]
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
 MANIFEST_EXTENSIONS = (".csv", ".txt", ".parquet")
 # Columns a manifest may carry besides the source path.
-MANIFEST_COLUMNS = ("source", "right", "layout", "calib", "swap_eyes", "fov_deg", "name")
+MANIFEST_COLUMNS = ("source", "right", "layout", "calib", "swap_eyes", "fov_deg", "name", "rig")
 
 
 class SourceError(ValueError):
@@ -51,9 +53,27 @@ class SourceSpec:
     swap_eyes: bool = False
     calib: str | None = None
     fov_deg: float | None = None  # None: the run's --fov-deg
+    rig: str | None = None  # None: the run's --rig ("unknown", "parallel", "converged")
 
     def to_json(self) -> dict:
         return {f.name: getattr(self, f.name) for f in fields(self)}
+
+
+def display_path(path: str | os.PathLike) -> str:
+    """``path`` as printable UTF-8 text: bytes of a file name that are not
+    UTF-8 (held by Python as surrogate escapes) are written as ``\\xNN``.
+    For messages and parquet/JSON text only; never to open the file."""
+    text = path if isinstance(path, str) else os.fsdecode(path)
+    return text.encode("utf-8", "surrogateescape").decode("utf-8", "backslashreplace")
+
+
+def is_symlink_loop(path: str | os.PathLike) -> bool:
+    """True when resolving ``path`` runs into a symlink cycle (ELOOP)."""
+    try:
+        os.stat(os.fsencode(path))
+    except OSError as exc:
+        return exc.errno == errno.ELOOP
+    return False
 
 
 def _is_image_folder(path: Path) -> bool:
@@ -89,9 +109,12 @@ def _make_spec(
     fov_deg: float | None,
     name: str | None,
     where: str,
+    rig: str | None = None,
 ) -> SourceSpec:
     if layout not in LAYOUTS:
         raise SourceError(f"{where}: unknown layout {layout!r} (choose from {', '.join(LAYOUTS)})")
+    if rig is not None and rig not in RIGS:
+        raise SourceError(f"{where}: unknown rig {rig!r} (choose from {', '.join(RIGS)})")
     remote = is_url(path)
     p = PurePosixPath(path.rstrip("/")) if remote else Path(path)
     if right:
@@ -113,6 +136,7 @@ def _make_spec(
         swap_eyes=swap_eyes,
         calib=calib,
         fov_deg=fov_deg,
+        rig=rig,
     )
 
 
@@ -147,7 +171,7 @@ def read_manifest(path: Path | str, *, default_layout: str = "sbs") -> Iterator[
 
     Formats: ``.txt`` (one path per line, ``#`` comments), ``.csv`` with a
     header (``source`` required; ``right``, ``layout``, ``calib``,
-    ``swap_eyes``, ``fov_deg``, ``name`` optional), ``.parquet`` with the same
+    ``swap_eyes``, ``fov_deg``, ``name``, ``rig`` optional), ``.parquet`` with the same
     columns. Relative paths resolve against the manifest's folder. Names are
     not yet made unique; :func:`resolve_sources` does that.
     """
@@ -222,6 +246,7 @@ def _row_to_spec(row: dict, base: Path, default_layout: str, where: str) -> Sour
         fov_deg=fov_deg,
         name=(str(row.get("name")).strip() if row.get("name") else None),
         where=where,
+        rig=(str(row.get("rig") or "").strip() or None),
     )
 
 
@@ -256,10 +281,12 @@ def resolve_sources(
             yield from _unique(specs, seen, calib, swap_eyes)
             continue
         p = Path(item)
+        if p.suffix.lower() in MANIFEST_EXTENSIONS and is_symlink_loop(p):
+            raise SourceError(f"{display_path(p)}: manifest is a symlink loop (the link points back at itself)")
         if p.suffix.lower() in MANIFEST_EXTENSIONS and p.is_file():
             specs = read_manifest(p, default_layout=layout)
         elif p.suffix.lower() in MANIFEST_EXTENSIONS and p.suffix.lower() != ".txt" and not p.exists():
-            raise SourceError(f"{p}: manifest not found")
+            raise SourceError(f"{display_path(p)}: manifest not found")
         else:
             specs = [
                 _make_spec(item, right=right, layout=layout, swap_eyes=False, calib=None, fov_deg=None,
@@ -277,7 +304,8 @@ def _unique(specs: Iterable[SourceSpec], seen: set[str], calib: str | None, swap
         )
         name = spec.name
         if name in seen:
-            name = f"{name[:55]}-{hashlib.sha256(spec.path.encode()).hexdigest()[:8]}"
+            digest = hashlib.sha256(os.fsencode(spec.path)).hexdigest()[:8]  # any file name, UTF-8 or not
+            name = f"{name[:55]}-{digest}"
             while name in seen:  # identical paths given twice
                 name = f"{name[:55]}-{hashlib.sha256(name.encode()).hexdigest()[:8]}"
         seen.add(name)
