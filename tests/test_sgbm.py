@@ -1,4 +1,5 @@
-"""SGBM teacher on synthetic planes with known disparity."""
+"""SGBM teacher on synthetic planes with known disparity, and its confidence
+tests on real-looking scenes (natural textures, flat ceilings, camera noise)."""
 
 from __future__ import annotations
 
@@ -7,7 +8,9 @@ import numpy as np
 import pytest
 
 from stereo_data_engine.backends.base import BackendConfigError, FrameRef, TeacherOutput
-from stereo_data_engine.backends.sgbm import SGBMTeacher
+from stereo_data_engine.backends.sgbm import SGBMTeacher, camera_noise, texture_energy
+
+from scenes_texture import flat_with_noise, textured_room, textured_scene
 
 H, W = 120, 240
 REF = FrameRef(key="synthetic_000000")
@@ -148,6 +151,9 @@ def test_input_validation(teacher):
         ({"uniqueness_ratio": -1}, "uniqueness_ratio"),
         ({"lr_threshold_px": 0}, "lr_threshold_px must be > 0"),
         ({"mode": "bm"}, "mode must be one of 3way, sgbm, hh"),
+        ({"min_texture": -0.1}, r"min_texture must be a number in \[0, 256\)"),
+        ({"noise_factor": "2"}, "noise_factor must be a number"),
+        ({"range_edge_px": True}, "range_edge_px must be a number"),
     ],
 )
 def test_bad_options(kwargs, match):
@@ -161,4 +167,98 @@ def test_identity_records_the_options():
     p = t.identity.params
     assert p["block_size"] == 7 and p["P1"] == 8 * 3 * 49 and p["P2"] == 32 * 3 * 49
     assert p["lr_threshold_px"] == 0.5 and p["mode"] == "3way"
+    # the confidence options change the labels, so they are part of the identity (metadata, resume check)
+    assert (p["min_texture"], p["noise_factor"], p["range_edge_px"]) == (0.3, 0.8, 1.0)
+    assert SGBMTeacher(min_texture=0.5).identity.params["min_texture"] == 0.5
     assert t.identity.to_json()["params"]["opencv"] == cv2.__version__
+
+
+# ------------------------------------------------ confidence: real-looking scenes
+#
+# Measured with tests/scenes_texture.py at 180x320 (OpenCV 4.x, default
+# options; "old" = min_texture=0, range_edge_px=0, i.e. no confidence test):
+#   room (flat ceiling over the top half), LR-consistent pixels inside the
+#   ceiling (6 px from its edges): old 1327-17663 of 22000, new 0;
+#   accuracy over every LR-consistent pixel: old EPE 1.26-6.32 px, bad-3
+#   8.2-42 %; new EPE 0.29-0.40 px, bad-1 1.4-2.2 %, bad-3 1.4-2.0 %;
+#   textured coverage (LR-consistent share of non-occluded, non-flat pixels)
+#   old 0.98-0.99, new 0.97-0.99.
+#   textured scenes without a flat surface, noise sigma 2: coverage old
+#   0.977-0.984, new 0.943 (wood), 0.977 (foliage), 0.980 (1/f noise).
+H_ROOM, W_ROOM = 180, 320
+
+
+def _inner(mask: np.ndarray, px: int = 6) -> np.ndarray:
+    """mask eroded by px: the matching window of these pixels sees no texture."""
+    k = np.ones((2 * px + 1, 2 * px + 1), np.uint8)
+    return cv2.erode(mask.astype(np.uint8), k, borderType=cv2.BORDER_CONSTANT, borderValue=0) > 0
+
+
+@pytest.mark.parametrize("sigma", [1.0, 2.0, 4.0])
+def test_flat_ceiling_gets_no_answer_and_texture_stays(teacher, sigma):
+    scene = textured_room(H_ROOM, W_ROOM, texture="foliage", noise_sigma=sigma, seed=int(sigma))
+    out = teacher(scene.left, scene.right, min_disparity=0, num_disparities=48, ref=REF)
+    inner = _inner(scene.flat)
+    assert inner.sum() > 15000
+    # Nothing in the ceiling is matched: NaN, so neither labelled nor LR-consistent.
+    assert not np.isfinite(out.disparity[inner]).any()
+    assert not out.lr_consistent[inner].any()
+    textured = ~scene.flat & ~scene.occluded
+    assert out.lr_consistent[textured].mean() > 0.95  # measured 0.971-0.988
+    # Honest accuracy: every pixel the LR check passes (what is supervised), not a median.
+    err = np.abs(out.disparity - scene.disparity)[out.lr_consistent]
+    assert err.mean() < 0.55  # measured 0.36-0.40
+    assert (err > 1).mean() < 0.03  # measured 1.8-2.2 %
+    assert (err > 3).mean() < 0.03  # measured 1.6-2.0 %
+
+
+def test_without_the_confidence_tests_the_ceiling_passes_the_lr_check():
+    """The scene is a real trap: SGBM with the tests off labels the ceiling,
+    wrongly, and it passes the LR check (what the tests above remove)."""
+    scene = textured_room(H_ROOM, W_ROOM, texture="fractal", noise_sigma=2.0, seed=2)
+    out = SGBMTeacher(min_texture=0, range_edge_px=0)(scene.left, scene.right, min_disparity=0,
+                                                       num_disparities=48, ref=REF)
+    inner = _inner(scene.flat)
+    assert out.lr_consistent[inner].mean() > 0.2  # measured 0.36
+    err = np.abs(out.disparity - scene.disparity)[out.lr_consistent]
+    assert (err > 3).mean() > 0.1  # measured 28 %
+
+
+@pytest.mark.parametrize("sigma", [1.0, 4.0])
+def test_a_flat_frame_gets_no_answer_anywhere(teacher, sigma):
+    scene = flat_with_noise(H_ROOM, W_ROOM, noise_sigma=sigma, seed=5)
+    out = teacher(scene.left, scene.right, min_disparity=0, num_disparities=32, ref=REF)
+    assert not np.isfinite(out.disparity).any() and not out.lr_consistent.any()
+
+
+@pytest.mark.parametrize("texture, floor", [("fractal", 0.95), ("wood", 0.92), ("foliage", 0.95)])
+def test_natural_textures_keep_their_coverage(teacher, texture, floor):
+    scene = textured_scene(H_ROOM, W_ROOM, texture=texture, noise_sigma=2.0, seed=3)
+    out = teacher(scene.left, scene.right, min_disparity=0, num_disparities=48, ref=REF)
+    assert out.lr_consistent[~scene.occluded].mean() > floor  # measured 0.980, 0.943, 0.977
+    err = np.abs(out.disparity - scene.disparity)[out.lr_consistent]
+    assert err.mean() < 0.35 and (err > 3).mean() < 0.015  # measured EPE 0.20-0.26, bad-3 0.65-0.92 %
+
+
+def test_camera_noise_estimate():
+    for sigma in (1.0, 2.0, 4.0):
+        scene = flat_with_noise(H_ROOM, W_ROOM, noise_sigma=sigma, seed=1)
+        luma_sigma = sigma * float(np.sqrt(0.299**2 + 0.587**2 + 0.114**2))  # independent channel noise
+        assert camera_noise(scene.left) == pytest.approx(0.85 * luma_sigma, rel=0.2)  # a low percentile: ~0.85 sigma
+        # Noise-free black bars (a letterbox) must not talk the estimate down.
+        boxed = scene.left.copy()
+        boxed[:50] = 0
+        boxed[-50:] = 0
+        assert camera_noise(boxed) == pytest.approx(camera_noise(scene.left), rel=0.1)
+    assert camera_noise(np.full((64, 64, 3), 90, np.uint8)) == 0.0  # nothing to measure
+
+
+def test_texture_energy_of_a_ramp():
+    """A horizontal ramp of slope g grey levels per px has texture g; a
+    vertical one has none (the matcher searches along rows)."""
+    x = np.arange(200, dtype=np.float32)[None, :] * 0.75
+    img = np.repeat(np.broadcast_to(x, (40, 200))[..., None], 3, axis=2).astype(np.uint8)
+    t = texture_energy(img, 5)
+    assert t.shape == (40, 200) and t.dtype == np.float32
+    assert np.allclose(t[:, 10:-10], 0.75, atol=0.2)
+    assert np.allclose(texture_energy(np.ascontiguousarray(img.transpose(1, 0, 2)), 5)[10:-10], 0, atol=1e-6)

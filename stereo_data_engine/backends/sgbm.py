@@ -302,18 +302,25 @@ def camera_noise(image: np.ndarray) -> float:
     Immerkaer's estimator ``sqrt(pi/2) / 6 * mean|Y * N|`` per 7x7 window,
     then a low percentile (5th) over the windows: texture only adds to the
     operator's response, so the least textured windows measure the noise.
-    Windows below 0.25 grey levels (clipped highlights, letterbox bars,
-    areas a codec wiped flat) carry no noise to measure and are skipped, so
-    a black border cannot talk the threshold down. 0.0 when fewer than 1 %
+    Windows that reach a dead pixel (a 3x3 neighbourhood of one value:
+    clipped highlights, letterbox bars, synthetic flat colour) or read below
+    0.25 grey levels (areas a codec wiped flat) carry no noise to measure
+    and are skipped, so a black border cannot talk the threshold down. 0.0 when fewer than 1 %
     of the windows remain.
     """
-    grey = cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_RGB2GRAY).astype(np.float32)
-    response = np.abs(cv2.filter2D(grey, -1, _NOISE_KERNEL, borderType=cv2.BORDER_REFLECT))
+    luma = cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_RGB2GRAY)
+    response = np.abs(cv2.filter2D(luma.astype(np.float32), -1, _NOISE_KERNEL, borderType=cv2.BORDER_REFLECT))
     local = cv2.boxFilter(response, -1, (7, 7), borderType=cv2.BORDER_REFLECT)
+    # Dead pixels (a 3x3 neighbourhood of one value: clipped, synthetic or a
+    # bar) carry no noise, and the operator ignores straight edges, so a
+    # window that reaches one would read low: skip them.
+    square = np.ones((3, 3), np.uint8)
+    dead = (cv2.dilate(luma, square) == cv2.erode(luma, square)).view(np.uint8)
+    near_dead = cv2.dilate(dead, np.ones((9, 9), np.uint8)) > 0
     # Every other window in each direction: they overlap, so the percentile
     # barely moves, and it costs a quarter.
     local = local[::2, ::2] * np.float32(np.sqrt(np.pi / 2) / 6)
-    kept = local[local >= _NOISE_FLOOR]
+    kept = local[(local >= _NOISE_FLOOR) & ~near_dead[::2, ::2]]
     if kept.size < 0.01 * local.size:
         return 0.0
     return float(np.percentile(kept, _NOISE_PERCENTILE))
