@@ -1,0 +1,1 @@
+"""The ``sde`` command line: thin typer commands over the curation and training packages."""

@@ -1,0 +1,221 @@
+"""The import structure of the code: no circles, no upward imports, one stated purpose per module.
+
+The module graph is built from the source with :mod:`ast` (nothing is imported
+or run): every ``import`` and ``from ... import`` in ``stereo_data_engine/``,
+``train/`` and ``cli/``, at module level or inside a function, that names a
+module of this repository. ``from pkg import name`` counts as an import of
+``pkg.name`` when that is a module, else of ``pkg``.
+
+The layers, lowest first (ARCHITECTURE.md draws the same picture). A module may
+import its own layer and the layers below it, never one above:
+
+    core        conventions, map files, the student network and its checkpoint format
+    places      configuration, shard writer and reader, storage, sources
+    stages      decode, rectify, backends, mono alignment, normals, masks; synthetic scenes
+    read-back   statistics, validation, the inspection panel
+    unit        the work plan and one shard's work (pipeline, per-frame events)
+    run         the run's bookkeeping, executors (local, Ray), the index
+    entry       ``sde demo``
+    train-base  training data, losses, metrics, benchmark readers
+    train       distillation, search, pruning, evaluation, export, benchmarks
+    cli         the ``sde`` command line
+
+A new module must be placed in :data:`LAYERS` (the failure says so): where a
+file sits in the data flow is a decision, not an accident.
+"""
+
+from __future__ import annotations
+
+import ast
+from fnmatch import fnmatchcase
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+PACKAGES = ("stereo_data_engine", "train", "cli")
+
+# Lowest first. Exact names win over wildcards.
+LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
+    ("core", (
+        "stereo_data_engine", "stereo_data_engine.conventions", "stereo_data_engine.mapio",
+        "stereo_data_engine.student", "stereo_data_engine.student.*",
+    )),
+    ("places", (
+        "stereo_data_engine.config", "stereo_data_engine.writer", "stereo_data_engine.shards",
+        "stereo_data_engine.storage", "stereo_data_engine.sources",
+    )),
+    ("stages", (
+        "stereo_data_engine.frames", "stereo_data_engine.rectify", "stereo_data_engine.align",
+        "stereo_data_engine.normals", "stereo_data_engine.masks",
+        "stereo_data_engine.backends", "stereo_data_engine.backends.*",
+        "stereo_data_engine.synthetic", "stereo_data_engine.synthetic.*",
+    )),
+    ("read-back", ("stereo_data_engine.stats", "stereo_data_engine.validate", "stereo_data_engine.panel")),
+    ("unit", ("stereo_data_engine.plan", "stereo_data_engine.frame_events", "stereo_data_engine.pipeline")),
+    ("run", (
+        "stereo_data_engine.run_state", "stereo_data_engine.unit_runner", "stereo_data_engine.local_executor",
+        "stereo_data_engine.ray_executor", "stereo_data_engine.index", "stereo_data_engine.executor",
+    )),
+    ("entry", ("stereo_data_engine.demo",)),
+    ("train-base", ("train", "train.loader", "train.datasets", "train.losses", "train.metrics")),
+    ("train", ("train.*",)),
+    ("cli", ("cli", "cli.*")),
+)
+
+
+def module_files() -> dict[str, Path]:
+    """Dotted module name -> file, for every module of :data:`PACKAGES`."""
+    out = {}
+    for pkg in PACKAGES:
+        for file in sorted((ROOT / pkg).rglob("*.py")):
+            parts = list(file.relative_to(ROOT).with_suffix("").parts)
+            if parts[-1] == "__init__":
+                parts = parts[:-1]
+            out[".".join(parts)] = file
+    return out
+
+
+MODULES = module_files()
+
+
+def _known(name: str) -> str | None:
+    """The longest prefix of a dotted name that is a module of this repository."""
+    parts = name.split(".")
+    for k in range(len(parts), 0, -1):
+        candidate = ".".join(parts[:k])
+        if candidate in MODULES:
+            return candidate
+    return None
+
+
+def imports_of(module: str) -> list[tuple[str, str, int]]:
+    """``(imported module, imported name or "", line)`` for every import of a repository module."""
+    file = MODULES[module]
+    out = []
+    for node in ast.walk(ast.parse(file.read_text(), filename=str(file))):
+        if isinstance(node, ast.Import):
+            out.extend((dep, "", node.lineno) for a in node.names if (dep := _known(a.name)))
+        elif isinstance(node, ast.ImportFrom):
+            if node.level:
+                base = module.split(".") if file.name == "__init__.py" else module.split(".")[:-1]
+                base = base[: len(base) - node.level + 1]
+                prefix = ".".join(base + ([node.module] if node.module else []))
+            else:
+                prefix = node.module or ""
+            for a in node.names:
+                if f"{prefix}.{a.name}" in MODULES:
+                    out.append((f"{prefix}.{a.name}", "", node.lineno))
+                elif dep := _known(prefix):
+                    out.append((dep, a.name, node.lineno))
+    return [(dep, name, line) for dep, name, line in out if dep != module]
+
+
+GRAPH = {m: sorted({dep for dep, _, _ in imports_of(m)}) for m in MODULES}
+
+
+def layer_of(module: str) -> int | None:
+    for i, (_, patterns) in enumerate(LAYERS):
+        if module in patterns:
+            return i
+    for i, (_, patterns) in enumerate(LAYERS):
+        if any("*" in p and fnmatchcase(module, p) for p in patterns):
+            return i
+    return None
+
+
+def import_cycles(graph: dict[str, list[str]]) -> list[list[str]]:
+    """Strongly connected components with more than one module (Tarjan, iterative)."""
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    on_stack: set[str] = set()
+    cycles = []
+    for root in graph:
+        if root in index:
+            continue
+        work = [(root, iter(graph[root]))]
+        index[root] = low[root] = len(index)
+        stack.append(root)
+        on_stack.add(root)
+        while work:
+            v, children = work[-1]
+            for w in children:
+                if w not in index:
+                    index[w] = low[w] = len(index)
+                    stack.append(w)
+                    on_stack.add(w)
+                    work.append((w, iter(graph[w])))
+                    break
+                if w in on_stack:
+                    low[v] = min(low[v], index[w])
+            else:
+                work.pop()
+                if work:
+                    low[work[-1][0]] = min(low[work[-1][0]], low[v])
+                if low[v] == index[v]:
+                    component = []
+                    while True:
+                        w = stack.pop()
+                        on_stack.discard(w)
+                        component.append(w)
+                        if w == v:
+                            break
+                    if len(component) > 1:
+                        cycles.append(sorted(component))
+    return cycles
+
+
+def test_the_graph_sees_the_imports():
+    """The parser finds known edges (a broken parser would pass every other test)."""
+    assert "stereo_data_engine.student.checkpoint" in GRAPH["stereo_data_engine.backends.torch_teacher"]
+    assert "stereo_data_engine.normals" in GRAPH["stereo_data_engine.pipeline"]  # `from . import normals`
+    assert "train.search.space" in GRAPH["train.search.knapsack"]
+    assert "train.loader" in GRAPH["cli.train_cmd"]
+    assert import_cycles({"a": ["b"], "b": ["c"], "c": ["a"], "d": ["a"]}) == [["a", "b", "c"]]
+
+
+def test_every_module_has_a_layer():
+    unplaced = sorted(m for m in MODULES if layer_of(m) is None)
+    assert not unplaced, (
+        f"modules not placed in tests/test_layering.py LAYERS: {unplaced}; add each to the layer of the "
+        "data flow it belongs to (and to ARCHITECTURE.md)"
+    )
+
+
+def test_nothing_imports_in_a_circle():
+    cycles = import_cycles(GRAPH)
+    assert not cycles, "import circles: " + "; ".join(" <-> ".join(c) for c in cycles)
+
+
+def test_no_module_imports_a_higher_layer():
+    upward = []
+    for module in MODULES:
+        mine = layer_of(module)
+        for dep, line in sorted({(dep, line) for dep, _, line in imports_of(module)}):
+            theirs = layer_of(dep)
+            if mine is not None and theirs is not None and theirs > mine:
+                upward.append(f"{module} ({LAYERS[mine][0]}) imports {dep} ({LAYERS[theirs][0]}) "
+                              f"at {MODULES[module].relative_to(ROOT)}:{line}")
+    assert not upward, "upward imports:\n" + "\n".join(upward)
+
+
+def test_no_private_name_crosses_modules():
+    """``from x import _name`` across modules means ``_name`` is not private after all."""
+    crossing = [
+        f"{module} imports {dep}.{name} at {MODULES[module].relative_to(ROOT)}:{line}"
+        for module in MODULES
+        for dep, name, line in imports_of(module)
+        if name.startswith("_")
+    ]
+    assert not crossing, "\n".join(crossing)
+
+
+@pytest.mark.parametrize("module", sorted(MODULES))
+def test_every_module_states_its_purpose(module):
+    """A module docstring whose first line is a statement of what the module is for."""
+    file = MODULES[module]
+    doc = ast.get_docstring(ast.parse(file.read_text()))
+    assert doc, f"{file.relative_to(ROOT)} has no module docstring"
+    first = doc.strip().splitlines()[0]
+    assert len(first.split()) >= 4, f"{file.relative_to(ROOT)}: first docstring line {first!r} does not state a purpose"
