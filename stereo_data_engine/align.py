@@ -22,6 +22,13 @@ The fit (:func:`fit_scale_shift`), in order:
    pixels beyond ``tukey_c`` robust standard deviations get zero weight.
 
 All arithmetic is float64: sums over 10^5 float32 pixels lose digits otherwise.
+
+A fit that converged can still be useless for judging the teacher:
+:func:`fit_problem` applies the plausibility rules of :class:`FitRules`
+(positive scale, a mono that is not nearly flat against the teacher's range,
+a residual small against that range, enough inliers) and names the first one
+that fails; the pipeline rejects such a frame as ``mono_fit_implausible``
+(and one whose fit raised as ``mono_fit_failed``).
 """
 
 from __future__ import annotations
@@ -30,7 +37,19 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["ScaleShiftFit", "fit_scale_shift", "apply_scale_shift"]
+__all__ = [
+    "ScaleShiftFit",
+    "fit_scale_shift",
+    "apply_scale_shift",
+    "FitRules",
+    "fit_problem",
+    "REASON_MONO_FIT_FAILED",
+    "REASON_MONO_FIT_IMPLAUSIBLE",
+]
+
+# Stable reason tokens of frames rejected for their monocular fit.
+REASON_MONO_FIT_FAILED = "mono_fit_failed"
+REASON_MONO_FIT_IMPLAUSIBLE = "mono_fit_implausible"
 
 # Consistency constant: 1.4826 * MAD estimates a Gaussian standard deviation.
 _MAD_TO_SIGMA = 1.4826
@@ -51,6 +70,9 @@ class ScaleShiftFit:
         num_pixels: number of pixels the fit used (usable pixels after the
             deterministic subsampling).
         iterations: reweighting iterations run.
+        target_spread, prediction_spread: 5th-95th percentile range of the
+            target and of the prediction over the used pixels (0.0 when not
+            computed); :func:`fit_problem` compares the fit against them.
     """
 
     scale: float
@@ -59,6 +81,8 @@ class ScaleShiftFit:
     inlier_fraction: float
     num_pixels: int
     iterations: int = 0
+    target_spread: float = 0.0
+    prediction_spread: float = 0.0
 
 
 def fit_scale_shift(
@@ -141,6 +165,8 @@ def fit_scale_shift(
             break
 
     abs_r = np.abs(t - (scale * p + shift))
+    t5, t95 = np.percentile(t, [5.0, 95.0])
+    p5, p95 = np.percentile(p, [5.0, 95.0])
     return ScaleShiftFit(
         scale=float(scale),
         shift=float(shift),
@@ -148,7 +174,65 @@ def fit_scale_shift(
         inlier_fraction=float(np.count_nonzero(abs_r < c)) / p.size,
         num_pixels=int(p.size),
         iterations=iterations,
+        target_spread=float(t95 - t5),
+        prediction_spread=float(p95 - p5),
     )
+
+
+@dataclass(frozen=True)
+class FitRules:
+    """When a converged scale-and-shift fit is still not fit to judge a frame.
+
+    With ``spread`` the teacher's 5th-95th percentile disparity range over the
+    fitted pixels (:attr:`ScaleShiftFit.target_spread`):
+
+    Attributes:
+        min_spread_ratio: the aligned mono must span at least this share of
+            the teacher's range: ``scale * prediction_spread >= 0.2 * spread``.
+            A negative scale (the mono is upside down: depth read as inverse
+            depth?) or a nearly flat mono fails. 0.2 leaves room for a mono
+            that compresses the range (relative models often do) while a
+            near-zero scale, which would make every aligned plane
+            fronto-parallel, is refused.
+        max_residual_ratio, residual_floor_px: the median absolute residual
+            must stay within ``residual_floor_px + max_residual_ratio *
+            spread`` (0.5 px + 10%): beyond it the mono's shape and the
+            teacher's disagree over most of the frame, and the per-pixel
+            check would judge noise. The floor keeps frames with a tiny range
+            (a far, flat scene) from failing on sub-pixel residuals.
+        min_inlier_fraction: at least half of the fitted pixels inside the
+            final Tukey support.
+    """
+
+    min_spread_ratio: float = 0.2
+    max_residual_ratio: float = 0.1
+    residual_floor_px: float = 0.5
+    min_inlier_fraction: float = 0.5
+
+
+def fit_problem(fit: ScaleShiftFit, rules: FitRules = FitRules()) -> str | None:
+    """``None`` when ``fit`` is plausible under ``rules``, else a reason
+    ``"mono_fit_implausible: ..."`` naming the first rule that fails.
+
+    >>> fit_problem(ScaleShiftFit(-2.0, 1.0, 0.1, 1.0, 500, 3, 20.0, 5.0))
+    'mono_fit_implausible: negative scale -2 (is the mono output depth, not inverse depth? see --mono-output)'
+    """
+    if not isinstance(fit, ScaleShiftFit):
+        raise TypeError(f"fit must be a ScaleShiftFit, got {type(fit).__name__}")
+    token = REASON_MONO_FIT_IMPLAUSIBLE
+    if not fit.scale > 0:
+        return f"{token}: negative scale {fit.scale:g} (is the mono output depth, not inverse depth? see --mono-output)"
+    spread = fit.target_spread
+    aligned = fit.scale * fit.prediction_spread
+    if aligned < rules.min_spread_ratio * spread:
+        return (f"{token}: aligned mono spans {aligned:.3g} px, under {rules.min_spread_ratio:g} x the teacher's "
+                f"{spread:.3g} px (scale {fit.scale:.3g} is nearly zero)")
+    limit = rules.residual_floor_px + rules.max_residual_ratio * spread
+    if fit.residual_px > limit:
+        return f"{token}: median residual {fit.residual_px:.3g} px > {limit:.3g} px ({rules.residual_floor_px:g} + {rules.max_residual_ratio:g} x range {spread:.3g} px)"
+    if fit.inlier_fraction < rules.min_inlier_fraction:
+        return f"{token}: inlier fraction {fit.inlier_fraction:.3f} < {rules.min_inlier_fraction:g}"
+    return None
 
 
 def apply_scale_shift(prediction: np.ndarray, fit: ScaleShiftFit) -> np.ndarray:

@@ -2,15 +2,18 @@
 
 One frame goes through, in order:
 
-1. :func:`detect_sky_heuristic` (or a sky model) -> ``sky``;
+1. :func:`detect_sky_heuristic` (or a sky model) -> :class:`SkyOutput`
+   (``sky``, and ``undecided`` pixels the pipeline leaves unlabelled: it sets
+   the teacher disparity to ``NaN`` there before the masks);
 2. :func:`compute_masks` -> :class:`FrameMasks` (teacher-valid,
-   left-right consistent, sky, normal-consistent, mono-known);
+   left-right consistent, sky, normal-consistent, mono-known, sky-undecided);
 3. :func:`frame_fractions` -> :class:`FrameFractions`;
 4. :func:`decide_keep` with :class:`KeepThresholds` -> ``None`` (keep) or one
    reason string whose token before the colon is stable (stats group by
    :func:`reason_token`);
-5. kept frames: :func:`label_disparity` (the label written to ``disp.png``)
-   and :func:`encode_mask_flags` (``mask.png``).
+5. kept frames: :func:`label_disparity` (the label: sky at
+   :func:`sky_disparity`, the stored pair's infinity, or unlabelled when that
+   is unknown) and :func:`encode_mask_flags` (``mask.png``).
 
 All masks are ``bool (H, W)``; disparity follows
 :mod:`stereo_data_engine.conventions` (float32, ``NaN`` unknown).
@@ -23,10 +26,13 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from .conventions import MaskFlag
+from .conventions import RIGS, MaskFlag
 
 __all__ = [
+    "SkyOutput",
     "detect_sky_heuristic",
+    "robust_min_disparity",
+    "sky_disparity",
     "FrameMasks",
     "compute_masks",
     "FrameFractions",
@@ -49,7 +55,9 @@ REASON_TOO_MUCH_SKY = "too_much_sky"
 REASON_LOW_VALID = "low_valid_fraction"
 REASON_LOW_CONSISTENCY = "low_consistency"
 
-_ALL_FLAGS = int(MaskFlag.TEACHER_VALID | MaskFlag.NORMAL_CONSISTENT | MaskFlag.SKY | MaskFlag.LR_CONSISTENT)
+_ALL_FLAGS = int(
+    MaskFlag.TEACHER_VALID | MaskFlag.NORMAL_CONSISTENT | MaskFlag.SKY | MaskFlag.LR_CONSISTENT | MaskFlag.SKY_UNDECIDED
+)
 
 
 # ---------------------------------------------------------------- input checks
@@ -78,63 +86,128 @@ def _check_float_map(name: str, arr: np.ndarray) -> np.ndarray:
 # ---------------------------------------------------------------- sky
 
 
+@dataclass(frozen=True, eq=False)  # arrays: compare fields explicitly
+class SkyOutput:
+    """What a sky backend returns.
+
+    Attributes:
+        sky: ``bool (H, W)``, True for sky (positive evidence).
+        undecided: ``bool (H, W)`` or ``None``: smooth, top-connected,
+            far-or-unmatched pixels the detector cannot tell apart from sky
+            (a grey ceiling, a white wall, overcast sky). They are left
+            unlabelled (``MaskFlag.SKY_UNDECIDED``), never supervised.
+            Model backends have no undecided region (``None``).
+    """
+
+    sky: np.ndarray
+    undecided: np.ndarray | None = None
+
+    @staticmethod
+    def of(out: "SkyOutput | np.ndarray") -> "SkyOutput":
+        """A backend's return value (a bool mask or a :class:`SkyOutput`) as a :class:`SkyOutput`."""
+        return out if isinstance(out, SkyOutput) else SkyOutput(out, None)
+
+
+def _hsv_of_mean(rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """float32 (..., 3) RGB 0-255 -> hue (degrees, [0, 360)), saturation
+    ([0, 1], ``(max - min) / max``) and value (0-255)."""
+    r, g, b = rgb[..., 0], rgb[..., 1], rgb[..., 2]
+    v = rgb.max(axis=-1)
+    c = v - rgb.min(axis=-1)
+    safe = np.where(c > 0, c, np.float32(1.0))
+    hue = np.where(v == r, ((g - b) / safe) % 6.0, np.where(v == g, (b - r) / safe + 2.0, (r - g) / safe + 4.0))
+    hue = np.where(c > 0, hue * np.float32(60.0), np.float32(0.0))
+    sat = np.where(v > 0, c / np.maximum(v, np.float32(1e-6)), np.float32(0.0))
+    return hue.astype(np.float32), sat.astype(np.float32), v.astype(np.float32)
+
+
+def robust_min_disparity(disparity: np.ndarray, percentile: float = 1.0) -> float | None:
+    """The frame's robust minimum disparity: the ``percentile``-th percentile
+    of its finite values (``None`` when it has none). Used as the "far"
+    reference of :func:`detect_sky_heuristic` when the pair's infinity
+    disparity is unknown (converged footage, or shifted by an unknown amount)."""
+    finite = disparity[np.isfinite(disparity)]
+    return float(np.percentile(finite, percentile)) if finite.size else None
+
+
 def detect_sky_heuristic(
     image_rgb: np.ndarray,
     disparity: np.ndarray,
     *,
+    infinity_disparity: float | None = None,
     texture_threshold: float = 3.0,
     max_sky_disparity: float = 1.0,
     min_area_fraction: float = 0.01,
+    min_saturation: float = 0.12,
+    hue_range_deg: tuple[float, float] = (180.0, 260.0),
     cell_px: int = 4,
     max_working_width: int = 1024,
-) -> np.ndarray:
-    """Classical sky detector: smooth, far regions connected to the top border.
+) -> SkyOutput:
+    """Classical sky detector: calls sky only on positive evidence.
 
-    A pixel is sky when all of these hold:
+    Stereo that finds no match is *not* evidence of sky: a flat ceiling, a
+    white wall and overcast sky are all smooth, far-or-unmatched and touch
+    the top border. So the detector first finds those *candidate* regions,
+    then calls sky only the part that also looks like clear sky, and returns
+    the rest as ``undecided`` (left unlabelled by the pipeline).
+
+    Candidates: cells (``cell_px`` squares) that are
 
     - *low texture*: the mean L1 Sobel gradient ``|g_x| + |g_y|`` of the grey
-      image (central-difference scale, grey levels 0-255 per pixel) over its
-      ``cell_px`` cell and the 8 neighbouring cells (about 12x12 px) is below
-      ``texture_threshold``;
-    - *far or unmatched*: the teacher has no disparity there (``NaN``) or a
-      disparity below ``max_sky_disparity`` px, both at the pixel itself and
-      for at least half of its cell;
-    - *connected to the top*: its cell belongs to an 8-connected component of
-      such cells that touches the top image row and covers at least
-      ``min_area_fraction`` of the image.
+      image (central-difference scale, grey levels 0-255 per pixel) over the
+      cell and its 8 neighbours (about 12x12 px) is below
+      ``texture_threshold`` (3.0 accepts sensor noise up to sigma ~4 levels;
+      foliage, ground and buildings are well above);
+    - *far or unmatched* for at least half of their pixels: no teacher
+      disparity (``NaN``) or one within ``max_sky_disparity`` px of the
+      reference: ``infinity_disparity`` when the caller knows the pair's
+      infinity, else the frame's robust minimum
+      (:func:`robust_min_disparity`, 1st percentile), which is right for any
+      convergence or shift but also calls the farthest matched surface "far";
+    - in an 8-connected component that touches the top image row and covers
+      at least ``min_area_fraction`` of the image.
 
-    The gradient is measured at full resolution (fine texture must not be
-    averaged away before it is measured), then averaged per cell; the
-    component analysis runs on the cell grid and the result is upsampled
-    (nearest) and intersected with the per-pixel disparity rule. Near a
-    skyline the texture average is high, so the mask stops a few pixels short
-    of it: the error is on the side of keeping the teacher's label.
+    Sky: candidate cells whose mean colour is clear-sky blue -- hue in
+    ``hue_range_deg`` (cyan to blue-violet), saturation ``(max - min) / max``
+    at least ``min_saturation`` (the cell mean removes camera noise, so a
+    neutral grey scores ~0; pale horizon blue ~0.14, deep blue 0.5+) -- and
+    at least as bright as the median of the frame's non-candidate cells (sky
+    is the light source; a blue-painted wall in shade is not sky), and of
+    those cells only the pixels whose own colour is blue, at half
+    the saturation (a cell straddling a low-contrast edge mixes two colours).
+    Undecided: the rest of the candidate regions. Both are upsampled
+    (nearest) and intersected with the per-pixel far rule; near a skyline the
+    texture average is high, so the masks stop a few pixels short of it.
 
-    Defaults, checked on a synthetic scene with a smooth vertical sky gradient
-    (~0.5 level/px) over random texture (see ``tests/test_masks.py``):
-    ``texture_threshold=3.0`` accepts sensor noise up to sigma ~4 levels
-    (mean L1 Sobel gradient ~0.7 sigma) while foliage, ground and buildings
-    are well above; ``max_sky_disparity=1.0`` px, so a far pixel wrongly called
-    sky (labelled 0) is off by less than one pixel; if the pipeline shifted
-    the pair by ``s`` px to remove negative disparities, pass ``s + 1``;
-    ``min_area_fraction=0.01`` drops small smooth patches touching the top.
-
-    Limitations: a teacher that smears foreground disparity into the sky
-    hides that sky; smooth, far, top-touching non-sky (haze, distant snow)
-    is called sky, at a label error below ``max_sky_disparity``.
+    What it can tell apart: clear blue sky from grey or white smooth
+    surfaces (ceilings, walls, overcast or white sky), from smooth regions
+    that do not touch the top, from textured tops (trees, buildings), and
+    from smooth near surfaces the teacher matched. What it cannot: overcast
+    or hazy sky from a grey ceiling (both undecided: unlabelled, not
+    supervised); a bright, blue, smooth, top-touching surface (a pale-blue
+    ceiling, a blue wall) from sky (called sky); sky the teacher smeared
+    foreground disparity into (missed). For real footage use a segmentation
+    model: ``--sky hf:PATH`` (e.g. SegFormer/Mask2Former trained on ADE20K).
 
     Args:
         image_rgb: ``uint8 (H, W, 3)`` RGB left image.
-        disparity: ``float (H, W)`` teacher disparity, ``NaN`` unknown.
+        disparity: ``float (H, W)`` teacher disparity of the stored pair,
+            ``NaN`` unknown.
+        infinity_disparity: px, the stored pair's disparity at infinity when
+            known (``sky_disparity_px``), else ``None`` (robust minimum).
         texture_threshold: grey levels per pixel (of the working image).
         max_sky_disparity: px, in the disparity's own units.
         min_area_fraction: in ``[0, 1]``, of the whole image.
-        cell_px: cell size of the texture average and the component analysis.
+        min_saturation: in ``[0, 1]``.
+        hue_range_deg: ``(low, high)`` degrees, ``0 <= low < high <= 360``.
+        cell_px: cell size of the texture and colour averages and the
+            component analysis.
         max_working_width: wider images are first resized (area) to this
             width, which bounds the cost on 4K frames.
 
     Returns:
-        ``bool (H, W)``, True for sky.
+        :class:`SkyOutput` with ``sky`` and ``undecided``, disjoint
+        ``bool (H, W)``.
     """
     if not isinstance(image_rgb, np.ndarray) or image_rgb.dtype != np.uint8 or image_rgb.ndim != 3 or image_rgb.shape[2] != 3:
         raise ValueError(
@@ -149,17 +222,24 @@ def detect_sky_heuristic(
         raise ValueError(f"texture_threshold must be > 0, got {texture_threshold}")
     if not np.isfinite(max_sky_disparity):
         raise ValueError(f"max_sky_disparity must be finite, got {max_sky_disparity}")
+    if infinity_disparity is not None and not np.isfinite(infinity_disparity):
+        raise ValueError(f"infinity_disparity must be finite or None, got {infinity_disparity}")
     if not 0.0 <= min_area_fraction <= 1.0:
         raise ValueError(f"min_area_fraction must be in [0, 1], got {min_area_fraction}")
+    if not 0.0 <= min_saturation <= 1.0:
+        raise ValueError(f"min_saturation must be in [0, 1], got {min_saturation}")
+    lo_hue, hi_hue = hue_range_deg
+    if not 0.0 <= lo_hue < hi_hue <= 360.0:
+        raise ValueError(f"hue_range_deg must be (low, high) with 0 <= low < high <= 360, got {hue_range_deg}")
     if cell_px < 1 or max_working_width < 16:
         raise ValueError(f"cell_px must be >= 1 and max_working_width >= 16, got {cell_px}, {max_working_width}")
     if h < 3 or w < 3:
         raise ValueError(f"image must be at least 3x3, got {(h, w)}")
 
-    gray = cv2.cvtColor(np.ascontiguousarray(image_rgb), cv2.COLOR_RGB2GRAY)
+    work = np.ascontiguousarray(image_rgb)
     if w > max_working_width:
-        work_h = max(3, round(h * max_working_width / w))
-        gray = cv2.resize(gray, (max_working_width, work_h), interpolation=cv2.INTER_AREA)
+        work = cv2.resize(work, (max_working_width, max(3, round(h * max_working_width / w))), interpolation=cv2.INTER_AREA)
+    gray = cv2.cvtColor(work, cv2.COLOR_RGB2GRAY)
     work_h, work_w = gray.shape
     # L1 gradient |gx| + |gy| (central-difference scale, grey levels per
     # pixel), stored as uint8 in quarter levels: int16 Sobel and saturating
@@ -174,20 +254,43 @@ def detect_sky_heuristic(
     texture = cv2.blur(texture, (3, 3), borderType=cv2.BORDER_REPLICATE)
     texture *= np.float32(0.25)
 
-    # ~(d >= max) is True for NaN and for small disparities alike.
-    far = ~(disparity >= np.float32(max_sky_disparity))
+    reference = infinity_disparity if infinity_disparity is not None else robust_min_disparity(disparity)
+    # ~(d >= limit) is True for NaN and for far disparities alike.
+    limit = np.float32((reference if reference is not None else 0.0) + max_sky_disparity)
+    far = ~(disparity >= limit)
     far_share = cv2.resize(far.view(np.uint8).astype(np.float32), grid, interpolation=cv2.INTER_AREA)
 
+    min_cells = min_area_fraction * grid[0] * grid[1]
     candidate = ((texture < texture_threshold) & (far_share >= 0.5)).astype(np.uint8)
     count, labels, stats, _ = cv2.connectedComponentsWithStats(candidate, connectivity=8)
     touching = np.unique(labels[0])
     touching = touching[touching != 0]  # label 0 is the background
-    min_cells = min_area_fraction * grid[0] * grid[1]
     keep = np.zeros(count, dtype=bool)
     keep[touching[stats[touching, cv2.CC_STAT_AREA] >= min_cells]] = True
-    sky_cells = keep[labels].view(np.uint8)
-    sky = cv2.resize(sky_cells, (w, h), interpolation=cv2.INTER_NEAREST).view(bool)
-    return sky & far
+    region = keep[labels]
+
+    # Positive evidence: the cell's mean colour (noise averaged away) is blue
+    # and as bright as the rest of the frame.
+    mean_rgb = cv2.resize(work.astype(np.float32), grid, interpolation=cv2.INTER_AREA)
+    hue, sat, val = _hsv_of_mean(mean_rgb)
+    rest = val[~region]
+    bright_enough = val >= (np.float32(np.median(rest)) if rest.size else np.float32(0.0))
+    blue = (hue >= lo_hue) & (hue <= hi_hue) & (sat >= np.float32(min_saturation)) & bright_enough
+    sky_cells = region & blue
+    undecided_cells = region & ~sky_cells
+
+    def up(mask: np.ndarray) -> np.ndarray:
+        return cv2.resize(mask.view(np.uint8), (w, h), interpolation=cv2.INTER_NEAREST).view(bool)
+
+    # Cells straddling a low-contrast edge (sky over a beige wall) mix both
+    # colours: keep only pixels that are themselves sky-coloured (half the
+    # cell saturation: camera noise moves a pixel's saturation by ~0.03).
+    px_hue, px_sat, _ = _hsv_of_mean(work.astype(np.float32))
+    blue_px = (px_hue >= lo_hue) & (px_hue <= hi_hue) & (px_sat >= np.float32(0.5 * min_saturation))
+    region_px = up(region)
+    sky = up(sky_cells) & far & up(blue_px)
+    undecided = region_px & far & ~sky
+    return SkyOutput(sky, undecided)
 
 
 # ---------------------------------------------------------------- masks
@@ -212,6 +315,9 @@ class FrameMasks:
             teacher ran no check has no flag 8 anywhere, which readers must
             take as "not checked" (the metadata names the teacher), not
             "failed".
+        sky_undecided: pixels the sky detector could not tell from sky
+            (:class:`SkyOutput`); never sky, never teacher-valid, so they count
+            as non-sky pixels without a label. ``None`` is stored as all False.
     """
 
     teacher_valid: np.ndarray
@@ -221,6 +327,11 @@ class FrameMasks:
     mono_known: np.ndarray
     normal_check_skipped: bool
     lr_checked: bool = False
+    sky_undecided: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        if self.sky_undecided is None:
+            object.__setattr__(self, "sky_undecided", np.zeros(self.teacher_valid.shape, bool))
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -235,17 +346,18 @@ def compute_masks(
     *,
     threshold_deg: float,
     mono_known: np.ndarray | None = None,
+    sky_undecided: np.ndarray | None = None,
+    plane_deviation_px: np.ndarray | None = None,
+    tolerance_px: float = 0.0,
 ) -> FrameMasks:
     """Build the masks of a frame.
 
-    Typical use::
+    Typical use (what the pipeline does)::
 
-        n_teacher = normals_from_disparity(teacher.disparity, K, sigma)
-        n_mono = normals_from_depth(mono_depth, K, sigma)
-        masks = compute_masks(teacher.disparity, teacher.lr_consistent, sky,
-                              normal_angle_deg(n_teacher, n_mono),
-                              threshold_deg=30.0,
-                              mono_known=np.isfinite(n_mono[..., 0]))
+        planes = compare_local_planes(disparity, aligned_mono, K, window_px=28, exclude=sky)
+        masks = compute_masks(disparity, teacher.lr_consistent, sky, planes.angle_deg,
+                              threshold_deg=30.0, mono_known=np.isfinite(aligned_mono),
+                              plane_deviation_px=planes.deviation_px, tolerance_px=1.0)
 
     Args:
         disparity: ``float (H, W)`` teacher disparity, ``NaN`` unknown.
@@ -256,7 +368,8 @@ def compute_masks(
         normal_angle_deg: ``float (H, W)`` angle between teacher and mono
             normals (``NaN`` where either is unknown), or ``None`` when there
             is no monocular model: the check is skipped.
-        threshold_deg: in ``(0, 180)``; consistent means ``angle < threshold``.
+        threshold_deg: in ``(0, 180)``; consistent means ``angle < threshold``
+            (or, with ``plane_deviation_px``, ``deviation < tolerance_px``).
         mono_known: ``bool (H, W)`` where the mono normal is known, e.g.
             ``np.isfinite(mono_normals[..., 0])``; pass it whenever you have
             it. A ``NaN`` angle alone cannot tell a teacher hole (counts
@@ -268,6 +381,21 @@ def compute_masks(
             the mono normal is assumed known. The inference equals the exact
             mask except at pixels where both normals are unknown (including
             the 1-pixel image border), which it counts against the frame.
+        sky_undecided: ``bool (H, W)`` from :class:`SkyOutput`, or ``None``:
+            never teacher-valid (the pipeline also sets the disparity to
+            ``NaN`` there) and never sky (sky wins where both are set).
+        plane_deviation_px: optional ``float (H, W)``
+            (:attr:`stereo_data_engine.normals.PlaneComparison.deviation_px`):
+            how far the teacher's and the mono's local planes tilt apart across
+            the window, in disparity px, ``NaN`` where unknown. Where it is
+            below ``tolerance_px`` the pixel is consistent whatever the angle:
+            on far surfaces a disparity noise of a fraction of a pixel swings
+            the normal by tens of degrees, yet the label is right to that
+            fraction of a pixel.
+        tolerance_px: ``>= 0``, used with ``plane_deviation_px`` only.
+
+    Consistent pixels are always teacher-valid, not sky and not undecided;
+    a pixel where either normal (or plane) is unknown is not consistent.
 
     Returns:
         :class:`FrameMasks`.
@@ -277,17 +405,18 @@ def compute_masks(
     if not 0.0 < threshold_deg < 180.0:
         raise ValueError(f"threshold_deg must be in (0, 180), got {threshold_deg}")
     teacher_valid = np.isfinite(disparity) & (disparity > 0)
+    sky = np.zeros(shape, bool) if sky is None else _check_mask("sky", sky, shape).copy()
+    undecided = np.zeros(shape, bool) if sky_undecided is None else _check_mask("sky_undecided", sky_undecided, shape) & ~sky
+    teacher_valid &= ~undecided  # undecided pixels are left unlabelled
 
     if lr_consistent is None:
         lr, lr_checked = teacher_valid.copy(), False
     else:
         lr, lr_checked = _check_mask("lr_consistent", lr_consistent, shape) & teacher_valid, True
 
-    sky = np.zeros(shape, bool) if sky is None else _check_mask("sky", sky, shape).copy()
-
     if normal_angle_deg is None:
-        if mono_known is not None:
-            raise ValueError("mono_known given without normal_angle_deg; pass both or neither")
+        if mono_known is not None or plane_deviation_px is not None:
+            raise ValueError("mono_known or plane_deviation_px given without normal_angle_deg; pass both or neither")
         skipped = True
         consistent = np.zeros(shape, bool)
         known = np.zeros(shape, bool)
@@ -300,7 +429,15 @@ def compute_masks(
         else:
             known = _check_mask("mono_known", mono_known, shape).copy()
         skipped = False
-        consistent = (angle < threshold_deg) & ~sky & teacher_valid  # NaN < x is False
+        agree = angle < threshold_deg  # NaN < x is False
+        if plane_deviation_px is not None:
+            if not (np.isfinite(tolerance_px) and tolerance_px >= 0):
+                raise ValueError(f"tolerance_px must be a finite number >= 0, got {tolerance_px}")
+            deviation = _check_float_map("plane_deviation_px", plane_deviation_px)
+            if deviation.shape != shape:
+                raise ValueError(f"plane_deviation_px must have shape {shape}, got {deviation.shape}")
+            agree |= deviation < tolerance_px
+        consistent = agree & ~sky & teacher_valid
     return FrameMasks(
         teacher_valid=teacher_valid,
         lr_consistent=lr,
@@ -309,6 +446,7 @@ def compute_masks(
         mono_known=known,
         normal_check_skipped=skipped,
         lr_checked=lr_checked,
+        sky_undecided=undecided,
     )
 
 
@@ -330,16 +468,18 @@ class FrameFractions:
         valid_fraction: ``|teacher_valid & ~sky| / |~sky|``; 0.0 if no
             non-sky pixel.
         sky_fraction: ``|sky| / (H * W)``.
-        consistent_fraction: ``|normal_consistent & ~sky & mono_known| /
-            |~sky & mono_known|``: pixels where the teacher has no label count
-            as not consistent, pixels where the mono model has none are left
-            out. 0.0 if the denominator is empty; ``None`` when the normal
-            check was skipped.
+        consistent_fraction: ``|normal_consistent & ~sky| / |~sky|``: every
+            non-sky pixel the check could not judge counts against the frame
+            -- teacher holes, sky-undecided pixels, mono holes, aligned mono
+            inverse depth ``<= 0``, unknown local planes -- so a frame cannot
+            pass by having little that is judged. 0.0 if no non-sky pixel;
+            ``None`` when the normal check was skipped.
         lr_consistent_fraction: ``|lr_consistent & ~sky| / |~sky|``; 0.0 if no
             non-sky pixel; ``None`` when the teacher ran no left-right check.
         num_pixels: ``H * W``.
         num_non_sky: ``|~sky|``.
-        num_checked: ``|~sky & mono_known|`` (0 when skipped).
+        num_checked: ``|~sky & mono_known|`` (0 when skipped): non-sky
+            pixels with a mono value, for diagnostics only.
     """
 
     valid_fraction: float
@@ -368,9 +508,8 @@ def frame_fractions(masks: FrameMasks) -> FrameFractions:
     if masks.normal_check_skipped:
         consistent, num_checked = None, 0
     else:
-        checked = non_sky & masks.mono_known
-        num_checked = int(np.count_nonzero(checked))
-        consistent = _ratio(int(np.count_nonzero(masks.normal_consistent & checked)), num_checked)
+        num_checked = int(np.count_nonzero(non_sky & masks.mono_known))
+        consistent = _ratio(int(np.count_nonzero(masks.normal_consistent & non_sky)), num_non_sky)
     return FrameFractions(
         valid_fraction=valid,
         sky_fraction=_ratio(num_pixels - num_non_sky, num_pixels),
@@ -423,7 +562,12 @@ def decide_keep(fractions: FrameFractions, thresholds: KeepThresholds = KeepThre
     - ``too_much_sky``: ``sky_fraction > max_sky``;
     - ``low_valid_fraction``: ``valid_fraction < min_valid``;
     - ``low_consistency``: ``consistent_fraction < min_consistent`` (not
-      applied when the normal check was skipped).
+      applied when the normal check was skipped); the fraction is over all
+      non-sky pixels, so pixels nobody could judge count against it.
+
+    Frames whose monocular fit failed or is implausible never get here: the
+    pipeline rejects them first as ``mono_fit_failed`` /
+    ``mono_fit_implausible`` (:func:`stereo_data_engine.align.fit_problem`).
 
     Example:
         >>> f = FrameFractions(0.9, 0.1, 0.42, None, 100, 90, 90)
@@ -462,9 +606,11 @@ def encode_mask_flags(masks: FrameMasks, lr_checked: bool | None = None) -> np.n
     """``mask.png`` content: ``uint8 (H, W)`` OR of :class:`MaskFlag` bits.
 
     Bits: 1 teacher-valid, 2 normal-consistent, 4 sky, 8 left-right
-    consistent. The bits are the raw masks: a sky pixel may carry bit 1 (the
-    teacher produced a value there), but its label in ``disp.png`` is 0
-    (see :func:`label_disparity`); bit 4 takes precedence.
+    consistent, 16 sky-undecided (never labelled, never supervised). The bits
+    are the raw masks: a sky pixel may carry bit 1 (the teacher produced a
+    value there), but ``disp.png`` holds 0 there and its label is the
+    sample's ``sky_disparity_px`` (see :func:`label_disparity`); bit 4 takes
+    precedence.
 
     Args:
         masks: :class:`FrameMasks`.
@@ -485,6 +631,7 @@ def encode_mask_flags(masks: FrameMasks, lr_checked: bool | None = None) -> np.n
     code |= masks.sky.view(np.uint8) << np.uint8(2)
     if lr_checked:
         code |= masks.lr_consistent.view(np.uint8) << np.uint8(3)
+    code |= masks.sky_undecided.view(np.uint8) << np.uint8(4)
     return code
 
 
@@ -495,11 +642,11 @@ def decode_mask_flags(code: np.ndarray) -> dict[str, np.ndarray]:
         code: ``uint8 (H, W)`` from ``mask.png``.
 
     Returns:
-        ``{"teacher_valid", "normal_consistent", "sky", "lr_consistent"}`` ->
-        ``bool (H, W)``.
+        ``{"teacher_valid", "normal_consistent", "sky", "lr_consistent",
+        "sky_undecided"}`` -> ``bool (H, W)``.
 
     Raises:
-        ValueError: wrong dtype/shape or bits other than the four flags (e.g.
+        ValueError: wrong dtype/shape or bits other than the five flags (e.g.
             a 0/255 mask written by another tool).
     """
     if not isinstance(code, np.ndarray) or code.dtype != np.uint8 or code.ndim != 2:
@@ -515,20 +662,49 @@ def decode_mask_flags(code: np.ndarray) -> dict[str, np.ndarray]:
         "normal_consistent": (code & MaskFlag.NORMAL_CONSISTENT) != 0,
         "sky": (code & MaskFlag.SKY) != 0,
         "lr_consistent": (code & MaskFlag.LR_CONSISTENT) != 0,
+        "sky_undecided": (code & MaskFlag.SKY_UNDECIDED) != 0,
     }
 
 
-def label_disparity(disparity: np.ndarray, masks: FrameMasks) -> np.ndarray:
+def sky_disparity(*, calibrated: bool, rig: str, shift_px: int) -> float | None:
+    """The disparity of infinity (and so of sky) in the *stored* pair, px, or
+    ``None`` when it is unknown.
+
+    Known only for a calibrated rig (rectified with zero disparity at
+    infinity, ``cv2.CALIB_ZERO_DISPARITY``; parallel by construction, so
+    ``rig`` is not consulted) or footage declared ``rig="parallel"``: there
+    infinity is at 0 in the filmed pair, and at ``shift_px`` in the stored
+    pair when the engine shifted the right view (stored ``d = d_true +
+    shift``). For ``"unknown"`` and ``"converged"`` footage infinity sits at an
+    unknown offset: sky is flagged but not supervised.
+
+    >>> sky_disparity(calibrated=False, rig="parallel", shift_px=3)
+    3.0
+    >>> sky_disparity(calibrated=False, rig="converged", shift_px=3) is None
+    True
+    """
+    if rig not in RIGS:
+        raise ValueError(f"rig must be one of {', '.join(RIGS)}, got {rig!r}")
+    if shift_px < 0:
+        raise ValueError(f"shift_px must be >= 0, got {shift_px}")
+    return float(shift_px) if calibrated or rig == "parallel" else None
+
+
+def label_disparity(disparity: np.ndarray, masks: FrameMasks, *, sky_disparity_px: float | None) -> np.ndarray:
     """The disparity label of a kept frame.
 
-    The teacher's disparity where it is valid, 0 at sky (the paper supervises
-    sky as zero disparity; sky overrides the teacher), ``NaN`` elsewhere.
-    Encoded to ``disp.png`` both 0 and ``NaN`` become code 0; the sky bit
-    of ``mask.png`` tells them apart.
+    The teacher's disparity where it is valid; at sky (which overrides the
+    teacher) the stored pair's infinity disparity ``sky_disparity_px`` (see
+    :func:`sky_disparity`; the paper supervises sky as zero disparity of a
+    parallel pair), or ``NaN`` when that is unknown; ``NaN`` elsewhere,
+    sky-undecided pixels included. ``disp.png`` stores 0 at sky whatever the
+    value (encode ``np.where(masks.sky, nan, label)``): readers take the
+    value from the sample's ``sky_disparity_px`` and the sky bit.
 
     Args:
         disparity: ``float (H, W)`` teacher disparity.
         masks: the frame's :class:`FrameMasks`.
+        sky_disparity_px: px, finite and ``>= 0``, or ``None`` (unknown).
 
     Returns:
         ``float32 (H, W)``.
@@ -538,6 +714,8 @@ def label_disparity(disparity: np.ndarray, masks: FrameMasks) -> np.ndarray:
         raise TypeError(f"masks must be FrameMasks, got {type(masks).__name__}")
     if disparity.shape != masks.shape:
         raise ValueError(f"disparity shape {disparity.shape} does not match the masks' {masks.shape}")
+    if sky_disparity_px is not None and not (np.isfinite(sky_disparity_px) and sky_disparity_px >= 0):
+        raise ValueError(f"sky_disparity_px must be finite and >= 0 or None, got {sky_disparity_px}")
     label = np.where(masks.teacher_valid, disparity, np.nan).astype(np.float32, copy=False)
-    label[masks.sky] = 0.0
+    label[masks.sky] = np.nan if sky_disparity_px is None else np.float32(sky_disparity_px)
     return label

@@ -52,6 +52,8 @@ interior of a smooth surface our normals equal the negation of kornia's.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import cv2
 import numpy as np
 
@@ -61,6 +63,10 @@ __all__ = [
     "normals_from_depth",
     "normals_from_disparity",
     "normal_angle_deg",
+    "plane_grid",
+    "PlaneComparison",
+    "compare_local_planes",
+    "local_plane_normals",
 ]
 
 # cv2.Sobel(ksize=3) sums to 8x the central-difference derivative.
@@ -336,3 +342,266 @@ def _normals_from_inverse_depth(inv: np.ndarray, valid: np.ndarray, K: np.ndarra
     np.multiply(ny, scale, out=normals[..., 1])
     np.multiply(nz, scale, out=normals[..., 2])
     return normals
+
+
+# ---------------------------------------------------------------- local plane fits
+
+# A cell's window must hold at least this share of supported pixels, and
+# their spread must not be degenerate (a line of pixels fixes no plane):
+# 4 det(C) / tr(C)^2 of the positions' covariance C, 1 for an isotropic
+# spread, 0 for a line.
+_MIN_SUPPORT = 0.25
+_MIN_ISOTROPY = 0.2
+
+
+def plane_grid(window_px: int) -> tuple[int, int]:
+    """``(cell_px, radius_cells)`` of the local plane fit for a requested
+    window: cells of ``round(window_px / 7)`` px (at least 1) and the window
+    rounded to an odd number ``2 * radius_cells + 1`` of cells. The effective
+    window is ``cell_px * (2 * radius_cells + 1)`` px (28 -> 4 px cells, 7x7
+    cells, 28 px).
+
+    >>> plane_grid(28), plane_grid(5)
+    ((4, 3), (1, 2))
+    """
+    window = int(window_px)
+    if window != window_px or window < 3:
+        raise ValueError(f"window_px must be an integer >= 3, got {window_px}")
+    cell = max(1, round(window / 7))
+    radius = max(1, round((window / cell - 1) / 2))
+    return cell, radius
+
+
+@dataclass(frozen=True, eq=False)  # arrays: compare fields explicitly
+class PlaneComparison:
+    """Teacher and mono local planes compared, per pixel (full resolution).
+
+    Attributes:
+        angle_deg: ``float32 (H, W)`` angle between the two planes' normals,
+            ``NaN`` where the plane of the pixel's cell is unknown.
+        deviation_px: ``float32 (H, W)`` how far apart the two planes tilt
+            over the window: ``R * |grad d_teacher - grad d_mono|`` with ``R``
+            half the effective window, in disparity px; ``NaN`` where unknown.
+        known: ``bool (H, W)``, both planes known (same support for both).
+        cell_px, window_px: the fit's grid (see :func:`plane_grid`).
+    """
+
+    angle_deg: np.ndarray
+    deviation_px: np.ndarray
+    known: np.ndarray
+    cell_px: int
+    window_px: int
+
+
+def compare_local_planes(
+    disparity: np.ndarray,
+    mono_disparity: np.ndarray,
+    K: np.ndarray,
+    *,
+    window_px: int,
+    exclude: np.ndarray | None = None,
+) -> PlaneComparison:
+    """Fit a plane to the teacher disparity and one to the aligned mono
+    disparity around every cell, over the same pixels, and compare them.
+
+    Why local plane fits: a 3x3 Sobel derivative of SGBM's disparity sees its
+    1/16 px steps and its spatially correlated matching noise (~0.3-0.4 px,
+    correlated over ~10 px), so per-pixel normals of correct labels disagree
+    with an exact mono by tens of degrees. A weighted least-squares plane
+    ``d ~ a + b (u - u0) + c (v - v0)`` over a window is exact on planes (both
+    maps are inverse depths, affine on planes), averages the noise, and ignores
+    holes instead of blurring them in (normalised convolution of first order).
+    Both maps are fitted on the same support (``teacher valid & mono valid &
+    ~exclude``), so a window straddling an occlusion edge mixes the same
+    surfaces in both fits and only a real disagreement of shape remains.
+
+    How (cheap: ~2 full-resolution passes per map): pixels are pooled into
+    ``cell_px`` cells (count, centroid and mean value of the supported pixels;
+    the mean of an affine function is its value at the centroid, so planes
+    stay exact); per cell, the box sums of the cells' moments over the window
+    give the plane in closed form (float64, centred); normals follow from the
+    plane as in :func:`normals_from_disparity` (``-K^T q`` with ``q`` the
+    relative gradient of the inverse depth). The result is constant per cell.
+
+    Args:
+        disparity: ``float (H, W)`` teacher disparity, ``NaN``/``<= 0`` unknown.
+        mono_disparity: ``float (H, W)`` mono inverse depth in the same units
+            (aligned by :func:`stereo_data_engine.align.fit_scale_shift`),
+            ``NaN``/``<= 0`` unknown.
+        K: ``(3, 3)`` intrinsics of the image.
+        window_px: window side in px (see :func:`plane_grid`).
+        exclude: optional ``bool (H, W)`` left out of both fits (sky).
+
+    Returns:
+        :class:`PlaneComparison`. A cell is unknown when under 25% of its
+        window is supported, the supported pixels are nearly collinear, or a
+        fitted value is ``<= 0``.
+    """
+    d = _check_map("disparity", disparity, min_size=3)
+    m = _check_map("mono_disparity", mono_disparity, min_size=3)
+    if d.shape != m.shape:
+        raise ValueError(f"disparity {d.shape} and mono_disparity {m.shape} differ in shape")
+    K = _check_intrinsics(K)
+    cell, radius = plane_grid(window_px)
+    support = np.isfinite(d) & (d > 0) & np.isfinite(m) & (m > 0)
+    if exclude is not None:
+        if not isinstance(exclude, np.ndarray) or exclude.dtype != bool or exclude.shape != d.shape:
+            raise ValueError(f"exclude must be a bool array of shape {d.shape}")
+        support &= ~exclude
+    grid = _PlaneGrid(support, cell, radius)
+    pt = grid.fit(d)
+    pm = grid.fit(m)
+    known = grid.ok & (pt[0] > 0) & (pm[0] > 0)
+    nt = grid.normals(*pt, K)
+    nm = grid.normals(*pm, K)
+    dot = np.einsum("ijk,ijk->ij", nt, nm)
+    np.clip(dot, -1.0, 1.0, out=dot)
+    angle = np.degrees(np.arccos(dot)).astype(np.float32)
+    half = 0.5 * cell * (2 * radius + 1)
+    deviation = (half * np.hypot(pt[1] - pm[1], pt[2] - pm[2])).astype(np.float32)
+    angle[~known] = np.nan
+    deviation[~known] = np.nan
+    h, w = d.shape
+    return PlaneComparison(
+        angle_deg=grid.upsample(angle, h, w),
+        deviation_px=grid.upsample(deviation, h, w),
+        known=grid.upsample(known.view(np.uint8), h, w).view(bool),
+        cell_px=cell,
+        window_px=cell * (2 * radius + 1),
+    )
+
+
+def local_plane_normals(inverse_depth: np.ndarray, K: np.ndarray, *, window_px: int) -> np.ndarray:
+    """Normals of local plane fits of an inverse depth (or disparity), the
+    teacher side of :func:`compare_local_planes` on its own support.
+
+    Args:
+        inverse_depth: ``(H, W)`` inverse depth or disparity, ``NaN``/``<= 0``
+            unknown.
+        K: ``(3, 3)`` intrinsics.
+        window_px: see :func:`plane_grid`.
+
+    Returns:
+        ``float32 (H, W, 3)`` camera-facing unit normals, constant per cell,
+        ``NaN`` where the cell's plane is unknown.
+    """
+    d = _check_map("inverse_depth", inverse_depth, min_size=3)
+    K = _check_intrinsics(K)
+    cell, radius = plane_grid(window_px)
+    grid = _PlaneGrid(np.isfinite(d) & (d > 0), cell, radius)
+    planes = grid.fit(d)
+    n = grid.normals(*planes, K)
+    n[~(grid.ok & (planes[0] > 0))] = np.nan
+    h, w = d.shape
+    return grid.upsample(n, h, w)
+
+
+class _PlaneGrid:
+    """Cell moments of one support mask; :meth:`fit` fits planes of any map
+    on it. Coordinates are full-resolution pixels, float64 throughout the
+    (small) cell grid."""
+
+    def __init__(self, support: np.ndarray, cell: int, radius: int) -> None:
+        h, w = support.shape
+        self.cell, self.radius = cell, radius
+        self.hc, self.wc = -(-h // cell), -(-w // cell)
+        self.support = support
+        weight = support.astype(np.float32)
+        off = np.arange(cell, dtype=np.float32) - np.float32((cell - 1) / 2)  # pixel offset from its cell centre
+        ox = np.tile(off, self.wc)[:w][None, :]
+        oy = np.tile(off, self.hc)[:h][:, None]
+        count = self._pool(weight)  # supported pixels per cell
+        with np.errstate(invalid="ignore", divide="ignore"):
+            inv_count = np.where(count > 0, 1.0 / count, 0.0)
+        self.count = count
+        self.inv_count = inv_count
+        self.xc = (np.arange(self.wc) * cell + (cell - 1) / 2)[None, :]  # cell centres
+        self.yc = (np.arange(self.hc) * cell + (cell - 1) / 2)[:, None]
+        x = self.xc + self._pool(weight * ox) * inv_count  # centroid of the supported pixels
+        y = self.yc + self._pool(weight * oy) * inv_count
+        # Window sums, positions relative to each window's centre cell
+        # (small numbers: no cancellation): sum_i n_i (x_i - x0)^k ...
+        x_rel, y_rel = x - self.xc, y - self.yc  # centroid offsets inside the cell
+        self.k = 2 * radius + 1
+        box = self._box
+        # sum n (x_i - x0) = sum n x_rel + sum n (xc_i - x0): the second term
+        # is a ramp filter of n, done with a separable kernel.
+        ramp = (np.arange(self.k, dtype=np.float64) - radius) * cell
+        ones = np.ones(self.k)
+        sep = lambda a, kx, ky: cv2.sepFilter2D(a, cv2.CV_64F, kx, ky, borderType=cv2.BORDER_CONSTANT)  # noqa: E731
+        n = count
+        self._sep, self._ramp, self._ones = sep, ramp, ones
+        self.nx_rel, self.ny_rel = n * x_rel, n * y_rel
+        self.S = box(n)
+        self.Sx = box(self.nx_rel) + sep(n, ramp, ones)
+        self.Sy = box(self.ny_rel) + sep(n, ones, ramp)
+        self.Sxx = (box(self.nx_rel * x_rel) + 2 * sep(self.nx_rel, ramp, ones) + sep(n, ramp * ramp, ones))
+        self.Syy = (box(self.ny_rel * y_rel) + 2 * sep(self.ny_rel, ones, ramp) + sep(n, ones, ramp * ramp))
+        self.Sxy = (box(self.nx_rel * y_rel) + sep(self.nx_rel, ones, ramp) + sep(self.ny_rel, ramp, ones)
+                    + sep(n, ramp, ramp))
+        with np.errstate(invalid="ignore", divide="ignore"):
+            inv_s = np.where(self.S > 0, 1.0 / self.S, 0.0)
+            self.mx, self.my = self.Sx * inv_s, self.Sy * inv_s
+            cxx = self.Sxx * inv_s - self.mx**2
+            cyy = self.Syy * inv_s - self.my**2
+            cxy = self.Sxy * inv_s - self.mx * self.my
+            det = cxx * cyy - cxy * cxy
+            iso = 4.0 * det / np.maximum((cxx + cyy) ** 2, 1e-300)
+        self.inv_s, self.cxx, self.cyy, self.cxy = inv_s, cxx, cyy, cxy
+        self.inv_det = np.where(det > 0, 1.0 / np.where(det > 0, det, 1.0), 0.0)
+        full = float(self.k * cell) ** 2
+        self.ok = (self.S >= _MIN_SUPPORT * full) & (iso >= _MIN_ISOTROPY) & (count > 0)
+
+    def _pool(self, a: np.ndarray) -> np.ndarray:
+        """float64 (hc, wc) per-cell sums of a float32 (H, W) map."""
+        h, w = a.shape
+        H, W = self.hc * self.cell, self.wc * self.cell
+        if (H, W) != (h, w):
+            a = cv2.copyMakeBorder(a, 0, H - h, 0, W - w, cv2.BORDER_CONSTANT, value=0)
+        if self.cell == 1:
+            return a.astype(np.float64)
+        mean = cv2.resize(a, (self.wc, self.hc), interpolation=cv2.INTER_AREA)  # exact block means
+        return mean.astype(np.float64) * float(self.cell * self.cell)
+
+    def _box(self, a: np.ndarray) -> np.ndarray:
+        return cv2.boxFilter(a, cv2.CV_64F, (self.k, self.k), normalize=False, borderType=cv2.BORDER_CONSTANT)
+
+    def fit(self, values: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Planes of ``values`` on the support: ``(a, b, c)`` float64
+        ``(hc, wc)``: value at the cell centre and gradients per px."""
+        vals = np.where(self.support, values, np.float32(0)).astype(np.float32, copy=False)
+        nv = self._pool(vals)  # sum of values per cell = n_i * mean_i
+        box, sep, ramp, ones = self._box, self._sep, self._ramp, self._ones
+        Sd = box(nv)
+        dmean = nv * self.inv_count
+        Sxd = box(self.nx_rel * dmean) + sep(nv, ramp, ones)
+        Syd = box(self.ny_rel * dmean) + sep(nv, ones, ramp)
+        md = Sd * self.inv_s
+        cxd = Sxd * self.inv_s - self.mx * md
+        cyd = Syd * self.inv_s - self.my * md
+        b = (self.cyy * cxd - self.cxy * cyd) * self.inv_det
+        c = (self.cxx * cyd - self.cxy * cxd) * self.inv_det
+        a = md - b * self.mx - c * self.my  # at the window centre (x - x0 = 0)
+        return a, b, c
+
+    def normals(self, a: np.ndarray, b: np.ndarray, c: np.ndarray, K: np.ndarray) -> np.ndarray:
+        """float32 (hc, wc, 3) camera-facing unit normals of the planes (see
+        the module docstring: ``-K^T q`` with ``q`` the relative gradient)."""
+        with np.errstate(invalid="ignore", divide="ignore"):
+            inv_a = np.where(a > 0, 1.0 / np.where(a > 0, a, 1.0), np.nan)
+        gu, gv = b * inv_a, c * inv_a
+        fx, skew, cx = K[0]
+        fy, cy = K[1, 1], K[1, 2]
+        n = np.empty((self.hc, self.wc, 3), dtype=np.float64)
+        n[..., 0] = -fx * gu
+        n[..., 1] = -fy * gv - skew * gu
+        n[..., 2] = gu * (self.xc - cx) + gv * (self.yc - cy) - 1.0
+        n /= np.linalg.norm(n, axis=-1, keepdims=True)
+        return n.astype(np.float32)
+
+    def upsample(self, a: np.ndarray, h: int, w: int) -> np.ndarray:
+        """Each pixel gets its cell's value."""
+        if self.cell == 1:
+            return np.ascontiguousarray(a[:h, :w])
+        out = cv2.resize(a, (self.wc * self.cell, self.hc * self.cell), interpolation=cv2.INTER_NEAREST)
+        return np.ascontiguousarray(out[:h, :w])

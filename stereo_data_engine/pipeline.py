@@ -24,7 +24,7 @@ from typing import Callable, Mapping
 import numpy as np
 
 from . import normals as nrm
-from .align import apply_scale_shift, fit_scale_shift
+from .align import REASON_MONO_FIT_FAILED, apply_scale_shift, fit_problem, fit_scale_shift
 from .backends import Backends, BackendError, FrameRef, MonoOutput, TeacherOutput
 from .config import CurateConfig
 from .conventions import SCHEMA_VERSION, FrameStatus, encode_disparity, intrinsics_from_fov, sample_key
@@ -287,7 +287,7 @@ def finish_frame(p: PendingFrame, cfg: CurateConfig, identities: dict) -> FrameR
     if p.result is not None:
         return p.result
     disparity, sky, K, row = p.disparity, p.sky, p.K, p.row
-    angle = mono_known = None
+    angle = mono_known = deviation = None
     # Normals use the disparity of the stored pair. For shifted (converged)
     # footage the parallel-rig disparity is that plus an unknown constant, so
     # shape is judged up to that offset (see README, --negative-disparity).
@@ -296,21 +296,28 @@ def finish_frame(p: PendingFrame, cfg: CurateConfig, identities: dict) -> FrameR
         if not np.isfinite(values).any():
             return p.close(FrameStatus.ERROR, "mono_no_output: the monocular model returned no finite positive value")
         with _Timer(p.timings, "normals"):
-            if p.mono.kind == "inverse":
-                try:
-                    fit = fit_scale_shift(values, disparity, valid=np.isfinite(disparity) & ~sky)
-                except ValueError as exc:
-                    return p.close(FrameStatus.REJECTED, f"mono_fit_failed: {exc}")
-                row.update(mono_fit_scale=fit.scale, mono_fit_shift=fit.shift, mono_fit_residual_px=fit.residual_px)
-                mono_normals = nrm.normals_from_disparity(apply_scale_shift(values, fit), K, cfg.normal_smoothing)
-            else:
-                mono_normals = nrm.normals_from_depth(values, K, cfg.normal_smoothing)
-            teacher_normals = nrm.normals_from_disparity(disparity, K, cfg.normal_smoothing)
-            angle = nrm.normal_angle_deg(teacher_normals, mono_normals)
-            mono_known = np.isfinite(mono_normals[..., 0])
+            # Both kinds become an inverse depth aligned to the disparity: a
+            # metric depth's inverse is proportional to the parallel-rig
+            # disparity (the fitted scale is f * B), and the shift absorbs
+            # the stored pair's offset; one fit, one set of plausibility rules.
+            inverse = values if p.mono.kind == "inverse" else np.divide(np.float32(1.0), values)
+            try:
+                fit = fit_scale_shift(inverse, disparity, valid=np.isfinite(disparity) & ~sky)
+            except ValueError as exc:
+                return p.close(FrameStatus.REJECTED, f"{REASON_MONO_FIT_FAILED}: {exc}")
+            row.update(mono_fit_scale=fit.scale, mono_fit_shift=fit.shift, mono_fit_residual_px=fit.residual_px,
+                       mono_fit_inlier_fraction=fit.inlier_fraction)
+            problem = fit_problem(fit)
+            if problem is not None:
+                return p.close(FrameStatus.REJECTED, problem)
+            aligned = apply_scale_shift(inverse, fit)  # <= 0 where the fit puts a pixel beyond infinity: unknown
+            planes = nrm.compare_local_planes(disparity, aligned, K, window_px=cfg.normal_window_px, exclude=sky)
+            angle, deviation = planes.angle_deg, planes.deviation_px
+            mono_known = np.isfinite(aligned) & (aligned > 0)
 
     masks = compute_masks(disparity, p.teacher.lr_consistent, sky, angle, threshold_deg=cfg.normal_threshold_deg,
-                          mono_known=mono_known, sky_undecided=p.sky_undecided)
+                          mono_known=mono_known, sky_undecided=p.sky_undecided,
+                          plane_deviation_px=deviation, tolerance_px=cfg.normal_tolerance_px)
     fr = frame_fractions(masks)
     label = label_disparity(disparity, masks, sky_disparity_px=p.sky_disparity_px)
     labelled = label[np.isfinite(label) & (label > 0) & ~masks.sky]
@@ -354,6 +361,8 @@ def finish_frame(p: PendingFrame, cfg: CurateConfig, identities: dict) -> FrameR
         **identities,
         "normal_check": normal_check,
         "normal_threshold_deg": cfg.normal_threshold_deg,
+        "normal_window_px": cfg.normal_window_px,
+        "normal_tolerance_px": cfg.normal_tolerance_px,
         "vertical_error_px": p.vertical_error_px,
         "valid_fraction": fr.valid_fraction,
         "sky_fraction": fr.sky_fraction,

@@ -23,7 +23,11 @@ from stereo_data_engine.masks import (
     frame_fractions,
     label_disparity,
     reason_token,
+    sky_disparity,
+    SkyOutput,
 )
+from scenes_sky import default_teacher_disparity, iou, outdoor_scene
+from scenes_texture import textured_room
 
 H, W = 4, 5
 
@@ -153,7 +157,8 @@ def test_inferred_mono_known_matches_exact_where_teacher_normal_is_known():
     assert np.all(inferred.mono_known[~teacher_known])  # both unknown -> counted against the frame
     assert not inferred.mono_known[12, 25]  # a pure mono hole is recognised
     assert np.array_equal(inferred.normal_consistent, exact.normal_consistent)
-    assert frame_fractions(inferred).consistent_fraction < frame_fractions(exact).consistent_fraction
+    # mono_known is diagnostic only: every unjudged pixel counts against the frame either way.
+    assert frame_fractions(inferred).consistent_fraction == frame_fractions(exact).consistent_fraction
 
 
 # ---------------------------------------------------------------- fractions
@@ -173,7 +178,7 @@ def test_fraction_definitions():
     # Teacher holes (0,0), (0,1), (0,2) are in the denominator and not consistent;
     # the mono hole (2,0) is out of it.
     assert checked[0, 0] and not checked[2, 0]
-    assert f.consistent_fraction == pytest.approx((m.normal_consistent & checked).sum() / checked.sum())
+    assert f.consistent_fraction == pytest.approx((m.normal_consistent & non_sky).sum() / non_sky.sum())
     assert f.lr_consistent_fraction == pytest.approx((m.lr_consistent & non_sky).sum() / non_sky.sum())
 
 
@@ -252,7 +257,7 @@ def test_flags_round_trip():
     )
     assert np.array_equal(code, expected)
     decoded = decode_mask_flags(code)
-    assert set(decoded) == {"teacher_valid", "normal_consistent", "sky", "lr_consistent"}
+    assert set(decoded) == {"teacher_valid", "normal_consistent", "sky", "lr_consistent", "sky_undecided"}
     for name, arr in decoded.items():
         assert np.array_equal(arr, getattr(m, name)), name
     # Through a PNG, as mask.png.
@@ -270,103 +275,192 @@ def test_decode_rejects_foreign_masks():
         decode_mask_flags(np.zeros((2, 2), np.uint16))
 
 
-def test_label_disparity():
+def test_label_disparity_puts_sky_at_the_known_infinity_or_leaves_it_unlabelled():
     disparity, lr, sky, angle, mono_known = _frame()
     m = compute_masks(disparity, lr, sky, angle, threshold_deg=30.0, mono_known=mono_known)
-    label = label_disparity(disparity, m)
-    assert label.dtype == np.float32
-    assert np.all(label[sky] == 0.0)
-    assert np.all(np.isnan(label[~m.teacher_valid & ~sky]))
     keep = m.teacher_valid & ~sky
-    assert np.array_equal(label[keep], disparity[keep])
-    # disp.png: sky and holes both encode as 0 ("no label or sky").
-    decoded = decode_disparity(encode_disparity(label))
+    for value in (0.0, 7.0):  # parallel rig; parallel rig whose right view was shifted by 7 px
+        label = label_disparity(disparity, m, sky_disparity_px=value)
+        assert label.dtype == np.float32
+        assert np.all(label[sky] == value)  # sky overrides the teacher's 10 px there
+        assert np.all(np.isnan(label[~m.teacher_valid & ~sky]))
+        assert np.array_equal(label[keep], disparity[keep])
+    unknown = label_disparity(disparity, m, sky_disparity_px=None)  # converged / unknown rig
+    assert np.all(np.isnan(unknown[sky])) and np.array_equal(unknown[keep], disparity[keep])
+    # disp.png: holes encode as 0 ("no label").
+    decoded = decode_disparity(encode_disparity(unknown))
     assert np.all(np.isnan(decoded[sky | ~m.teacher_valid]))
     with pytest.raises(ValueError, match="does not match"):
-        label_disparity(disparity[:, :-1], m)
+        label_disparity(disparity[:, :-1], m, sky_disparity_px=0.0)
+    with pytest.raises(ValueError, match="sky_disparity_px"):
+        label_disparity(disparity, m, sky_disparity_px=-1.0)
+
+
+@pytest.mark.parametrize(
+    "calibrated, rig, shift, expected",
+    [
+        (True, "unknown", 0, 0.0),  # rectified with zero disparity at infinity
+        (True, "converged", 5, 5.0),  # rectification makes any calibrated rig parallel
+        (False, "parallel", 0, 0.0),
+        (False, "parallel", 9, 9.0),  # stored d = d_true + shift
+        (False, "unknown", 0, None),
+        (False, "converged", 9, None),
+    ],
+)
+def test_sky_disparity_rule(calibrated, rig, shift, expected):
+    assert sky_disparity(calibrated=calibrated, rig=rig, shift_px=shift) == expected
+
+
+def test_sky_disparity_rejects_bad_arguments():
+    with pytest.raises(ValueError, match="rig must be one of"):
+        sky_disparity(calibrated=False, rig="toed-in", shift_px=0)
+    with pytest.raises(ValueError, match="shift_px"):
+        sky_disparity(calibrated=False, rig="parallel", shift_px=-1)
+
+
+def test_sky_undecided_pixels_are_unlabelled_flagged_and_count_against_the_frame():
+    disparity, lr, sky, angle, mono_known = _frame()
+    undecided = np.zeros((H, W), bool)
+    undecided[2:, 3:] = True  # the teacher has 10 px and agreeing normals there
+    undecided[0, 4] = True  # also sky: sky wins
+    m = compute_masks(disparity, lr, sky, angle, threshold_deg=30.0, mono_known=mono_known, sky_undecided=undecided)
+    plain = compute_masks(disparity, lr, sky, angle, threshold_deg=30.0, mono_known=mono_known)
+    only = undecided & ~sky
+    assert np.array_equal(m.sky_undecided, only) and np.array_equal(m.sky, sky)
+    assert not (m.teacher_valid | m.lr_consistent | m.normal_consistent)[only].any()
+    assert plain.teacher_valid[only].all() and plain.normal_consistent[only].all()
+    f, f_plain = frame_fractions(m), frame_fractions(plain)
+    assert f.num_non_sky == f_plain.num_non_sky  # non-sky pixels...
+    assert f.valid_fraction == pytest.approx(f_plain.valid_fraction - only.sum() / f.num_non_sky)  # ...without a label
+    assert f.consistent_fraction < f_plain.consistent_fraction
+    code = encode_mask_flags(m)
+    assert np.array_equal((code & MaskFlag.SKY_UNDECIDED) > 0, only)
+    assert not (code[only] & (MaskFlag.TEACHER_VALID | MaskFlag.SKY)).any()
+    assert np.array_equal(decode_mask_flags(code)["sky_undecided"], only)
+    label = label_disparity(disparity, m, sky_disparity_px=0.0)
+    assert np.all(np.isnan(label[only]))
+    assert not plain.sky_undecided.any()  # None is stored as all False
+    with pytest.raises(ValueError, match="sky_undecided must have shape"):
+        compute_masks(disparity, lr, sky, angle, threshold_deg=30.0, sky_undecided=np.zeros((H, W + 1), bool))
 
 
 # ---------------------------------------------------------------- sky heuristic
+# Real-looking scenes (tests/scenes_sky.py, tests/scenes_texture.py): natural
+# textures, flat walls and ceilings with camera noise, blue and overcast skies,
+# and the default teacher's (SGBM's) disparity, holes and all.
 
-SH, SW = 120, 200
-BAND = 40  # rows of sky at the top
-
-
-def _sky_scene(seed: int = 0):
-    """Smooth vertical sky gradient in the top BAND rows over random texture;
-    the teacher has no disparity in the sky and 25 px elsewhere."""
-    rng = np.random.default_rng(seed)
-    image = rng.integers(0, 256, (SH, SW, 3), dtype=np.uint8)
-    image = cv2.GaussianBlur(image, (0, 0), 0.8)  # texture with some spatial correlation
-    ramp = np.linspace(235.0, 190.0, BAND)[:, None, None]  # ~1 grey level per row
-    image[:BAND] = np.broadcast_to(ramp * np.array([0.55, 0.75, 1.0]), (BAND, SW, 3)).astype(np.uint8)
-    disparity = np.full((SH, SW), 25.0, np.float32)
-    disparity[:BAND] = np.nan
-    return image, disparity
+SH, SW = 192, 256
 
 
-def test_sky_band_detected():
-    image, disparity = _sky_scene()
-    sky = detect_sky_heuristic(image, disparity)
-    assert sky.dtype == bool and sky.shape == (SH, SW)
-    assert sky[:BAND].mean() > 0.85  # stops a few pixels short of the skyline
-    assert not sky[BAND:].any()
+@pytest.fixture(scope="module")
+def blue():
+    scene = outdoor_scene(SH, SW, sky="blue")
+    return scene, default_teacher_disparity(scene.scene.left, scene.scene.right)
 
 
-def test_far_teacher_values_count_as_sky_but_near_ones_do_not():
-    image, disparity = _sky_scene()
-    disparity[:BAND] = 0.3  # the teacher answered, with a tiny disparity
-    assert detect_sky_heuristic(image, disparity)[:BAND].mean() > 0.85
-    disparity[:BAND] = 8.0  # a near, smooth surface (a wall) is not sky
-    assert not detect_sky_heuristic(image, disparity).any()
-    # With a shifted pair the caller raises the limit accordingly.
-    assert detect_sky_heuristic(image, disparity, max_sky_disparity=9.0)[:BAND].mean() > 0.85
+@pytest.fixture(scope="module")
+def overcast():
+    scene = outdoor_scene(SH, SW, sky="overcast")
+    return scene, default_teacher_disparity(scene.scene.left, scene.scene.right)
 
 
-def test_smooth_region_away_from_top_is_not_sky():
-    image, disparity = _sky_scene()
-    image[70:110, 50:150] = 128  # flat patch
-    disparity[70:110, 50:150] = np.nan  # that the teacher could not match
-    sky = detect_sky_heuristic(image, disparity)
-    assert not sky[BAND:].any()
-    assert sky[:BAND].mean() > 0.85
+@pytest.fixture(scope="module")
+def room():
+    scene = textured_room(SH, SW, flat_top=0.35, noise_sigma=2.0)
+    return scene, default_teacher_disparity(scene.left, scene.right)
 
 
-def test_textured_top_region_is_not_sky():
-    image, disparity = _sky_scene()
-    rng = np.random.default_rng(3)
-    image[:BAND, :80] = rng.integers(0, 256, (BAND, 80, 3), dtype=np.uint8)  # e.g. a tree
-    sky = detect_sky_heuristic(image, disparity)
-    assert not sky[:BAND, :70].any()
-    assert sky[:BAND, 95:].mean() > 0.85
+def test_blue_sky_over_natural_textures_is_detected(blue):
+    scene, disparity = blue
+    out = detect_sky_heuristic(scene.scene.left, disparity)
+    assert isinstance(out, SkyOutput) and out.sky.dtype == bool and out.sky.shape == (SH, SW)
+    assert not (out.sky & out.undecided).any()
+    # Measured: IoU 0.84 (the mask stops a few px short of every skyline); no false sky.
+    assert iou(out.sky, scene.sky) > 0.8
+    assert not out.sky[~scene.sky].any()  # foliage, hills, ground, the flat walls
+    assert not out.undecided[scene.sky].mean() > 0.02
+    # The flat white wall touching the top border is smooth and unmatched like
+    # sky, but not sky-coloured: undecided, not sky.
+    assert out.undecided[scene.white_wall].mean() > 0.6
 
 
-def test_small_top_components_are_dropped():
-    image, disparity = _sky_scene()
-    rng = np.random.default_rng(4)
-    image[:BAND] = rng.integers(0, 256, (BAND, SW, 3), dtype=np.uint8)  # no sky band...
-    image[:30, 80:120] = 200  # ...but a smooth 30x40 patch at the top: 5% of the image
-    assert detect_sky_heuristic(image, disparity, min_area_fraction=0.01)[:30, 80:120].mean() > 0.3
-    assert not detect_sky_heuristic(image, disparity, min_area_fraction=0.1).any()
+def test_overcast_sky_is_undecided_not_sky(overcast):
+    scene, disparity = overcast
+    out = detect_sky_heuristic(scene.scene.left, disparity)
+    assert not out.sky.any()  # grey: no positive evidence
+    assert out.undecided[scene.sky].mean() > 0.75  # measured 0.83
+    assert not out.undecided[~(scene.sky | scene.white_wall | scene.flat_wall)].any()
 
 
-def test_sky_on_wide_frame_is_downsampled_and_upsampled():
-    image, disparity = _sky_scene()
-    wide = cv2.resize(image, (SW * 4, SH * 4), interpolation=cv2.INTER_NEAREST)
+def test_flat_grey_ceiling_with_camera_noise_is_not_sky(room):
+    scene, disparity = room
+    ceiling = scene.flat
+    assert ceiling.mean() > 0.3 and np.isnan(disparity[ceiling]).mean() > 0.5  # mostly unmatched
+    out = detect_sky_heuristic(scene.left, disparity)
+    assert not out.sky.any()
+    assert out.undecided[ceiling].mean() > 0.8  # measured 0.87; the rest borders the walls
+    assert not out.undecided[~ceiling].any()
+
+
+def test_far_is_judged_against_the_frames_robust_minimum_or_the_known_infinity(blue):
+    scene, disparity = blue
+    left, sky_truth = scene.scene.left, scene.sky
+    shifted = disparity + 9.0  # the same pair with its right view shifted by 9 px
+    assert iou(detect_sky_heuristic(left, shifted).sky, detect_sky_heuristic(left, disparity).sky) > 0.99
+    matched = disparity.copy()
+    matched[sky_truth] = 0.3  # the teacher answered in the sky, with a tiny disparity
+    assert iou(detect_sky_heuristic(left, matched).sky, sky_truth) > 0.8
+    near = disparity.copy()
+    near[sky_truth] = 12.0  # a near, smooth, blue surface is not sky (nor undecided)
+    out = detect_sky_heuristic(left, near)
+    assert not out.sky[sky_truth].any() and not out.undecided[sky_truth].any()
+    # A caller that knows the infinity disparity passes it.
+    assert iou(detect_sky_heuristic(left, matched + 9.0, infinity_disparity=9.0).sky, sky_truth) > 0.8
+    assert not detect_sky_heuristic(left, matched + 9.0, infinity_disparity=0.0).sky.any()
+
+
+def test_smooth_region_away_from_the_top_is_neither_sky_nor_undecided(blue):
+    scene, disparity = blue
+    left, disparity = scene.scene.left.copy(), disparity.copy()
+    left[135:185, 60:180] = (90, 140, 230)  # a flat blue patch on the ground...
+    disparity[135:185, 60:180] = np.nan  # ...that the teacher could not match
+    out = detect_sky_heuristic(left, disparity)
+    assert not out.sky[135:185, 60:180].any() and not out.undecided[135:185, 60:180].any()
+    assert iou(out.sky, scene.sky) > 0.8
+
+
+def test_small_top_components_are_dropped(blue):
+    scene, disparity = blue
+    left = scene.scene.left.copy()
+    tree = left[:, :40].copy()
+    left[:] = np.tile(tree, (1, SW // 40 + 1, 1))[:, :SW]  # foliage everywhere...
+    left[:20, 100:140] = (90, 140, 230)  # ...but a 20x40 px blue patch at the top: 1.6% of the image
+    nan = np.full((SH, SW), np.nan, np.float32)
+    assert detect_sky_heuristic(left, nan, min_area_fraction=0.005).sky[:16, 104:136].mean() > 0.5
+    assert not detect_sky_heuristic(left, nan, min_area_fraction=0.05).sky.any()
+
+
+def test_sky_on_wide_frame_is_downsampled_and_upsampled(blue):
+    scene, disparity = blue
+    wide = cv2.resize(scene.scene.left, (SW * 4, SH * 4), interpolation=cv2.INTER_NEAREST)
     wide_disp = cv2.resize(disparity, (SW * 4, SH * 4), interpolation=cv2.INTER_NEAREST)
-    sky = detect_sky_heuristic(wide, wide_disp, max_working_width=SW * 2)
-    assert sky.shape == (SH * 4, SW * 4)
-    assert sky[: BAND * 4].mean() > 0.85 and not sky[BAND * 4 :].any()
+    truth = cv2.resize(scene.sky.view(np.uint8), (SW * 4, SH * 4), interpolation=cv2.INTER_NEAREST).view(bool)
+    out = detect_sky_heuristic(wide, wide_disp, max_working_width=SW * 2)
+    assert out.sky.shape == out.undecided.shape == (SH * 4, SW * 4)
+    assert iou(out.sky, truth) > 0.8 and not out.sky[~truth].any()
 
 
 @pytest.mark.parametrize(
     "image, disparity, kwargs, match",
     [
-        (np.zeros((SH, SW), np.uint8), np.zeros((SH, SW), np.float32), {}, r"uint8 \(H, W, 3\)"),
-        (np.zeros((SH, SW, 3), np.float32), np.zeros((SH, SW), np.float32), {}, r"uint8 \(H, W, 3\)"),
-        (np.zeros((SH, SW, 3), np.uint8), np.zeros((SH, SW + 1), np.float32), {}, "image's shape"),
-        (np.zeros((SH, SW, 3), np.uint8), np.zeros((SH, SW), np.float32), dict(texture_threshold=0), "texture"),
-        (np.zeros((SH, SW, 3), np.uint8), np.zeros((SH, SW), np.float32), dict(min_area_fraction=2), "min_area"),
+        (np.zeros((20, 30), np.uint8), np.zeros((20, 30), np.float32), {}, r"uint8 \(H, W, 3\)"),
+        (np.zeros((20, 30, 3), np.float32), np.zeros((20, 30), np.float32), {}, r"uint8 \(H, W, 3\)"),
+        (np.zeros((20, 30, 3), np.uint8), np.zeros((20, 31), np.float32), {}, "image's shape"),
+        (np.zeros((20, 30, 3), np.uint8), np.zeros((20, 30), np.float32), dict(texture_threshold=0), "texture"),
+        (np.zeros((20, 30, 3), np.uint8), np.zeros((20, 30), np.float32), dict(min_area_fraction=2), "min_area"),
+        (np.zeros((20, 30, 3), np.uint8), np.zeros((20, 30), np.float32), dict(min_saturation=1.5), "min_saturation"),
+        (np.zeros((20, 30, 3), np.uint8), np.zeros((20, 30), np.float32), dict(hue_range_deg=(250, 200)), "hue_range"),
+        (np.zeros((20, 30, 3), np.uint8), np.zeros((20, 30), np.float32), dict(infinity_disparity=np.nan), "infinity"),
     ],
 )
 def test_sky_errors(image, disparity, kwargs, match):
@@ -382,10 +476,62 @@ def test_frame_masks_are_immutable():
     assert isinstance(m, FrameMasks) and m.shape == (H, W)
 
 
-def test_sky_on_a_real_photo():
+def test_grey_sky_of_a_real_photo_is_undecided_not_sky():
     data = pytest.importorskip("skimage.data")
-    gray = data.camera()  # 512x512: sky above a skyline at ~row 150, grass below row ~250
+    gray = data.camera()  # 512x512 grey photo: sky above a skyline at ~row 150, grass below row ~250
     image = np.repeat(gray[..., None], 3, axis=2)
-    sky = detect_sky_heuristic(image, np.full(gray.shape, np.nan, np.float32))
-    assert sky[:40, 10:150].mean() > 0.95  # open sky, top left
-    assert not sky[260:].any()  # grass, coat and tripod
+    out = detect_sky_heuristic(image, np.full(gray.shape, np.nan, np.float32))
+    assert not out.sky.any()  # a grey sky carries no colour evidence
+    assert out.undecided[:40, 10:150].mean() > 0.95  # open sky, top left: left unlabelled
+    assert not out.undecided[260:].any()  # grass, coat and tripod keep their labels
+
+
+# ---------------------------------------------------------------- unjudged pixels count against consistency
+
+
+def test_mono_holes_count_against_consistency():
+    """A frame whose mono covers only half of the non-sky pixels cannot pass
+    on the half it judged: consistent = |consistent & non-sky| / |non-sky|."""
+    h, w = 20, 40
+    disparity = np.full((h, w), 10.0, np.float32)
+    angle = np.full((h, w), 2.0, np.float32)  # perfect agreement where judged
+    mono_known = np.ones((h, w), bool)
+    mono_known[:, w // 2:] = False  # mono hole (or aligned inverse depth <= 0)
+    angle[~mono_known] = np.nan
+    m = compute_masks(disparity, None, None, angle, threshold_deg=30.0, mono_known=mono_known)
+    f = frame_fractions(m)
+    assert f.consistent_fraction == pytest.approx(0.5)
+    assert f.num_checked == h * w // 2
+    assert decide_keep(f).startswith(REASON_LOW_CONSISTENCY)
+
+
+def test_undecided_and_teacher_holes_count_against_consistency():
+    h, w = 10, 10
+    disparity = np.full((h, w), 10.0, np.float32)
+    disparity[:3] = np.nan  # teacher hole: 30%
+    undecided = np.zeros((h, w), bool)
+    undecided[3:5] = True  # sky-undecided: 20%
+    angle = np.full((h, w), 1.0, np.float32)
+    m = compute_masks(disparity, None, None, angle, threshold_deg=30.0, mono_known=np.ones((h, w), bool),
+                      sky_undecided=undecided)
+    f = frame_fractions(m)
+    assert f.consistent_fraction == pytest.approx(0.5)
+    assert f.valid_fraction == pytest.approx(0.5)
+
+
+def test_plane_tolerance_rescues_only_small_deviations():
+    h, w = 4, 4
+    disparity = np.full((h, w), 3.0, np.float32)
+    angle = np.full((h, w), 60.0, np.float32)  # far wall: the angle is noise
+    deviation = np.full((h, w), 0.4, np.float32)
+    deviation[0] = 2.0  # a real disagreement of shape
+    deviation[1, 0] = np.nan  # unknown plane
+    m = compute_masks(disparity, None, None, angle, threshold_deg=30.0, mono_known=np.ones((h, w), bool),
+                      plane_deviation_px=deviation, tolerance_px=1.0)
+    assert not m.normal_consistent[0].any() and not m.normal_consistent[1, 0]
+    assert m.normal_consistent[2:].all()
+    strict = compute_masks(disparity, None, None, angle, threshold_deg=30.0, mono_known=np.ones((h, w), bool),
+                           plane_deviation_px=deviation, tolerance_px=0.0)
+    assert not strict.normal_consistent.any()
+    with pytest.raises(ValueError, match="tolerance_px"):
+        compute_masks(disparity, None, None, angle, threshold_deg=30.0, plane_deviation_px=deviation, tolerance_px=-1.0)
