@@ -22,7 +22,8 @@ from typer.testing import CliRunner
 from cli.train_cmd import train_app
 from stereo_data_engine.student.checkpoint import load_student, load_training_state
 from stereo_data_engine.writer import encode_png
-from train.distill import DistillConfig, FeatureTeacher, find_latest_checkpoint, load_feature_teacher, lr_factor, train
+from train.distill import DistillConfig, find_latest_checkpoint, lr_factor, train
+from train.feature_teacher import FeatureTeacher, load_feature_teacher
 from train_shards import plane_samples, write_shards
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -55,12 +55,11 @@ import typing
 from dataclasses import dataclass, field
 from itertools import islice
 from pathlib import Path
-from typing import Any, Callable, Iterable
+from typing import Callable, Iterable
 
 import numpy as np
 import torch
 import torch.distributed as dist
-import torch.nn.functional as F
 from torch import nn
 
 from stereo_data_engine.student.checkpoint import (
@@ -85,6 +84,8 @@ from .loader import (
     logical_workers,
     make_loader,
 )
+from .distributed import DistEnv, gather_states, init_distributed
+from .feature_teacher import FeatureTeacher, load_feature_teacher
 from .losses import bad_pixel_rate, epe, feature_distillation_loss, make_projections, sequence_loss
 
 TRAINING_STATE_FORMAT = 1
@@ -94,8 +95,6 @@ SCHEDULES = ("cosine", "step")
 RESUMABLE_CHANGES = frozenset(
     {"out", "resume", "device", "log_every", "ckpt_every", "keep_checkpoints", "val_shards", "val_every", "val_samples"}
 )
-IMAGENET_MEAN = (0.485, 0.456, 0.406)
-IMAGENET_STD = (0.229, 0.224, 0.225)
 
 
 @dataclass
@@ -208,55 +207,7 @@ class DistillConfig:
         return DistillConfig(**data)
 
 
-# --- devices and processes --------------------------------------------------------------
-@dataclass(frozen=True)
-class DistEnv:
-    rank: int = 0
-    world_size: int = 1
-    local_rank: int = 0
-
-    @property
-    def is_main(self) -> bool:
-        return self.rank == 0
-
-    @property
-    def distributed(self) -> bool:
-        return self.world_size > 1
-
-
-def resolve_device(spec: str, local_rank: int = 0, distributed: bool = False) -> torch.device:
-    """``auto`` | ``cpu`` | ``cuda`` | ``cuda:N`` -> a device that exists."""
-    if spec == "auto":
-        spec = "cuda" if torch.cuda.is_available() else "cpu"
-    if spec == "cpu":
-        return torch.device("cpu")
-    if spec == "cuda" or spec.startswith("cuda:"):
-        if not torch.cuda.is_available():
-            raise ValueError(f"device {spec!r} requested but CUDA is not available (use --device cpu)")
-        if distributed:
-            return torch.device("cuda", local_rank)  # torchrun: one GPU per local rank
-        index = int(spec.split(":", 1)[1]) if ":" in spec else 0
-        if index >= torch.cuda.device_count():
-            raise ValueError(f"device {spec!r} requested but only {torch.cuda.device_count()} GPU(s) are visible")
-        return torch.device("cuda", index)
-    raise ValueError(f"unknown device {spec!r}; expected auto, cpu, cuda or cuda:N")
-
-
-def init_distributed(device_spec: str) -> tuple[DistEnv, torch.device]:
-    """Process group from torchrun's environment when ``WORLD_SIZE > 1``."""
-    world_size = int(os.environ.get("WORLD_SIZE", "1"))
-    if world_size <= 1:
-        return DistEnv(), resolve_device(device_spec)
-    env = DistEnv(int(os.environ["RANK"]), world_size, int(os.environ.get("LOCAL_RANK", "0")))
-    device = resolve_device(device_spec, env.local_rank, distributed=True)
-    if device.type == "cuda":
-        torch.cuda.set_device(device)
-    if not dist.is_initialized():
-        dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
-    return env, device
-
-
-# --- model and teacher ------------------------------------------------------------------
+# --- model ------------------------------------------------------------------------------
 def student_config(spec: str) -> StudentConfig:
     """``tiny`` | ``default`` | path to a config JSON | checkpoint folder (its config.json)."""
     if spec == "tiny":
@@ -272,84 +223,6 @@ def student_config(spec: str) -> StudentConfig:
         except ValueError as err:
             raise ValueError(f"{path}: {err}") from None
     raise FileNotFoundError(f"student config {spec!r}: expected tiny, default, a config JSON or a checkpoint folder")
-
-
-class FeatureTeacher(nn.Module):
-    """A frozen Depth Anything V2 (transformers) giving multi-scale features.
-
-    The teacher features are the neck's reassembled maps (the DPT pyramid built
-    from four ViT layers, before fusion). The padded student input is resized by
-    ``patch / 16`` (518 -> 14 px patches cover 16 student pixels), so the maps
-    of reassemble factor ``f`` land at student stride ``16 / f``: factors
-    (4, 2, 1, 0.5) give strides 4, 8, 16, 32, exactly the student's pyramid.
-
-    Input (N, 3, H, W) 0–255 RGB with H, W multiples of 32; output
-    ``{stride: (N, C_stride, H / stride, W / stride)}``. Always in eval mode, no gradients.
-    """
-
-    def __init__(self, model: nn.Module, mean: tuple[float, ...] = IMAGENET_MEAN, std: tuple[float, ...] = IMAGENET_STD):
-        super().__init__()
-        config = model.config
-        patch = config.patch_size
-        self.patch = int(patch if isinstance(patch, int) else patch[0])
-        strides = [16 / f for f in config.reassemble_factors]
-        if any(s not in (4, 8, 16, 32) for s in strides):
-            raise ValueError(f"reassemble_factors {config.reassemble_factors} do not map onto strides 4, 8, 16, 32")
-        self.strides = tuple(int(s) for s in strides)
-        self.channels = dict(zip(self.strides, (int(c) for c in config.neck_hidden_sizes)))
-        self.model = model.eval().requires_grad_(False)
-        self.register_buffer("mean", torch.tensor(mean).view(1, 3, 1, 1) * 255, persistent=False)
-        self.register_buffer("std", torch.tensor(std).view(1, 3, 1, 1) * 255, persistent=False)
-
-    def train(self, mode: bool = True) -> "FeatureTeacher":
-        return super().train(False)  # frozen: BatchNorm/Dropout stay in eval
-
-    @torch.no_grad()
-    def forward(self, images: torch.Tensor) -> dict[int, torch.Tensor]:
-        h, w = images.shape[-2:]
-        if h % 32 or w % 32:
-            raise ValueError(f"teacher input must be padded to multiples of 32, got {h}x{w}")
-        ph, pw = h // 16, w // 16
-        x = F.interpolate(images, size=(ph * self.patch, pw * self.patch), mode="bilinear", align_corners=False,
-                          antialias=True)
-        maps = self.model.backbone((x - self.mean) / self.std).feature_maps
-        feats = self.model.neck.reassemble_stage(list(maps), ph, pw)
-        return dict(zip(self.strides, feats))
-
-
-def load_feature_teacher(spec: str) -> FeatureTeacher:
-    """``hf:DIR`` -> :class:`FeatureTeacher`; DIR is a local transformers folder, never downloaded."""
-    if not spec.startswith("hf:") or len(spec) == 3:
-        raise ValueError(f"--feature-teacher must be hf:DIR (a local Depth Anything V2 folder), got {spec!r}")
-    path = Path(spec[3:]).expanduser()
-    if not path.is_dir():
-        raise FileNotFoundError(f"feature teacher folder {path} does not exist")
-    config_file = path / "config.json"
-    if not config_file.is_file():
-        raise FileNotFoundError(f"feature teacher {path} is not a transformers model folder (no config.json)")
-    try:
-        model_type = json.loads(config_file.read_text()).get("model_type")
-    except (json.JSONDecodeError, AttributeError):
-        raise ValueError(f"feature teacher {config_file} is not a JSON object") from None
-    if model_type != "depth_anything":
-        raise ValueError(
-            f"feature teacher {path} holds a {model_type!r} model; expected a Depth Anything V2 checkpoint "
-            "(model_type 'depth_anything')"
-        )
-    try:
-        from transformers import AutoModelForDepthEstimation
-    except ImportError as exc:
-        raise ImportError(f"the feature teacher needs transformers ({exc}); pip install '.[models]'") from exc
-    try:
-        model = AutoModelForDepthEstimation.from_pretrained(str(path), local_files_only=True)
-    except (OSError, ValueError) as exc:
-        raise ValueError(f"feature teacher {path}: cannot load the model ({str(exc).splitlines()[0]})") from None
-    mean, std = IMAGENET_MEAN, IMAGENET_STD
-    processor = path / "preprocessor_config.json"
-    if processor.is_file():  # the normalisation the checkpoint was trained with
-        pre = json.loads(processor.read_text())
-        mean, std = tuple(pre.get("image_mean", mean)), tuple(pre.get("image_std", std))
-    return FeatureTeacher(model, mean, std)
 
 
 class DistillModule(nn.Module):
@@ -442,14 +315,6 @@ def _prune(run: Path, keep: int) -> None:
 
 def _unwrap(module: nn.Module) -> DistillModule:
     return module.module if isinstance(module, nn.parallel.DistributedDataParallel) else module
-
-
-def _gather_states(state: StreamState, env: DistEnv) -> list[dict]:
-    if not env.distributed:
-        return [state.to_dict()]
-    out: list[Any] = [None] * env.world_size
-    dist.all_gather_object(out, state.to_dict())
-    return out
 
 
 def _config_mismatch(saved: dict, current: dict) -> list[str]:
@@ -655,7 +520,7 @@ def _train(cfg: DistillConfig, env: DistEnv, device: torch.device, on_progress) 
                                pin_memory=device.type == "cuda"))
 
     def save(step: int) -> Path:
-        states = _gather_states(position, env)  # every rank takes part
+        states = gather_states(position, env)  # every rank takes part
         if not env.is_main:
             return checkpoint_dir(run) / f"step-{step:08d}"
         raw = _unwrap(module)

@@ -1,0 +1,91 @@
+"""The feature teacher of distillation: a frozen local Depth Anything V2 giving features at the student's strides."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+
+
+class FeatureTeacher(nn.Module):
+    """A frozen Depth Anything V2 (transformers) giving multi-scale features.
+
+    The teacher features are the neck's reassembled maps (the DPT pyramid built
+    from four ViT layers, before fusion). The padded student input is resized by
+    ``patch / 16`` (518 -> 14 px patches cover 16 student pixels), so the maps
+    of reassemble factor ``f`` land at student stride ``16 / f``: factors
+    (4, 2, 1, 0.5) give strides 4, 8, 16, 32, exactly the student's pyramid.
+
+    Input (N, 3, H, W) 0–255 RGB with H, W multiples of 32; output
+    ``{stride: (N, C_stride, H / stride, W / stride)}``. Always in eval mode, no gradients.
+    """
+
+    def __init__(self, model: nn.Module, mean: tuple[float, ...] = IMAGENET_MEAN, std: tuple[float, ...] = IMAGENET_STD):
+        super().__init__()
+        config = model.config
+        patch = config.patch_size
+        self.patch = int(patch if isinstance(patch, int) else patch[0])
+        strides = [16 / f for f in config.reassemble_factors]
+        if any(s not in (4, 8, 16, 32) for s in strides):
+            raise ValueError(f"reassemble_factors {config.reassemble_factors} do not map onto strides 4, 8, 16, 32")
+        self.strides = tuple(int(s) for s in strides)
+        self.channels = dict(zip(self.strides, (int(c) for c in config.neck_hidden_sizes)))
+        self.model = model.eval().requires_grad_(False)
+        self.register_buffer("mean", torch.tensor(mean).view(1, 3, 1, 1) * 255, persistent=False)
+        self.register_buffer("std", torch.tensor(std).view(1, 3, 1, 1) * 255, persistent=False)
+
+    def train(self, mode: bool = True) -> "FeatureTeacher":
+        return super().train(False)  # frozen: BatchNorm/Dropout stay in eval
+
+    @torch.no_grad()
+    def forward(self, images: torch.Tensor) -> dict[int, torch.Tensor]:
+        h, w = images.shape[-2:]
+        if h % 32 or w % 32:
+            raise ValueError(f"teacher input must be padded to multiples of 32, got {h}x{w}")
+        ph, pw = h // 16, w // 16
+        x = F.interpolate(images, size=(ph * self.patch, pw * self.patch), mode="bilinear", align_corners=False,
+                          antialias=True)
+        maps = self.model.backbone((x - self.mean) / self.std).feature_maps
+        feats = self.model.neck.reassemble_stage(list(maps), ph, pw)
+        return dict(zip(self.strides, feats))
+
+
+def load_feature_teacher(spec: str) -> FeatureTeacher:
+    """``hf:DIR`` -> :class:`FeatureTeacher`; DIR is a local transformers folder, never downloaded."""
+    if not spec.startswith("hf:") or len(spec) == 3:
+        raise ValueError(f"--feature-teacher must be hf:DIR (a local Depth Anything V2 folder), got {spec!r}")
+    path = Path(spec[3:]).expanduser()
+    if not path.is_dir():
+        raise FileNotFoundError(f"feature teacher folder {path} does not exist")
+    config_file = path / "config.json"
+    if not config_file.is_file():
+        raise FileNotFoundError(f"feature teacher {path} is not a transformers model folder (no config.json)")
+    try:
+        model_type = json.loads(config_file.read_text()).get("model_type")
+    except (json.JSONDecodeError, AttributeError):
+        raise ValueError(f"feature teacher {config_file} is not a JSON object") from None
+    if model_type != "depth_anything":
+        raise ValueError(
+            f"feature teacher {path} holds a {model_type!r} model; expected a Depth Anything V2 checkpoint "
+            "(model_type 'depth_anything')"
+        )
+    try:
+        from transformers import AutoModelForDepthEstimation
+    except ImportError as exc:
+        raise ImportError(f"the feature teacher needs transformers ({exc}); pip install '.[models]'") from exc
+    try:
+        model = AutoModelForDepthEstimation.from_pretrained(str(path), local_files_only=True)
+    except (OSError, ValueError) as exc:
+        raise ValueError(f"feature teacher {path}: cannot load the model ({str(exc).splitlines()[0]})") from None
+    mean, std = IMAGENET_MEAN, IMAGENET_STD
+    processor = path / "preprocessor_config.json"
+    if processor.is_file():  # the normalisation the checkpoint was trained with
+        pre = json.loads(processor.read_text())
+        mean, std = tuple(pre.get("image_mean", mean)), tuple(pre.get("image_std", std))
+    return FeatureTeacher(model, mean, std)
