@@ -265,3 +265,25 @@ def test_implausible_baseline_warns_and_the_run_goes_on(clip, tmp_path):
     assert "rig-mm.json" in message and "63 m" in message and "translation_unit: mm" in message
     rows = _rows(out)
     assert len(rows) == 3 and all(r["status"] != "error" for r in rows)
+
+
+def test_12_bit_pngs_are_curated_like_their_8_bit_originals(tmp_path):
+    """12-bit data in 16-bit PNGs (a machine-vision camera's output) was
+    squashed to 0..15 and every frame rejected as blurred."""
+    folder8 = write_image_pair_folder(tmp_path / "eight", num_pairs=3, width=192, height=128, seed=1)
+    folder12 = tmp_path / "twelve"
+    for side in ("left", "right"):
+        (folder12 / side).mkdir(parents=True)
+        for p in sorted((folder8 / side).glob("*.png")):
+            img = cv2.imread(str(p))
+            cv2.imwrite(str(folder12 / side / p.name), np.rint(img * (4095 / 255)).astype(np.uint16))
+    results = {}
+    for name, folder in (("8", folder8), ("12", folder12)):
+        out = tmp_path / f"out{name}"
+        result = runner.invoke(app, ["curate", str(folder), "--out", str(out)])
+        assert result.exit_code == 0, result.output
+        results[name] = sorted(_rows(out), key=lambda r: r["frame_index"])
+    assert all(r["reason_code"] != "blurred" for r in results["12"])
+    assert [r["status"] for r in results["12"]] == [r["status"] for r in results["8"]]
+    for a, b in zip(results["8"], results["12"]):
+        assert b["sharpness"] == pytest.approx(a["sharpness"], rel=0.05)

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import math
+import warnings
 
 import cv2
 import numpy as np
@@ -18,11 +19,13 @@ import pytest
 
 from stereo_data_engine.rectify import (
     CalibrationError,
+    CalibrationWarning,
     RectificationCheck,
     RectificationReject,
     Rectifier,
     SearchRange,
     StereoCalibration,
+    baseline_problem,
     check_rectification,
     disparity_search_range,
     load_calibration,
@@ -160,6 +163,29 @@ def test_rodrigues_rotation_and_translation_unit(tmp_path):
     c = load_calibration(_write_json(tmp_path / "mm.json", **f))
     np.testing.assert_allclose(c.R, R, atol=1e-12)
     assert c.baseline_m == pytest.approx(np.linalg.norm(C2))
+
+
+def test_implausible_baseline_warns_with_the_file_value_and_likely_unit(tmp_path):
+    direction = T / np.linalg.norm(T)
+    for baseline, unit, expected in [
+        (63.0, "m", "looks like mm read as metres (0.063 m if so); add translation_unit: mm"),
+        (6.3, "m", "looks like cm read as metres (0.063 m if so); add translation_unit: cm"),
+        (0.063, "mm", "looks like metres but the file says translation_unit: mm"),
+        (0.002, "m", "too short for a stereo rig"),
+        (40.0, "m", "outside the plausible 1 cm to 2 m"),
+    ]:
+        f = _calib_fields()
+        f.update(T=direction * baseline, translation_unit=unit)
+        path = _write_json(tmp_path / f"rig-{baseline}-{unit}.json", **f)
+        with pytest.warns(CalibrationWarning) as caught:
+            c = load_calibration(path)  # still loads: the run goes on
+        (w,) = caught
+        assert str(path) in str(w.message) and expected in str(w.message), str(w.message)
+        assert c.baseline_m == pytest.approx(baseline * {"m": 1.0, "mm": 0.001}[unit])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # a real rig's baseline: no warning
+        load_calibration(_write_json(tmp_path / "ok.json", **_calib_fields()))
+    assert baseline_problem(0.01) is None and baseline_problem(2.0) is None
 
 
 def test_missing_fields_are_all_named(tmp_path):

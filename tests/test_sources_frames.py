@@ -1,5 +1,8 @@
 from __future__ import annotations
 
+import os
+import re
+import zlib
 
 import cv2
 import numpy as np
@@ -10,8 +13,11 @@ import pytest
 from conftest import textured_pair, write_sbs_video
 from stereo_data_engine.frames import (
     eye_size_for_layout,
+    effective_bit_depth,
     FrameReadError,
+    ImageReadError,
     SourceReadError,
+    read_image_pair,
     frame_change,
     iter_frames,
     probe_source,
@@ -180,3 +186,168 @@ def test_gates_measure_blur_and_change():
     assert frame_change(None, t0) is None
     assert frame_change(t0, thumbnail(left)) == 0.0
     assert frame_change(t0, thumbnail(np.roll(left, 10, axis=1))) > 5.0
+
+
+# --------------------------------------------------------------- image files
+def _png16(img: np.ndarray, sbit: int | None = None) -> bytes:
+    """A 16-bit PNG of ``img`` (uint16 RGB), with an sBIT chunk when given."""
+    data = cv2.imencode(".png", cv2.cvtColor(img, cv2.COLOR_RGB2BGR))[1].tobytes()
+    if sbit is None:
+        return data
+    body = b"sBIT" + bytes([sbit] * 3)
+    chunk = (3).to_bytes(4, "big") + body + zlib.crc32(body).to_bytes(4, "big")
+    return data[:33] + chunk + data[33:]  # right after IHDR (8 + 25 bytes)
+
+
+def _pair_files(tmp_path, left: bytes, right: bytes, suffix: str = ".png"):
+    lp, rp = tmp_path / f"l{suffix}", tmp_path / f"r{suffix}"
+    lp.write_bytes(left)
+    rp.write_bytes(right)
+    return lp, rp
+
+
+def test_16bit_images_are_scaled_by_their_real_bit_depth(tmp_path):
+    left8, right8 = textured_pair(64, 96, 5, seed=4)
+    # 12-bit sensor data, low-aligned in 16-bit words (0..4095), no sBIT: was squashed to 0..15.
+    l12, r12 = (np.rint(x.astype(np.float64) * 4095 / 255).astype(np.uint16) for x in (left8, right8))
+    left, right = read_image_pair(*_pair_files(tmp_path, _png16(l12), _png16(r12)))
+    assert left.dtype == np.uint8 and np.abs(left.astype(int) - left8).max() <= 1
+    assert np.abs(right.astype(int) - right8).max() <= 1
+    assert sharpness_score(left) > 0.9 * sharpness_score(left8)  # not "blurred" any more
+    # The same data declared by an sBIT chunk, in a dark frame (max far below 4095): still 12-bit.
+    dark = (l12 // 8).astype(np.uint16)
+    left, _ = read_image_pair(*_pair_files(tmp_path, _png16(dark, sbit=12), _png16(dark, sbit=12)))
+    assert np.abs(left.astype(int) - np.rint(dark.astype(np.float64) * 255 / 4095)).max() <= 1
+    # Full-range 16-bit data: scaled by 65535, as before.
+    l16 = (left8.astype(np.uint16) * 257)
+    left, _ = read_image_pair(*_pair_files(tmp_path, _png16(l16), _png16(l16)))
+    assert np.array_equal(left, left8)
+    # One depth for both eyes: a dim right eye keeps its brightness relative to the left.
+    left, right = read_image_pair(*_pair_files(tmp_path, _png16(l12), _png16(r12 // 2)))
+    assert abs(right.astype(float).mean() - left8.astype(float).mean() * right8.mean() / left8.mean() / 2) < 1.5
+    assert effective_bit_depth(4095) == 12 and effective_bit_depth(1023) == 10 and effective_bit_depth(40000) == 16
+    assert effective_bit_depth(255) == 8 and effective_bit_depth(65535, sbit=12) == 16  # conforming sBIT: scaled up
+
+
+def test_alpha_is_dropped_and_grey_becomes_three_channels(tmp_path):
+    left8, right8 = textured_pair(64, 96, 5, seed=4)
+    rgba = np.dstack([left8, np.full(left8.shape[:2], 7, np.uint8)])
+    lp, rp = _pair_files(tmp_path, cv2.imencode(".png", cv2.cvtColor(rgba, cv2.COLOR_RGBA2BGRA))[1].tobytes(),
+                         cv2.imencode(".png", cv2.cvtColor(right8, cv2.COLOR_RGB2BGR))[1].tobytes())
+    left, right = read_image_pair(lp, rp)
+    assert left.shape == (64, 96, 3) and np.array_equal(left, left8) and np.array_equal(right, right8)
+    grey = cv2.cvtColor(left8, cv2.COLOR_RGB2GRAY)
+    left, _ = read_image_pair(*_pair_files(tmp_path, cv2.imencode(".png", grey)[1].tobytes(),
+                                           cv2.imencode(".png", grey)[1].tobytes()))
+    assert left.shape == (64, 96, 3) and all(np.array_equal(left[..., c], grey) for c in range(3))
+    grey16 = (grey.astype(np.uint16) * 16)  # 12-bit grey
+    left, _ = read_image_pair(*_pair_files(tmp_path, cv2.imencode(".png", grey16)[1].tobytes(),
+                                           cv2.imencode(".png", grey16)[1].tobytes()))
+    assert left.shape == (64, 96, 3) and np.abs(left[..., 0].astype(int) - grey).max() <= 1
+
+
+def test_unreadable_images_raise_one_line_reasons(tmp_path):
+    good = cv2.imencode(".png", np.zeros((64, 64, 3), np.uint8))[1].tobytes()
+    jpeg = cv2.imencode(".jpg", textured_pair(64, 96, 5)[0])[1].tobytes()
+    for data, suffix, message in [
+        (b"", ".png", "is empty (0 bytes)"),
+        (good[:40], ".png", "not an image OpenCV can decode"),
+        (b"GIF89a not really", ".jpg", "not an image OpenCV can decode"),
+        (jpeg[:-2], ".jpg", "truncated JPEG"),  # only the end-of-image marker missing
+        (cv2.imencode(".tiff", np.zeros((64, 64, 3), np.float32))[1].tobytes(), ".tiff", "float32 samples"),
+    ]:
+        with pytest.raises(ImageReadError, match=re.escape(message)):
+            read_image_pair(*_pair_files(tmp_path, data, good, suffix))
+    odd = tmp_path / os.fsdecode(b"\xff\xfe.png")
+    with open(os.fsencode(odd), "wb") as fh:
+        fh.write(good)
+    left, _ = read_image_pair(odd, odd)  # OpenCV's own reader crashed natively on this name
+    assert left.shape == (64, 64, 3)
+    os.symlink("loop.png", tmp_path / "loop.png")
+    with pytest.raises(ImageReadError, match="loop.png is a symlink loop"):
+        read_image_pair(tmp_path / "loop.png", odd)
+
+
+def test_too_small_frames_are_errors_before_any_model():
+    from stereo_data_engine.backends import Backends
+    from stereo_data_engine.config import CurateConfig
+    from stereo_data_engine.frames import StereoFrame
+    from stereo_data_engine.pipeline import SourceContext, prepare_frame, run_models
+    from stereo_data_engine.sources import SourceSpec
+
+    class Refuse:  # any call means the size check came too late
+        def __call__(self, *args, **kwargs):
+            raise AssertionError("a model was called on a frame too small to judge")
+
+    backends = Backends(teacher=Refuse(), mono=Refuse(), sky=Refuse())
+    ctx = SourceContext(SourceSpec("x.mp4", "video", "x"), None, 60.0)
+    for w, h in ((6, 6), (63, 200), (200, 63)):
+        left, right = textured_pair(h, w, 2)
+        pending = prepare_frame(StereoFrame(0, None, left, right), ctx, CurateConfig(), 0)
+        run_models([pending], backends)  # the model stage skips frames already decided
+        row = pending.result.row
+        assert row["status"] == "error" and row["reason_code"] == "frame_too_small" and f"{w}x{h}" in row["reason"]
+
+
+def test_search_window_never_wider_than_the_frame():
+    """A narrow converged frame: the shifted window is capped below the frame
+    width (SGBM refused it with a ValueError that stopped the shard)."""
+    from stereo_data_engine.backends import FrameRef
+    from stereo_data_engine.backends.sgbm import SGBMTeacher
+    from stereo_data_engine.rectify import RectificationCheck, RectificationReject, disparity_search_range, max_disparity_for_width
+
+    w = 96
+    check = RectificationCheck(60, 30, True, 0.2, 0.0, -30.0, 40.0)  # shift 46, window end 102 > 96 px
+    with pytest.raises(RectificationReject, match="disparity_too_large"):
+        disparity_search_range(check, max_disparity=max_disparity_for_width(w, 256))
+    check = RectificationCheck(60, 30, True, 0.2, 0.0, -10.0, 30.0)
+    search = disparity_search_range(check, max_disparity=max_disparity_for_width(w, 256))
+    assert search.max_disparity < w
+    left, right = textured_pair(64, w, 20)
+    out = SGBMTeacher()(left, right, min_disparity=search.min_disparity, num_disparities=search.num_disparities,
+                        ref=FrameRef(key="k"))
+    assert out.disparity.shape == (64, w)
+
+
+def _write_h264(path, pairs, fps=25, gop=25):
+    """H.264 with B-frames and a long GOP (PyAV's bundled libx264), packed sbs."""
+    av = pytest.importorskip("av")
+    h, w = pairs[0][0].shape[:2]
+    with av.open(str(path), "w") as container:
+        stream = container.add_stream("libx264", rate=fps)
+        stream.width, stream.height, stream.pix_fmt = 2 * w, h, "yuv420p"
+        stream.codec_context.options = {"bf": "3", "g": str(gop), "keyint_min": str(gop), "sc_threshold": "0",
+                                        "crf": "18"}
+        for left, right in pairs:
+            frame = av.VideoFrame.from_ndarray(np.ascontiguousarray(np.hstack([left, right])), format="rgb24")
+            for packet in stream.encode(frame):
+                container.mux(packet)
+        for packet in stream.encode():
+            container.mux(packet)
+    with av.open(str(path)) as container:  # the premise: B-frames, and frames as PyAV decodes them
+        # pict_type: FFmpeg's AVPictureType, 1 = I, 3 = B
+        decoded = [(int(f.pict_type), f.to_ndarray(format="rgb24")[:, :w]) for f in container.decode(video=0)]
+    assert sum(t == 3 for t, _ in decoded) > len(pairs) // 3 and sum(t == 1 for t, _ in decoded) <= 2
+    return [img for _, img in decoded]
+
+
+@pytest.mark.parametrize("container", ["mp4", "ts"])
+def test_seek_into_long_gop_b_frame_video_equals_sequential_decode(tmp_path, container):
+    """A shard that starts mid-video must read the same frames as a decode
+    from the start. OpenCV's frame seek landed on the next keyframe in
+    MPEG-TS (.ts/.m2ts camcorder files), silently labelling the wrong frames."""
+    n = 40
+    tex_l, tex_r = textured_pair(64, 128 + 4 * n, 6, seed=2)
+    pairs = [(tex_l[:, 4 * i : 4 * i + 128], tex_r[:, 4 * i : 4 * i + 128]) for i in range(n)]
+    path = tmp_path / f"gop.{container}"
+    reference = _write_h264(path, pairs)
+    (spec,) = resolve_sources([str(path)])
+    sequential = list(iter_frames(spec, range(0, n), expected_end=n))
+    assert [f.frame_index for f in sequential] == list(range(n))
+    assert all(np.array_equal(f.left, ref) for f, ref in zip(sequential, reference))
+    for start in (1, 7, 13, 24, 26, 37):
+        shard = list(iter_frames(spec, range(start, n, 3), expected_end=n))
+        assert [f.frame_index for f in shard] == list(range(start, n, 3)), (start, shard[-1])
+        for f in shard:
+            assert np.array_equal(f.left, sequential[f.frame_index].left), (start, f.frame_index)
+            assert np.array_equal(f.right, sequential[f.frame_index].right), (start, f.frame_index)
