@@ -262,3 +262,51 @@ def test_texture_energy_of_a_ramp():
     assert t.shape == (40, 200) and t.dtype == np.float32
     assert np.allclose(t[:, 10:-10], 0.75, atol=0.2)
     assert np.allclose(texture_energy(np.ascontiguousarray(img.transpose(1, 0, 2)), 5)[10:-10], 0, atol=1e-6)
+
+
+# ------------------------------------------------ end to end, default options
+
+
+def test_curate_with_defaults_leaves_a_flat_ceiling_unlabelled(tmp_path):
+    """Default options (SGBM teacher, --mono none, heuristic sky): a room
+    whose top half is a flat ceiling gets no label there; a frame that is
+    mostly ceiling is rejected for too few valid pixels."""
+    import pyarrow.parquet as pq
+
+    from stereo_data_engine.config import CurateConfig
+    from stereo_data_engine.conventions import MaskFlag
+    from stereo_data_engine.executor import run_curation
+    from stereo_data_engine.shards import iter_samples
+    from stereo_data_engine.sources import resolve_sources
+
+    scenes = {}
+    # The mostly-flat frame is its own source: next to textured frames the
+    # relative blur gate would take it first (far less texture than they).
+    # Its valid fraction: 0.44 without the confidence tests (kept), 0.26 with
+    # them (< --min-valid 0.3).
+    for name, i, flat_top in (("room", 0, 0.5), ("room", 1, 0.5), ("ceiling", 0, 0.75)):
+        scene = textured_room(H_ROOM, W_ROOM, texture="fractal", noise_sigma=2.0, flat_top=flat_top, seed=10 + len(scenes))
+        for eye, img in (("left", scene.left), ("right", scene.right)):
+            (tmp_path / name / eye).mkdir(parents=True, exist_ok=True)
+            cv2.imwrite(str(tmp_path / name / eye / f"{i:03d}.png"), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+        scenes[f"{name}_{i:06d}"] = scene
+    out = tmp_path / "out"
+    summary = run_curation(list(resolve_sources([str(tmp_path / "room"), str(tmp_path / "ceiling")])), CurateConfig(), out)
+    rows = {r["key"]: r for p in sorted(out.glob("*.frames.parquet")) for r in pq.read_table(p).to_pylist()}
+    assert sorted(rows) == sorted(scenes) and summary.exit_code == 0, sorted(rows)
+    assert rows["room_000000"]["status"] == rows["room_000001"]["status"] == "kept", rows
+    assert rows["ceiling_000000"]["reason_code"] == "low_valid_fraction", rows["ceiling_000000"]
+    samples = list(iter_samples(sorted(str(p) for p in out.glob("*.tar"))))
+    assert sorted(s["key"] for s in samples) == ["room_000000", "room_000001"]
+    for s in samples:
+        scene = scenes[s["key"]]
+        inner = _inner(scene.flat)
+        flags = s["flags"]
+        # No label in the ceiling: neither a teacher disparity nor sky (supervised at its own value).
+        assert not np.any(flags[inner] & (MaskFlag.TEACHER_VALID | MaskFlag.SKY))
+        assert not np.any(s["disparity"][inner] > 0)
+        # What is labelled is right: every pixel a loader supervises (teacher-valid and LR-consistent).
+        sup = ((flags & MaskFlag.LR_CONSISTENT) > 0) & ~((flags & MaskFlag.SKY) > 0)
+        assert sup[~scene.flat].mean() > 0.8
+        err = np.abs(s["disparity"] - scene.disparity)[sup]
+        assert err.mean() < 0.6 and (err > 3).mean() < 0.03
