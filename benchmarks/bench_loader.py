@@ -59,7 +59,7 @@ def _sample(i: int, h: int, w: int, rng: np.random.Generator) -> Sample:
     meta = {
         "key": key, "source": "bench", "frame_index": i, "timestamp_s": None, "width": w, "height": h,
         "K": intrinsics_from_fov(w, h, 60.0).round(6).tolist(), "baseline_m": None, "disp_scale": 64.0,
-        "disp_shift_px": 0, "teacher": {"kind": "bench", "spec": "bench"}, "mono": {"kind": "bench", "spec": "bench"},
+        "disp_shift_px": 0, "sky_disparity_px": 0.0, "teacher": {"kind": "bench", "spec": "bench"}, "mono": {"kind": "bench", "spec": "bench"},
         "sky": {"kind": "bench", "spec": "bench"}, "normal_check": "done", "vertical_error_px": 0.0,
         "valid_fraction": 1.0, "sky_fraction": 0.1, "consistent_fraction": 1.0, "lr_consistent_fraction": 1.0,
         "schema_version": SCHEMA_VERSION,

@@ -36,6 +36,12 @@ DEFAULT_DISP_SCALE = 64.0
 _NAME_UNSAFE = re.compile(r"[^A-Za-z0-9-]+")
 
 
+# What the user declares about footage without a calibration (``--rig``, the
+# manifest's ``rig`` column). Only "parallel" (and calibrated sources, parallel
+# by rectification) puts infinity, and so sky, at a known disparity.
+RIGS: tuple[str, ...] = ("unknown", "parallel", "converged")
+
+
 class MaskFlag(enum.IntFlag):
     """Bits of ``mask.png`` (8-bit)."""
 
@@ -43,6 +49,9 @@ class MaskFlag(enum.IntFlag):
     NORMAL_CONSISTENT = 2
     SKY = 4
     LR_CONSISTENT = 8
+    # Smooth, top-connected, far-or-unmatched region the sky heuristic cannot
+    # tell from a ceiling, a wall or overcast sky: never labelled, never sky.
+    SKY_UNDECIDED = 16
 
 
 class FrameStatus(str, enum.Enum):

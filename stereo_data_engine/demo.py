@@ -74,6 +74,7 @@ def run_demo(out: Path, *, num_frames: int = 48, workers: int = 1, console=None)
     cfg = CurateConfig(
         stride=1,  # every frame, so the repeated (static-camera) frames meet the duplicate gate
         fov_deg=float(clip.rig.fov_deg),
+        rig="parallel",  # the synthetic rig is parallel: sky is supervised at infinity (0 + disp_shift_px)
         teacher="sgbm",
         mono=f"files:{clip.mono_dir}",
         mono_output="inverse",

@@ -28,12 +28,31 @@ def _image(data: bytes, key: str, name: str, flags: int) -> np.ndarray:
     return img
 
 
+def sky_disparity_px(meta: dict) -> float | None:
+    """The sample's sky label, px in the stored pair, or ``None`` when unknown.
+
+    Raises:
+        SampleDecodeError: a value that is not a finite number ``>= 0``.
+    """
+    value = meta.get("sky_disparity_px")
+    if value is None:
+        return None
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not (np.isfinite(value) and value >= 0):
+        raise SampleDecodeError(f"{meta.get('key', '?')}: sky_disparity_px must be a number >= 0 or null, got {value!r}")
+    return float(value)
+
+
 def decode_sample(raw: dict) -> dict:
     """Raw webdataset sample (member extension → bytes, plus ``__key__``) →
 
     - ``left``, ``right``: uint8 (H, W, 3) RGB
-    - ``disparity``: float32 (H, W), NaN where there is no label (sky is 0.0)
-    - ``flags``: uint8 (H, W) :class:`MaskFlag` bits
+    - ``disparity``: float32 (H, W), NaN where there is no label; at sky
+      (bit 4) the stored pair's infinity disparity ``meta["sky_disparity_px"]``
+      when it is known (calibrated or parallel footage), else NaN (sky
+      flagged, not supervised; also for metadata without the key, written
+      before it existed, whose rig is unknown)
+    - ``flags``: uint8 (H, W) :class:`MaskFlag` bits (16: sky-undecided,
+      never labelled)
     - ``meta``: the sample's JSON metadata
     """
     key = raw.get("__key__", "?")
@@ -48,7 +67,9 @@ def decode_sample(raw: dict) -> dict:
     if code.dtype != np.uint16:
         raise SampleDecodeError(f"{key}: disp.png is {code.dtype}, expected 16-bit")
     disparity = decode_disparity(code, meta["disp_scale"])
-    disparity[(flags & MaskFlag.SKY) > 0] = 0.0  # sky is labelled: zero disparity
+    sky_value = sky_disparity_px(meta)
+    disparity[(flags & MaskFlag.SKY) > 0] = np.nan if sky_value is None else np.float32(sky_value)
+    disparity[(flags & MaskFlag.SKY_UNDECIDED) > 0] = np.nan
     return {"key": key, "left": left, "right": right, "disparity": disparity, "flags": flags, "meta": meta}
 
 

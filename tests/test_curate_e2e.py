@@ -89,7 +89,8 @@ def test_shards_read_back_with_webdataset_and_tarfile(curated, clip):
         assert meta["key"] == s["key"] and meta["width"] == 320 and meta["height"] == 192
         assert s["left"].shape == (192, 320, 3) and s["disparity"].dtype == np.float32
         sky = (s["flags"] & MaskFlag.SKY) > 0
-        assert np.all(s["disparity"][sky] == 0)
+        # The default --rig unknown: sky is flagged but its disparity unknown, so unlabelled.
+        assert meta["sky_disparity_px"] is None and np.isnan(s["disparity"][sky]).all()
         # Labels are accurate where the consistency mask says so (synthetic truth).
         gt = np.load(clip.gt_dir / f"{s['key']}.npy") + meta["disp_shift_px"]
         ok = ((s["flags"] & MaskFlag.NORMAL_CONSISTENT) > 0) & ~sky & (gt > meta["disp_shift_px"])

@@ -101,9 +101,46 @@ def test_each_supervision_switch_changes_exactly_its_pixels(tmp_path):
     assert (valid(use_consistency=False) ^ base).tolist() == m["tl"].tolist()
     assert (valid(use_lr=False) ^ base).tolist() == m["tc"].tolist()
     assert (valid(supervise_sky=False) ^ base).tolist() == sky.tolist()
-    # Sky is supervised as zero disparity even where the teacher had a value.
+    # Sky is supervised at the sample's sky_disparity_px (0 here) even where the teacher had a value.
     target = _read_one(path)["disparity"][0].numpy()
     assert (target[sky] == 0).all() and (target[m["tcl"]] == 7.5).all()
+
+
+@pytest.mark.parametrize("sky_value", [0.0, 6.0, None])  # parallel; parallel with a 6 px shift; unknown rig
+def test_sky_is_supervised_only_at_a_known_infinity(tmp_path, sky_value):
+    flags, m = _flag_regions()
+    label = np.full(flags.shape, 7.5, np.float32)
+    sample = _read_one(_one_sample_shard(tmp_path, flags, label, sky_disparity_px=sky_value))
+    valid, target = sample["valid"][0].numpy(), sample["disparity"][0].numpy()
+    sky = m["sky"] | m["sky_t"]
+    assert valid[m["tcl"]].all() and (target[m["tcl"]] == 7.5).all()
+    if sky_value is None:  # converged/unknown: flagged, never supervised
+        assert not valid[sky].any() and (target[sky] == 0).all()
+    else:
+        assert valid[sky].all() and (target[sky] == sky_value).all()
+
+
+def test_sky_value_survives_crops_and_vertical_flips(tmp_path):
+    """The loader crops, pads and flips but never resizes: the sky label keeps its value."""
+    h, w = 40, 56
+    flags = np.full((h, w), T | C | L, np.uint8)
+    flags[:12] = S
+    label = np.full((h, w), 9.0, np.float32)
+    path = _one_sample_shard(tmp_path, flags, label, sky_disparity_px=5.0)
+    stream = CuratedShards(str(path), augment=AugmentConfig(crop=(32, 48), vflip_prob=1.0), shuffle_buffer=0)
+    sample = _take(stream, 1)[0]
+    valid, target = sample["valid"][0].numpy(), sample["disparity"][0].numpy()
+    assert valid.all() and set(np.unique(target).tolist()) <= {5.0, 9.0} and (target == 5.0).any()
+
+
+def test_sky_undecided_pixels_are_never_supervised(tmp_path):
+    flags, m = _flag_regions()
+    flags[:6] |= np.uint8(MaskFlag.SKY_UNDECIDED)  # bit 16 on top of every combination
+    label = np.full(flags.shape, 7.5, np.float32)
+    sample = _read_one(_one_sample_shard(tmp_path, flags, label))
+    valid = sample["valid"][0].numpy()
+    assert not valid[:6].any()
+    assert valid[6:].tolist() == (m["tcl"] | m["sky"] | m["sky_t"])[6:].tolist()
 
 
 def test_checks_that_did_not_run_are_ignored(tmp_path):

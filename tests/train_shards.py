@@ -32,11 +32,14 @@ def curated_sample(
     normal_check: str = "done",
     lr_checked: bool = True,
     image_format: str = "png",
+    sky_disparity_px: float | None = 0.0,
 ) -> Sample:
     """A kept sample: label float32 (H, W), NaN = no label (sky pixels: any value,
-    the sky bit wins); flags uint8 (H, W)."""
+    the sky bit wins: disp.png holds 0 there, as the pipeline writes it); flags
+    uint8 (H, W); ``sky_disparity_px``: the sky label in the metadata (None:
+    unknown)."""
     h, w = label.shape
-    label = np.where((flags & MaskFlag.SKY) > 0, 0.0, label).astype(np.float32)
+    label = np.where((flags & MaskFlag.SKY) > 0, np.nan, label).astype(np.float32)
     key = sample_key(source, frame_index)
     members = {
         f"left.{image_format}": encode_image(left, image_format),
@@ -58,7 +61,8 @@ def curated_sample(
         "fov_deg": 60.0,
         "intrinsics_source": "assumed_fov",
         "disp_scale": disp_scale,
-        "disp_shift_px": 0,
+        "disp_shift_px": 0 if sky_disparity_px is None else int(sky_disparity_px),
+        "sky_disparity_px": sky_disparity_px,
         "teacher": {"kind": "files", "spec": "files:/teacher"},
         "mono": {"kind": "files", "spec": "files:/mono"} if normal_check == "done" else {"kind": "none", "spec": "none"},
         "sky": {"kind": "heuristic", "spec": "heuristic"},

@@ -4,7 +4,7 @@ resumable streams of cropped, augmented samples.
 Every sample that leaves a stream is a dict of tensors::
 
     left, right   (3, H, W) float32, RGB 0–255 (the model normalises)
-    disparity     (1, H, W) float32 px of the left image, 0 where not supervised
+    disparity     (1, H, W) float32 px of the left image (of the pair as stored), 0 where not supervised
     valid         (1, H, W) bool, the supervised pixels
     key           str, the sample key
     worker        int, the logical reader that produced it (see "Resume")
@@ -93,9 +93,18 @@ class SupervisionConfig:
     - ``use_lr``: keep only left-right-consistent pixels (bit 8) when the teacher
       ran that check (metadata ``lr_consistent_fraction`` not null; for metadata
       without that key, when any pixel carries bit 8).
-    - ``supervise_sky``: sky pixels (bit 4) are supervised as zero disparity
-      (the paper's rule); off, they are not supervised. Either way sky never
-      carries the teacher's value.
+    - ``supervise_sky``: sky pixels (bit 4) are supervised at the stored
+      pair's infinity disparity, the sample's ``sky_disparity_px`` (0 for a
+      parallel or calibrated rig, plus ``disp_shift_px`` when the right view
+      was shifted: the paper's zero-disparity rule, in the pair as stored),
+      and only where that value is known; sky of converged/unknown footage
+      (``sky_disparity_px`` null) is never supervised. Off, no sky is
+      supervised. Either way sky never carries the teacher's value.
+
+    Sky-undecided pixels (bit 16: the sky heuristic could not tell a ceiling,
+    a wall or overcast sky from sky) are never supervised. Crops and pads keep
+    every pixel's ``x`` (the loader never resizes), so the sky value needs no
+    rescaling.
     """
 
     use_consistency: bool = True
@@ -128,7 +137,8 @@ def supervision_target(
     """Decoded label + flags -> (target, valid).
 
     Args:
-        disparity: float32 (H, W) from ``decode_sample``: NaN = no label, sky 0.
+        disparity: float32 (H, W) from ``decode_sample``: NaN = no label; at
+            sky the sample's ``sky_disparity_px``, NaN when unknown.
         flags: uint8 (H, W) :class:`MaskFlag` bits.
         meta: the sample's JSON metadata.
     Returns:
@@ -145,8 +155,10 @@ def supervision_target(
     sky = _flag(flags, MaskFlag.SKY)
     valid &= ~sky  # bit 4 takes precedence over bit 1
     if cfg.supervise_sky:
-        valid |= sky
-    target = np.where(valid & ~sky, disparity, np.float32(0.0)).astype(np.float32)
+        # decode_sample put the known infinity disparity there, NaN where unknown.
+        valid |= sky & np.isfinite(disparity) & (disparity >= 0)
+    valid &= ~_flag(flags, MaskFlag.SKY_UNDECIDED)
+    target = np.where(valid, disparity, np.float32(0.0)).astype(np.float32)
     return target, valid
 
 

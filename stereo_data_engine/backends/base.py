@@ -15,6 +15,8 @@ from typing import Literal, Protocol
 
 import numpy as np
 
+from ..masks import SkyOutput  # noqa: F401 - the sky backends' return type, defined with the heuristic
+
 
 class BackendError(RuntimeError):
     """A backend could not produce an output for one frame (a data problem,
@@ -88,6 +90,9 @@ class MonoDepth(Protocol):
 class SkySegmenter(Protocol):
     identity: BackendIdentity
 
-    def __call__(self, left: np.ndarray, disparity: np.ndarray, *, ref: FrameRef) -> np.ndarray:
-        """Returns bool (H, W), True for sky. ``disparity`` is the teacher's
-        output (NaN unknown); classical detectors use it, models ignore it."""
+    def __call__(self, left: np.ndarray, disparity: np.ndarray, *, ref: FrameRef) -> np.ndarray | SkyOutput:
+        """Returns bool (H, W), True for sky, or a :class:`SkyOutput` that
+        also names *undecided* pixels (smooth regions the detector cannot
+        tell from sky; left unlabelled). Model backends return a plain mask
+        (no undecided region). ``disparity`` is the teacher's output for the
+        stored pair (NaN unknown); classical detectors use it, models ignore it."""

@@ -2,19 +2,25 @@
 
 The detection rule itself is the pure function
 :func:`stereo_data_engine.masks.detect_sky_heuristic`; this wrapper only
-gives it the backend interface and an identity for the metadata.
+gives it the backend interface and an identity for the metadata. It returns
+a :class:`~stereo_data_engine.masks.SkyOutput`: sky where there is positive
+evidence (clear-sky colour), and *undecided* smooth, top-connected,
+far-or-unmatched regions (a grey ceiling, a white wall, overcast sky) that
+the pipeline leaves unlabelled. "Far" is judged against the frame's robust
+minimum disparity, which holds whatever the pair's (possibly unknown)
+infinity disparity. For real footage prefer ``--sky hf:PATH``.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from ..masks import detect_sky_heuristic
+from ..masks import SkyOutput, detect_sky_heuristic
 from .base import BackendIdentity, FrameRef
 
 
 class HeuristicSky:
     identity = BackendIdentity(kind="heuristic", spec="heuristic")
 
-    def __call__(self, left: np.ndarray, disparity: np.ndarray, *, ref: FrameRef) -> np.ndarray:  # noqa: ARG002
+    def __call__(self, left: np.ndarray, disparity: np.ndarray, *, ref: FrameRef) -> SkyOutput:  # noqa: ARG002
         return detect_sky_heuristic(left, disparity)
