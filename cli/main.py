@@ -51,7 +51,7 @@ def curate(
     sky_label: Optional[str] = typer.Option(None, "--sky-label", help="Sky class (name or id) for segmentation-model sky backends [default: the class named 'sky' in the model's id2label]."),
     normal_threshold: float = typer.Option(30.0, "--normal-threshold", help="Max angle (degrees) between the teacher's and the monocular local planes' normals for a pixel to be consistent."),
     normal_window: int = typer.Option(28, "--normal-window", help="Side (px) of the window over which teacher and monocular local planes are fitted before their normals are compared (averages SGBM's quantised, correlated noise; exact on planes)."),
-    normal_tolerance: float = typer.Option(1.0, "--normal-tolerance", help="A pixel whose two local planes differ by less than this many disparity px across the window is consistent whatever their angle (far surfaces, where an angle is mostly noise). 0 disables."),
+    normal_tolerance: float = typer.Option(0.5, "--normal-tolerance", help="A pixel whose two local planes differ by less than this many disparity px across the window is consistent whatever their angle (far surfaces, where an angle is mostly noise). 0 disables."),
     min_consistent: float = typer.Option(0.6, "--min-consistent", help="Keep a frame only if at least this fraction of its non-sky pixels is consistent (the paper's 0.6)."),
     min_valid: float = typer.Option(0.3, "--min-valid", help="Reject frames where the teacher labels less than this fraction of non-sky pixels."),
     max_sky: float = typer.Option(0.9, "--max-sky", help="Reject frames with more than this fraction of sky."),

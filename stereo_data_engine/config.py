@@ -51,7 +51,7 @@ class CurateConfig:
     # the planes themselves by < tolerance px across the window.
     normal_threshold_deg: float = 30.0
     normal_window_px: int = 28
-    normal_tolerance_px: float = 1.0
+    normal_tolerance_px: float = 0.5
     min_consistent: float = 0.6
     min_valid: float = 0.3
     max_sky: float = 0.9
