@@ -385,7 +385,8 @@ def label_frame(
 def _source_context(spec: SourceSpec, cfg: CurateConfig) -> SourceContext:
     rectifier = None
     if spec.calib is not None:
-        rectifier = Rectifier.from_calibration(load_calibration(spec.calib))
+        # warn=False: the plan warned once about this file, not every worker again
+        rectifier = Rectifier.from_calibration(load_calibration(spec.calib, warn=False))
     return SourceContext(spec, rectifier, spec.fov_deg if spec.fov_deg is not None else cfg.fov_deg)
 
 

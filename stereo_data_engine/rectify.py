@@ -110,7 +110,7 @@ class StereoCalibration:
         return float(np.linalg.norm(self.T))
 
 
-def load_calibration(path: str | os.PathLike) -> StereoCalibration:
+def load_calibration(path: str | os.PathLike, *, warn: bool = True) -> StereoCalibration:
     """Read a stereo calibration.
 
     Formats, by extension:
@@ -129,7 +129,9 @@ def load_calibration(path: str | os.PathLike) -> StereoCalibration:
     ``mm``; ``T`` is converted to metres.
 
     Raises :class:`CalibrationError` naming the file and *every* missing or
-    malformed field, e.g. ``"calib.yaml: missing field(s) D2, T"``.
+    malformed field, e.g. ``"calib.yaml: missing field(s) D2, T"``. With
+    ``warn``, an implausible baseline (:func:`baseline_problem`) is a
+    :class:`CalibrationWarning` naming the file; the calibration still loads.
     """
     path = Path(path)
     if not path.is_file():
@@ -163,7 +165,7 @@ def load_calibration(path: str | os.PathLike) -> StereoCalibration:
     values["T"] = values["T"] * _UNITS_TO_M[unit]
     calib = StereoCalibration(**values)
     problem = baseline_problem(calib.baseline_m, unit)
-    if problem is not None:
+    if problem is not None and warn:
         warnings.warn(CalibrationWarning(f"{path}: {problem}"), stacklevel=2)
     return calib
 

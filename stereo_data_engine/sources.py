@@ -159,10 +159,12 @@ def _open_text(path: Path | str, newline: str | None = None):
     if isinstance(path, str) and is_url(path):
         import fsspec
 
-        with fsspec.open(path, "rt", encoding="utf-8", newline=newline) as fh:
+        with fsspec.open(path, "rt", encoding="utf-8", errors="surrogateescape", newline=newline) as fh:
             yield fh
     else:
-        with open(path, encoding="utf-8", newline=newline) as fh:
+        # surrogateescape: a file name that is not UTF-8 (latin-1 bytes, say)
+        # comes through byte for byte, as os.listdir would give it.
+        with open(path, encoding="utf-8", errors="surrogateescape", newline=newline) as fh:
             yield fh
 
 

@@ -351,3 +351,19 @@ def test_seek_into_long_gop_b_frame_video_equals_sequential_decode(tmp_path, con
         for f in shard:
             assert np.array_equal(f.left, sequential[f.frame_index].left), (start, f.frame_index)
             assert np.array_equal(f.right, sequential[f.frame_index].right), (start, f.frame_index)
+
+
+def test_manifest_rows_that_are_not_utf8_name_their_files_byte_for_byte(tmp_path, moving_plane_video):
+    odd = os.fsencode(str(tmp_path)) + b"/caf\xe9.avi"  # latin-1, as an old tool wrote it
+    os.rename(moving_plane_video, odd)
+    (tmp_path / "m.txt").write_bytes(b"caf\xe9.avi\n")
+    (tmp_path / "m.csv").write_bytes(b"source,name\ncaf\xe9.avi,caf\xe9\n")
+    specs = list(resolve_sources([str(tmp_path / "m.txt"), str(tmp_path / "m.csv")]))
+    assert [os.fsencode(s.path) for s in specs] == [odd, odd]
+    assert all(set(s.name) <= set("abcdefghijklmnopqrstuvwxyz0123456789-") for s in specs)
+    assert probe_source(specs[0]).num_frames == 12
+    (frame,) = iter_frames(specs[1], range(3, 4), expected_end=12)
+    assert frame.left.shape == (96, 128, 3)
+    with pytest.raises(SourceError, match="symlink loop"):
+        os.symlink("loop.csv", tmp_path / "loop.csv")
+        list(resolve_sources([str(tmp_path / "loop.csv")]))
