@@ -16,12 +16,14 @@ The pieces, each in its own module:
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass
+from collections import Counter
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Iterable
 
 from .backends import MONO_KINDS, SKY_KINDS, TEACHER_KINDS, parse_spec
 from .config import CurateConfig
+from .frame_events import FrameEvent, FrameTally
 from .index import write_index
 from .local_executor import run_local
 from .plan import WorkPlan
@@ -44,11 +46,16 @@ class RunSummary:
     resumed: bool
     failed_shards: tuple[int, ...] = ()  # shard ids recorded as failed (retried by the next run)
     retries: int = 0  # shard attempts that failed and were retried in this run
+    frames_rejected: int = 0
+    frames_error: int = 0  # ``error`` rows, source-level rows included
+    errors_by_reason: dict = field(default_factory=dict)  # reason code -> error rows, over every shard
+    rejected_by_reason: dict = field(default_factory=dict)
 
     @property
     def exit_code(self) -> int:
-        """0 only when every source could be read and every shard finished."""
-        return 1 if (self.source_errors or self.failed_shards) else 0
+        """0 only when every source could be read, every shard finished and
+        no frame is an ``error`` row; else 1."""
+        return 1 if (self.source_errors or self.failed_shards or self.frames_error) else 0
 
 
 def validate_specs(cfg: CurateConfig) -> None:
@@ -77,12 +84,15 @@ def run_curation(
     threads_per_worker: int | None = None,
     on_shard_done: Callable[[dict], None] | None = None,
     on_plan: Callable[[WorkPlan, int], None] | None = None,
+    on_frame: Callable[[FrameEvent, FrameTally], None] | None = None,
 ) -> RunSummary:
     """Curate ``sources`` into ``out_dir`` (a folder or an fsspec URL; see
     :mod:`~stereo_data_engine.run_state` for resume and faults).
 
-    ``on_plan(plan, shards_to_run)`` and ``on_shard_done(stats)`` let the CLI
-    draw progress without this module knowing about terminals. Raises
+    ``on_plan(plan, shards_to_run)``, ``on_shard_done(stats)`` and
+    ``on_frame(event, tally)`` (each frame entering a stage or written, with
+    the run's frames done of planned, kept, rejected and errors so far) let
+    the CLI draw progress without this module knowing about terminals. Raises
     :class:`~stereo_data_engine.run_state.OutputFullError` when the output medium fills,
     :class:`~stereo_data_engine.plan.PlanMismatchError` for an OUT holding
     another run, and re-raises bugs from workers."""
@@ -104,7 +114,7 @@ def run_curation(
     todo = [i for i in range(len(plan.shards)) if i not in results]
     if on_plan:
         on_plan(plan, len(todo))
-    book = ShardBook(plan, cfg, store, todo, results, on_shard_done)
+    book = ShardBook(plan, cfg, store, todo, results, on_shard_done, on_frame)
     if todo:
         if cfg.executor == "ray":
             from .ray_executor import run_on_ray
@@ -115,6 +125,10 @@ def run_curation(
 
     index = write_index(store, plan, cfg, results)
     source_errors = [e for i in range(len(plan.shards)) for e in results[i].get("source_errors", [])]
+    errors, rejected = Counter(), Counter()
+    for stats in results.values():
+        errors.update(stats.get("errors_by_reason", {}))
+        rejected.update(stats.get("rejected_by_reason", {}))
     return RunSummary(
         out_dir=store.local if store.local is not None else store.location,
         shards_total=len(plan.shards),
@@ -126,4 +140,8 @@ def run_curation(
         resumed=resumed,
         failed_shards=tuple(sorted(book.failed)),
         retries=book.retries,
+        frames_rejected=sum(int(results[i].get("frames_rejected", 0)) for i in range(len(plan.shards))),
+        frames_error=sum(int(results[i].get("frames_error", 0)) for i in range(len(plan.shards))),
+        errors_by_reason=dict(sorted(errors.items())),
+        rejected_by_reason=dict(sorted(rejected.items())),
     )

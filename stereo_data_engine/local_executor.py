@@ -6,6 +6,12 @@ each worker holds, so a fault (the worker dies, the shard times out, an
 upload fails, the output fills) is charged to that shard only, by the run's
 :class:`~stereo_data_engine.run_state.ShardBook` (see
 :mod:`~stereo_data_engine.run_state` for what each fault does).
+
+Messages on a worker's socket pair are ``(kind, _, payload, traceback)``:
+``ready`` (pid, backend identities), ``frame`` (a
+:class:`~stereo_data_engine.frame_events.FrameEvent`, sent as it happens so
+that the driver knows the frames in flight when the worker dies), then one
+outcome per shard (``done``, ``retry``, ``full``) or ``error``/``init_error``.
 """
 
 from __future__ import annotations
@@ -17,6 +23,7 @@ import socket
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 import traceback
 from dataclasses import dataclass, field
@@ -24,10 +31,11 @@ from multiprocessing.connection import wait as wait_any
 from pathlib import Path
 
 from .config import CurateConfig
+from .frame_events import FrameEvent
 from .plan import WorkPlan
 from .run_state import CurationError, ShardBook, all_shard_names
 from .storage import OutputStore
-from .unit_runner import PROJECT_ROOT, UnitRunner, gpu_count
+from .unit_runner import PROJECT_ROOT, ShardOptions, UnitRunner, gpu_count
 
 _SHUTDOWN_GRACE_S = 5.0
 _WORKER_CODE = "import sys; from stereo_data_engine.local_executor import worker_entry; worker_entry(int(sys.argv[1]))"
@@ -86,20 +94,30 @@ def worker_entry(fd: int) -> None:
     except BaseException as exc:  # noqa: BLE001 - sent to the driver, which raises it
         conn.send(("init_error", None, _describe(exc), traceback.format_exc()))
         return
-    conn.send(("ready", None, os.getpid(), None))
+    conn.send(("ready", None, (os.getpid(), runner.backends.identities()), None))
+    lock = threading.Lock()  # events come from the shard's stage threads
+
+    def send_event(event: FrameEvent) -> None:
+        # Sent at once: the bytes sit in the socket even if this process
+        # crashes right after, so the driver knows the frame in flight.
+        with lock:
+            conn.send(("frame", None, event, None))
+
     while True:
         try:
-            task = conn.recv()
+            msg = conn.recv()
         except EOFError:
             return
-        if task is None:
+        if msg is None:
             return
+        task, skip, serial = msg
         try:
-            kind, payload = runner.run_outcome(task)
+            kind, payload = runner.run_outcome(task, ShardOptions(skip, serial, send_event))
         except BaseException as exc:  # noqa: BLE001 - a bug: sent to the driver, which stops the run
             conn.send(("error", None, _describe(exc), traceback.format_exc()))
             return
-        conn.send((kind, None, payload, None))
+        with lock:
+            conn.send((kind, None, payload, None))
 
 
 class _RemoteTraceback(Exception):
@@ -200,7 +218,8 @@ class _LocalPool:
                     if index is not None:
                         book.started(index)
                         c.unit, c.started_at = index, time.monotonic()
-                        c.conn.send(self.plan.for_shard(index))
+                        skip, serial = book.attempt_options(index)
+                        c.conn.send((self.plan.for_shard(index), skip, serial))
             busy = [c for c in self.children if c.unit is not None]
             if not busy and not book.pending:
                 return
@@ -233,6 +252,13 @@ class _LocalPool:
         for c in list(self.children):
             self.kill(c)
 
+    def _abort(self, book: ShardBook) -> None:
+        """Stop every worker and remove the files of the shards they held."""
+        in_flight = [x.unit for x in self.children if x.unit is not None]
+        self._stop_all()
+        for i in in_flight:
+            book.store.remove(all_shard_names(self.plan.shards[i].shard_id))
+
     def _died(self, c: _Child, book: ShardBook) -> None:
         try:
             code = c.process.wait(_SHUTDOWN_GRACE_S)
@@ -243,7 +269,7 @@ class _LocalPool:
         index, was_ready = c.unit, c.ready
         self.kill(c)
         if index is not None:
-            book.attempt_failed(index, f"worker died ({how})")
+            book.worker_died(index, how)
         elif not was_ready:
             self.init_failures += 1
             if self.init_failures > self.cfg.max_retries:
@@ -254,9 +280,16 @@ class _LocalPool:
     def _handle(self, c: _Child, msg: tuple, book: ShardBook) -> None:
         kind, _, payload, tb = msg
         index = c.unit
-        if kind == "ready":
-            c.ready, c.pid = True, payload
+        if kind == "frame":
+            book.frame_event(index, payload)
+        elif kind == "ready":
+            c.ready, c.pid = True, payload[0]
             self.init_failures = 0
+            try:
+                book.check_backends(payload[1])
+            except Exception:
+                self._abort(book)
+                raise
         elif kind == "done":
             c.unit = None
             book.succeeded(index, payload)
@@ -268,10 +301,7 @@ class _LocalPool:
             self._stop_all()  # first, so no worker writes after the clean-up
             raise book.output_full(index, payload, in_flight)
         elif kind in ("init_error", "error"):
-            in_flight = [x.unit for x in self.children if x.unit is not None]  # this one's included
-            self._stop_all()
-            for i in in_flight:
-                book.store.remove(all_shard_names(self.plan.shards[i].shard_id))
+            self._abort(book)
             raise _rebuild(payload) from _RemoteTraceback(tb)
         else:
             raise AssertionError(f"unknown worker message {kind!r}")

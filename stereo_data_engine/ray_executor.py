@@ -39,10 +39,11 @@ import time
 
 from .backends import BackendConfigError
 from .run_state import CurationError, ShardBook, all_shard_names
-from .unit_runner import PROJECT_ROOT, UnitRunner, uses_models
+from .unit_runner import PROJECT_ROOT, ShardOptions, UnitRunner, uses_models
 
 log = logging.getLogger(__name__)
 
+_EVENT_POLL_S = 0.5  # how often the driver collects per-frame events while shards run
 # No square brackets: the CLI prints messages through rich, which reads them as markup.
 RAY_HINT = "--executor ray needs Ray, which is not installed: pip install 'ray>=2.9' (this project's ray extra)"
 
@@ -60,6 +61,22 @@ def require_ray():
     return ray
 
 
+class FrameEventCollector:
+    """A small actor holding the per-frame events the shard actors send,
+    until the driver drains them (an actor's own memory dies with it; this
+    one outlives the actor that crashed)."""
+
+    def __init__(self) -> None:
+        self.events: list = []
+
+    def report(self, events: list) -> None:
+        self.events.extend(events)
+
+    def drain(self) -> list:
+        out, self.events = self.events, []
+        return out
+
+
 class ShardActor:
     """One Ray actor: backends built once, then whole shards."""
 
@@ -70,12 +87,22 @@ class ShardActor:
         except BaseException as exc:  # noqa: BLE001 - handed to the driver by ready(), which raises it
             self.init_error = exc
 
-    def ready(self) -> tuple[int, BaseException | None]:
-        return os.getpid(), self.init_error
+    def ready(self) -> tuple[int, BaseException | None, dict | None]:
+        identities = None if self.init_error is not None else self.runner.backends.identities()
+        return os.getpid(), self.init_error, identities
 
-    def run(self, task) -> tuple[str, object]:
-        """``task``: the plan of one shard (:meth:`WorkPlan.for_shard`)."""
-        return self.runner.run_outcome(task)
+    def run(self, task, skip: dict, serial: bool, collector) -> tuple[str, object]:
+        """``task``: the plan of one shard (:meth:`WorkPlan.for_shard`).
+        Per-frame events go to ``collector``; in a serial attempt each is
+        delivered before the frame goes on, so a crash is charged to it."""
+        import ray
+
+        def send(event) -> None:
+            ref = collector.report.remote([event])
+            if serial:
+                ray.get(ref)
+
+        return self.runner.run_outcome(task, ShardOptions(skip, serial, send))
 
 
 def actor_resources(cfg, threads: int, cluster_gpus: float) -> dict:
@@ -106,6 +133,13 @@ def run_on_ray(book: ShardBook, threads_per_worker: int | None) -> None:
     out = book.store.location
     n_actors = min(cfg.workers, len(book.pending))
     limit = cfg.unit_timeout_s
+
+    collector = ray.remote(num_cpus=0)(FrameEventCollector).remote()
+    index_of = {u.shard_id: i for i, u in enumerate(book.plan.shards)}
+
+    def drain_events() -> None:
+        for event in ray.get(collector.drain.remote()):
+            book.frame_event(index_of[event.shard_id], event)
 
     actors: dict[int, object] = {}
     ready_refs: dict[object, int] = {}  # ready() ref -> slot
@@ -142,22 +176,25 @@ def run_on_ray(book: ShardBook, threads_per_worker: int | None) -> None:
                     break
                 book.started(index)
                 idle.discard(slot)
-                busy[actors[slot].run.remote(book.plan.for_shard(index))] = (slot, index, time.monotonic())
+                skip, serial = book.attempt_options(index)
+                busy[actors[slot].run.remote(book.plan.for_shard(index), skip, serial, collector)] = (
+                    slot, index, time.monotonic())
             if not busy and not ready_refs:
                 if book.pending and not actors:
                     raise CurationError("no Ray actor could be started")
                 if not book.pending:
                     break
-            timeout = None
+            timeout = _EVENT_POLL_S
             if limit is not None and busy:
-                timeout = max(0.0, min(t0 + limit for _, _, t0 in busy.values()) - time.monotonic())
+                timeout = min(timeout, max(0.0, min(t0 + limit for _, _, t0 in busy.values()) - time.monotonic()))
             waiting = list(ready_refs) + list(busy)
             done, _ = ray.wait(waiting, num_returns=1, timeout=timeout)
+            drain_events()  # before any outcome: a dead actor's frames in flight are known
             for ref in done:
                 if ref in ready_refs:
                     slot = ready_refs.pop(ref)
                     try:
-                        _, init_error = ray.get(ref)
+                        _, init_error, identities = ray.get(ref)
                     except RayActorError as exc:
                         kill(slot)
                         init_failures += 1
@@ -169,6 +206,11 @@ def run_on_ray(book: ShardBook, threads_per_worker: int | None) -> None:
                     if init_error is not None:
                         stop_all_and_clean()
                         raise init_error
+                    try:
+                        book.check_backends(identities)
+                    except Exception:
+                        stop_all_and_clean()
+                        raise
                     init_failures = 0
                     idle.add(slot)
                     continue
@@ -177,7 +219,7 @@ def run_on_ray(book: ShardBook, threads_per_worker: int | None) -> None:
                     kind, payload = ray.get(ref)
                 except RayActorError as exc:
                     kill(slot)
-                    book.attempt_failed(index, f"worker died ({type(exc).__name__})")
+                    book.worker_died(index, type(exc).__name__)
                     if book.pending:
                         start(slot)
                     continue
@@ -208,5 +250,6 @@ def run_on_ray(book: ShardBook, threads_per_worker: int | None) -> None:
     finally:
         for s in list(actors):
             kill(s)
+        ray.kill(collector, no_restart=True)
         if started_here:
             ray.shutdown()

@@ -42,7 +42,8 @@ from typing import Callable, Iterable
 
 from .config import CurateConfig
 from .conventions import FrameStatus, sample_key
-from .plan import PLAN_FILE, WorkPlan, check_stored_plan, load_or_make_plan, make_plan, plan_file_bytes
+from .frame_events import WRITTEN, FrameEvent, FrameTally, planned_frames
+from .plan import PLAN_FILE, PlanMismatchError, WorkPlan, check_stored_plan, load_or_make_plan, make_plan, plan_file_bytes
 from .sources import SourceSpec
 from .storage import OutputStore
 from .writer import TMP_SUFFIX, ShardWriter, shard_paths, shard_stem
@@ -165,13 +166,35 @@ def write_failed_shard(store: OutputStore, plan: WorkPlan, shard_index: int, why
     return stats
 
 
+def crash_reason(stage: str, how: str) -> str:
+    """The ``error`` reason of a frame that crashed its worker in ``stage``:
+    ``decoder_crash`` when it died decoding the frame, ``worker_crash`` in
+    any later stage (gates and rectification, a model, normals and
+    encoding)."""
+    if stage == "decode":
+        return f"decoder_crash: the worker died ({how}) on two attempts while decoding this frame; skipped"
+    return f"worker_crash: the worker died ({how}) on two attempts in the {stage} stage of this frame; skipped"
+
+
 class ShardBook:
     """The driver's bookkeeping of one run, shared by the local pool and Ray:
     what is left, attempts per shard, results. Compact: one small dict per
-    finished shard."""
+    finished shard.
+
+    **A frame that crashes its worker** is found from the per-frame events
+    (:mod:`~stereo_data_engine.frame_events`): when a worker dies, the frames
+    it had in flight become suspects and the shard is retried *serially*
+    (one frame in flight). When a serial attempt dies with a single frame in
+    flight that was also in flight at an earlier death, that frame is
+    convicted: the next attempt does not decode it and writes it as an
+    ``error`` row (:func:`crash_reason`), and the shard's other frames are
+    curated normally. A death that convicts a frame does not count against
+    ``--max-retries`` (each one removes a frame, so this ends); one random
+    kill never convicts anything, since it does not repeat."""
 
     def __init__(self, plan: WorkPlan, cfg: CurateConfig, store: OutputStore, todo: list[int],
-                 results: dict[int, dict], on_shard_done: Callable[[dict], None] | None):
+                 results: dict[int, dict], on_shard_done: Callable[[dict], None] | None,
+                 on_frame: Callable[[FrameEvent, FrameTally], None] | None = None):
         self.plan, self.cfg, self.store = plan, cfg, store
         self.pending: deque[int] = deque(todo)
         self.attempts: Counter = Counter()
@@ -179,28 +202,107 @@ class ShardBook:
         self.failed: list[int] = []
         self.retries = 0
         self.on_shard_done = on_shard_done
+        self.on_frame = on_frame
+        planned = [planned_frames(plan, i) for i in range(len(plan.shards))]
+        self.tally = FrameTally(None if None in planned else sum(planned))
+        for stats in results.values():
+            self._count(stats, +1)
+        self.in_flight: dict[int, dict[str, FrameEvent]] = {}  # shard index -> key -> last event
+        self.written: dict[int, Counter] = {}  # shard index -> status -> rows of the running attempt
+        self.suspects: dict[int, set[str]] = {}  # keys in flight when a worker died on the shard
+        self.skip: dict[int, dict[str, str]] = {}  # keys convicted of crashing a worker -> error reason
+        self.serial: set[int] = set()
+        self.convictions: Counter = Counter()
 
     def next(self) -> int | None:
         return self.pending.popleft() if self.pending else None
 
     def started(self, index: int) -> int:
         self.attempts[index] += 1
+        self.in_flight[index] = {}
+        self.written[index] = Counter()
         return self.attempts[index]
 
+    def attempt_options(self, index: int) -> tuple[dict[str, str], bool]:
+        """(frames to skip: key -> reason, serial?) for the next attempt of shard ``index``."""
+        return dict(self.skip.get(index, {})), index in self.serial
+
+    def frame_event(self, index: int, event: FrameEvent) -> None:
+        """A worker's per-frame event for shard ``index`` (ignored unless an
+        attempt of that shard is running: a late event of an ended attempt)."""
+        if index not in self.written:
+            return
+        flying = self.in_flight.setdefault(index, {})
+        if event.ended:
+            flying.pop(event.key, None)
+            if event.stage == WRITTEN and event.frame_index >= 0:
+                self.written.setdefault(index, Counter())[event.status] += 1
+                self.tally.add(event.status)
+        else:
+            flying[event.key] = event
+        if self.on_frame:
+            self.on_frame(event, self.tally)
+
+    def _count(self, stats: dict, sign: int) -> None:
+        for status in ("kept", "rejected", "error"):
+            self.tally.add(status, sign * int(stats.get(f"frames_{status}", 0)))
+
+    def _take_back(self, index: int) -> None:
+        """Forget the rows of the running attempt (retried or replaced by its stats)."""
+        for status, n in self.written.pop(index, Counter()).items():
+            self.tally.add(status, -n)
+        self.in_flight.pop(index, None)
+
     def succeeded(self, index: int, stats: dict) -> None:
+        self._take_back(index)
         self.results[index] = stats
+        self._count(stats, +1)
         if self.on_shard_done:
             self.on_shard_done(stats)
+
+    def check_backends(self, identities: dict) -> None:
+        """Refuse to go on when a model's weights changed content since the
+        shards already done were written (same SPEC and path, other bytes):
+        raises :class:`~stereo_data_engine.plan.PlanMismatchError` naming the file."""
+        recorded = next((s["backends"] for s in self.results.values() if s.get("backends")), None) or {}
+        for role, now in sorted(identities.items()):
+            was = recorded.get(role) or {}
+            old, new = was.get("content_hash"), (now or {}).get("content_hash")
+            if old and new and old != new:
+                name = now.get("path") or now.get("spec")
+                raise PlanMismatchError(
+                    f"{self.store.location}: the {role} model {name} changed content since this run's finished "
+                    f"shards were written (sha256 {old[:16]}... recorded, {new[:16]}... now); restore that file, "
+                    "or use --overwrite to start afresh"
+                )
+
+    def worker_died(self, index: int, how: str) -> None:
+        """The worker running shard ``index`` died (``how``: the signal or
+        exit code): convict a frame or retry serially (see the class doc)."""
+        frames = [e for e in self.in_flight.get(index, {}).values() if e.frame_index >= 0]
+        suspects = self.suspects.setdefault(index, set())
+        if index in self.serial and len(frames) == 1 and frames[0].key in suspects:
+            culprit = frames[0]
+            suspects.discard(culprit.key)
+            self.skip.setdefault(index, {})[culprit.key] = crash_reason(culprit.stage, how)
+            self.convictions[index] += 1
+            log.warning("%s: the worker died (%s) again on %s in the %s stage; that frame is recorded as an error",
+                        shard_stem(self.plan.shards[index].shard_id), how, culprit.key, culprit.stage)
+        else:
+            suspects.update(e.key for e in frames)
+            self.serial.add(index)
+        self.attempt_failed(index, f"worker died ({how})")
 
     def attempt_failed(self, index: int, why: str) -> None:
         """A fault charged to shard ``index``: clean its files, retry it, or
         record it as failed once the retries are spent."""
+        self._take_back(index)
         sid = self.plan.shards[index].shard_id
         self.store.remove(all_shard_names(sid))
         n = self.attempts[index]
-        if n <= self.cfg.max_retries:
+        if n - self.convictions[index] <= self.cfg.max_retries:
             self.retries += 1
-            log.warning("%s: %s; retrying (attempt %d of %d)", shard_stem(sid), why, n + 1, self.cfg.max_retries + 1)
+            log.warning("%s: %s; retrying (attempt %d)", shard_stem(sid), why, n + 1)
             self.pending.append(index)
             return
         log.error("%s: %s; giving up after %d attempts, its frames are recorded as errors", shard_stem(sid), why, n)

@@ -13,11 +13,13 @@ import os
 import shutil
 import sys
 import tempfile
-from dataclasses import replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
+from typing import Callable
 
 from .backends import build_backends
 from .config import CurateConfig
+from .frame_events import FrameEvent
 from .pipeline import process_shard
 from .plan import WorkPlan
 from .run_state import shard_file_names
@@ -94,6 +96,18 @@ def build_worker_backends(cfg: CurateConfig, device: str):
     return backends
 
 
+@dataclass(frozen=True)
+class ShardOptions:
+    """How to run one shard attempt (see :func:`~stereo_data_engine.pipeline.process_shard`):
+    ``skip`` (sample key -> error reason) for frames that crashed a worker
+    before, ``serial`` to keep one frame in flight, ``on_event`` for
+    per-frame progress."""
+
+    skip: dict[str, str] = field(default_factory=dict)
+    serial: bool = False
+    on_event: Callable[[FrameEvent], None] | None = None
+
+
 class UnitRunner:
     """Runs shards in one worker (a local child process or a Ray actor):
     backends built once; shards written in place (local OUT) or staged in
@@ -110,25 +124,27 @@ class UnitRunner:
         self.backends = build_worker_backends(cfg, self.device)
         self.staging_root = Path(staging_root or tempfile.gettempdir()) / f"sde-stage-{os.getpid()}"
 
-    def run(self, task: WorkPlan) -> dict:
+    def run(self, task: WorkPlan, shard: ShardOptions | None = None) -> dict:
         (unit,) = task.shards
+        shard = shard or ShardOptions()
+        opts = dict(on_event=shard.on_event, skip=shard.skip, serial=shard.serial)
         if not self.store.remote:
-            return process_shard(unit, task, self.backends, self.cfg, self.store.local)
+            return process_shard(unit, task, self.backends, self.cfg, self.store.local, **opts)
         staging = self.staging_root / shard_stem(unit.shard_id)
         shutil.rmtree(staging, ignore_errors=True)
         staging.mkdir(parents=True)
         try:
-            stats = process_shard(unit, task, self.backends, self.cfg, staging)
+            stats = process_shard(unit, task, self.backends, self.cfg, staging, **opts)
             self.store.publish(staging, shard_file_names(unit.shard_id))
         finally:
             shutil.rmtree(staging, ignore_errors=True)
         return stats
 
-    def run_outcome(self, task: WorkPlan) -> tuple[str, object]:
+    def run_outcome(self, task: WorkPlan, shard: ShardOptions | None = None) -> tuple[str, object]:
         """``("done", stats)``, ``("retry", why)`` for a failed upload,
         ``("full", why)`` for a full output medium; anything else raises."""
         try:
-            return "done", self.run(task)
+            return "done", self.run(task, shard)
         except UploadError as exc:
             return "retry", f"upload failed: {exc}"
         except OSError as exc:

@@ -122,8 +122,10 @@ def test_worker_killed_mid_shard_is_retried_to_identical_output(clip, reference,
 
 
 def test_shard_that_always_kills_its_worker_is_recorded_then_retried_alone(clip, reference, tmp_path):
+    """Killed while its files are finished (every frame written, none in
+    flight): no frame can be blamed, so the shard fails as a whole."""
     out = tmp_path / "out"
-    killer = Killer(out / "shard-000001.tar.tmp", times=2)
+    killer = Killer(out / "shard-000001.tar", times=2)  # renamed into place: every row written
     killer.start()
     try:
         summary = _curate(clip, out, workers=1, max_retries=1)
@@ -378,3 +380,126 @@ def test_no_reader_in_the_project_unpickles():
                 if "weights_only=True" not in m.group(1):
                     bad.append(f"{path.relative_to(ROOT)}: {m.group(0)}")
     assert not bad, bad
+
+
+# ------------------------------------------------ a frame that crashes its worker
+# A test-only hook, never in the shipped code: a sitecustomize module on the
+# workers' PYTHONPATH wraps OpenCV's and numpy's readers so that reading a
+# file whose bytes carry a marker crashes the process for real (a NULL read:
+# SIGSEGV; abort(): SIGABRT; or the process kills itself with SIGKILL, as
+# the OOM killer would).
+CRASH_HOOK = r'''
+import ctypes, os, signal
+import cv2
+import numpy as np
+
+_CRASHES = {b"SDE-TEST-SEGV": lambda: ctypes.string_at(0), b"SDE-TEST-ABRT": os.abort,
+            b"SDE-TEST-KILL": lambda: os.kill(os.getpid(), signal.SIGKILL)}
+
+
+def _check(data):
+    for mark, crash in _CRASHES.items():
+        if mark in data:
+            crash()
+
+
+def _check_path(path):
+    try:
+        with open(os.fsencode(os.fspath(path)), "rb") as fh:
+            _check(fh.read())
+    except (OSError, TypeError):
+        pass
+
+
+_imread, _imdecode, _load = cv2.imread, cv2.imdecode, np.load
+
+
+def imread(path, *args, **kwargs):
+    _check_path(path)
+    return _imread(path, *args, **kwargs)
+
+
+def imdecode(buf, *args, **kwargs):
+    _check(np.asarray(buf).tobytes())
+    return _imdecode(buf, *args, **kwargs)
+
+
+def load(file, *args, **kwargs):
+    if isinstance(file, (str, bytes, os.PathLike)):
+        _check_path(file)
+    return _load(file, *args, **kwargs)
+
+
+cv2.imread, cv2.imdecode, np.load = imread, imdecode, load
+'''
+
+
+@pytest.fixture
+def crash_hook(tmp_path, monkeypatch):
+    hook = tmp_path / "hook"
+    hook.mkdir()
+    (hook / "sitecustomize.py").write_text(CRASH_HOOK)
+    monkeypatch.setenv("PYTHONPATH", os.pathsep.join(p for p in (str(hook), os.environ.get("PYTHONPATH")) if p))
+    return hook
+
+
+def _mark(path: Path, crash: str) -> None:
+    with path.open("ab") as fh:  # after the PNG's IEND / the array's data: the file still decodes
+        fh.write(b"SDE-TEST-" + crash.encode())
+
+
+def _frame_rows(out: Path) -> dict[int, dict]:
+    return {r["frame_index"]: r for p in sorted(out.glob("*.frames.parquet")) for r in _rows(p)}
+
+
+def test_a_frame_that_crashes_its_decoder_is_skipped_and_the_shard_curated(crash_hook, tmp_path):
+    """A real native crash while decoding one frame (SIGSEGV in shard 0,
+    abort() in shard 1): the first death makes the shard run serially, the
+    second pins the frame, which becomes a ``decoder_crash`` error row; every
+    other frame is curated exactly as without the bad file."""
+    folder = write_image_pair_folder(tmp_path / "pairs", num_pairs=6, width=192, height=128, seed=5)
+    cfg = CurateConfig(samples_per_shard=3, workers=1)
+    specs = list(resolve_sources([str(folder)]))
+    ref = run_curation(specs, cfg, tmp_path / "ref")
+    assert ref.exit_code == 0 and ref.frames_kept > 0
+    _mark(folder / "left" / "pair_001.png", "SEGV")
+    _mark(folder / "right" / "pair_004.png", "ABRT")
+    events = []
+    out = tmp_path / "out"
+    summary = run_curation(specs, cfg, out, on_frame=lambda event, tally: events.append((event, tally.as_dict())))
+    assert summary.failed_shards == () and summary.retries == 4  # per shard: pipelined death, serial death
+    assert summary.exit_code == 1 and summary.errors_by_reason == {"decoder_crash": 2}
+    rows, expected = _frame_rows(out), _frame_rows(tmp_path / "ref")
+    assert rows[1]["reason_code"] == rows[4]["reason_code"] == "decoder_crash"
+    assert "SIGSEGV" in rows[1]["reason"] and "SIGABRT" in rows[4]["reason"]
+    for i in (0, 2, 3, 5):
+        assert {k: rows[i][k] for k in ("key", "status", "reason")} == {k: expected[i][k] for k in ("key", "status", "reason")}
+    kept = {r["key"] for r in rows.values() if r["status"] == "kept"}
+    members = {m.name.split(".")[0] for p in sorted(out.glob("*.tar")) for m in tarfile.open(p).getmembers()}
+    assert members == kept == {r["key"] for i, r in expected.items() if r["status"] == "kept" and i not in (1, 4)}
+    report = validate_output(out)
+    assert report["ok"], report["problems"]
+    # Per-frame progress reached the driver: every frame's stages, and the run's tally at the end.
+    stages = [e.stage for e, _ in events if e.key == "pairs_000000"]
+    assert stages[-5:] == ["decode", "prepare", "models", "finish", "written"]  # its last (complete) attempt
+    done = [t for e, t in events if e.stage == "written"][-1]
+    assert done["planned"] == 6 and done["done"] == 6 and done["error"] == 2 and done["kept"] == len(kept)
+    assert json.loads((out / "shard-000000.stats.json").read_text())["errors_by_reason"] == {"decoder_crash": 1}
+
+
+def test_a_frame_that_kills_its_worker_in_a_model_stage_is_a_worker_crash(crash_hook, tmp_path):
+    """The teacher (``files:``) reading one frame's map kills the worker
+    (SIGKILL) on every attempt: that frame is a ``worker_crash`` row naming
+    the stage; a single random kill elsewhere never convicts a frame (see
+    test_worker_killed_mid_shard_is_retried_to_identical_output)."""
+    folder = write_image_pair_folder(tmp_path / "pairs", num_pairs=4, width=192, height=128, seed=6)
+    _mark(folder / "gt" / "pair_002.npy", "KILL")
+    cfg = CurateConfig(samples_per_shard=4, workers=1, teacher=f"files:{folder / 'gt'}")
+    out = tmp_path / "out"
+    summary = run_curation(list(resolve_sources([str(folder)])), cfg, out)
+    rows = _frame_rows(out)
+    assert summary.failed_shards == () and summary.exit_code == 1
+    assert rows[2]["reason_code"] == "worker_crash"
+    assert "SIGKILL" in rows[2]["reason"] and "models stage" in rows[2]["reason"]
+    assert all(rows[i]["status"] != "error" for i in (0, 1, 3)), [rows[i]["reason"] for i in (0, 1, 3)]
+    assert validate_output(out)["ok"]
