@@ -80,8 +80,9 @@ def curate(
     """Curate stereo sources into pseudo-labelled WebDataset shards in OUT.
 
     Re-running the same command resumes: finished shards are skipped. Exits 0
-    only when every source could be read, 1 otherwise (after finishing the
-    rest), 2 for unusable options."""
+    only when every source could be read and no frame is an error row, 1
+    otherwise (after finishing the rest; the summary names the error
+    reasons), 2 for unusable options."""
     from stereo_data_engine.backends import BackendConfigError
     from stereo_data_engine.config import CurateConfig
     from stereo_data_engine.executor import run_curation
@@ -137,15 +138,27 @@ def curate(
     result = {
         "out": str(summary.out_dir), "shards_total": summary.shards_total, "shards_run": summary.shards_run,
         "shards_skipped": summary.shards_skipped, "frames_total": summary.frames_total,
-        "frames_kept": summary.frames_kept, "source_errors": summary.source_errors,
+        "frames_kept": summary.frames_kept, "frames_rejected": summary.frames_rejected,
+        "frames_error": summary.frames_error, "errors_by_reason": summary.errors_by_reason,
+        "rejected_by_reason": summary.rejected_by_reason, "failed_shards": list(summary.failed_shards),
+        "retries": summary.retries, "source_errors": summary.source_errors, "exit_code": summary.exit_code,
     }
     if as_json:
         out_console.print_json(json.dumps(result))
     else:
-        console.print(f"done: {summary.frames_kept} of {summary.frames_total} frames kept in "
-                      f"{summary.shards_total} shard(s) → {summary.out_dir}")
+        console.print(f"done: {summary.frames_kept} of {summary.frames_total} frames kept, {summary.frames_rejected} "
+                      f"rejected, {summary.frames_error} error(s) in {summary.shards_total} shard(s) → "
+                      f"{escape(str(summary.out_dir))}", highlight=False)
+        if summary.errors_by_reason:
+            reasons = ", ".join(f"{code} {n}" for code, n in summary.errors_by_reason.items())
+            console.print(f"[red]errors by reason:[/] {escape(reasons)}", highlight=False)
+        if summary.failed_shards:
+            console.print(f"[red]{len(summary.failed_shards)} shard(s) failed every attempt[/]; re-run the same "
+                          "command to retry them", highlight=False)
         if summary.source_errors:
-            console.print(f"[red]{len(summary.source_errors)} source(s) could not be fully read[/]; see `sde stats {out}`")
+            console.print(f"[red]{len(summary.source_errors)} source(s) could not be fully read[/]", highlight=False)
+        if summary.exit_code:
+            console.print(f"see `sde stats {escape(str(out))}` for every frame's reason", highlight=False)
     raise typer.Exit(summary.exit_code)
 
 

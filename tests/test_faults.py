@@ -503,3 +503,32 @@ def test_a_frame_that_kills_its_worker_in_a_model_stage_is_a_worker_crash(crash_
     assert "SIGKILL" in rows[2]["reason"] and "models stage" in rows[2]["reason"]
     assert all(rows[i]["status"] != "error" for i in (0, 1, 3)), [rows[i]["reason"] for i in (0, 1, 3)]
     assert validate_output(out)["ok"]
+
+
+def test_a_run_with_an_error_row_exits_1_and_names_the_reasons(tmp_path):
+    """One unreadable image among good pairs: the run finishes, exits 1, and
+    both the console and --json summaries give kept/rejected/error counts
+    and the error reasons with their counts (those of `sde stats`)."""
+    from typer.testing import CliRunner
+
+    from cli.main import app
+    from stereo_data_engine.stats import summarize
+
+    folder = write_image_pair_folder(tmp_path / "pairs", num_pairs=4, width=192, height=128, seed=8)
+    (folder / "left" / "pair_002.png").write_bytes(b"not an image at all")
+    runner = CliRunner()
+    out = tmp_path / "out"
+    shown = runner.invoke(app, ["curate", str(folder), "--out", str(out)])
+    assert shown.exit_code == 1, shown.output
+    s = summarize(out)
+    assert s["frames_error"] == 1 and sum(s["errors_by_reason"].values()) == 1
+    (code,) = s["errors_by_reason"]
+    text = " ".join(shown.output.split())
+    assert f"errors by reason: {code} 1" in text
+    assert f"{s['frames_kept']} of 4 frames kept, {s['frames_rejected']} rejected, 1 error(s)" in text
+    as_json = runner.invoke(app, ["curate", str(folder), "--out", str(out), "--json"])  # resumes: nothing to redo
+    assert as_json.exit_code == 1
+    result = json.loads(as_json.stdout)
+    assert result["errors_by_reason"] == {code: 1} and result["frames_error"] == 1 and result["exit_code"] == 1
+    assert result["frames_kept"] == s["frames_kept"] and result["frames_rejected"] == s["frames_rejected"]
+    assert result["shards_run"] == 0 and result["failed_shards"] == []
