@@ -129,3 +129,20 @@ def test_bad_device_strings(device):
 
     with pytest.raises(BackendConfigError, match="expected auto, cpu, cuda or cuda:N"):
         torch_device(device)
+
+
+def test_out_of_gpu_memory_is_a_backend_error_naming_the_batch(checkpoint):
+    """A forward pass that runs out of GPU memory fails that batch with a clear
+    error (the pipeline records the frames), it does not escape as a torch error."""
+    from stereo_data_engine.backends import BackendError
+
+    class OutOfMemory(torch.nn.Module):
+        def forward(self, *args, **kwargs):
+            raise torch.cuda.OutOfMemoryError("CUDA out of memory. Tried to allocate 2.00 GiB")
+
+    _, path = checkpoint
+    teacher = TorchTeacher(path, device="cpu", batch_size=2)
+    teacher.model = OutOfMemory()
+    left, right = _pair(32, 48)
+    with pytest.raises(BackendError, match=r"out of GPU memory on 2 pair\(s\) of 48x32"):
+        teacher.predict_batch([left, left], [right, right])

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ._util import require
+from ._util import first_line, require, run_in_batches
 from .base import BackendConfigError
 from .device import check_session_providers, onnx_providers
 
@@ -55,8 +55,7 @@ def open_session(path: Path, device: str, label: str, threads: int | None = None
     try:
         session = ort.InferenceSession(str(path), sess_options=options, providers=providers)
     except ort_errors() as exc:
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise BackendConfigError(f"{label}: not a loadable ONNX model ({first})") from None
+        raise BackendConfigError(f"{label}: not a loadable ONNX model ({first_line(exc)})") from None
     return session, check_session_providers(session, device, label)
 
 
@@ -248,8 +247,7 @@ class OnnxImageModel:
         try:
             (out,) = self.session.run([self.output.name], {self.input_name: x})
         except ort_errors() as exc:
-            first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-            raise BackendError(f"{self.label}: inference failed on {tw}x{th} input: {first}") from None
+            raise BackendError(f"{self.label}: inference failed on {tw}x{th} input: {first_line(exc)}") from None
         out = np.asarray(out)
         if out.ndim < 3 or out.shape[0] != len(images):
             raise BackendError(
@@ -260,14 +258,9 @@ class OnnxImageModel:
     def predict(self, images, one) -> list:
         """Group ``images`` by size, run them in batches and map each image's
         raw output with ``one(output_i, frame_h, frame_w, (th, tw))``."""
-        from ._util import chunks, group_by_shape
+        def run(part: list[int]) -> list:
+            out, model_hw = self.run([images[i] for i in part])
+            h, w = images[part[0]].shape[:2]
+            return [one(out[k], h, w, model_hw) for k in range(len(part))]
 
-        results: list = [None] * len(images)
-        step = self.fixed_batch or self.batch_size
-        for indices in group_by_shape(images).values():
-            for part in chunks(indices, step):
-                out, model_hw = self.run([images[i] for i in part])
-                h, w = images[part[0]].shape[:2]
-                for k, i in enumerate(part):
-                    results[i] = one(out[k], h, w, model_hw)
-        return results
+        return run_in_batches(images, self.fixed_batch or self.batch_size, run)

@@ -12,7 +12,7 @@ import json
 import math
 import os
 from pathlib import Path
-from typing import Iterable, Sequence
+from typing import Callable, Iterable, Sequence
 
 import numpy as np
 
@@ -152,6 +152,25 @@ def quiet_progress_bars():
     return cm()
 
 
+def first_line(exc: BaseException) -> str:
+    """The first line of an exception's message (its type name when it has none): what an error message quotes."""
+    text = str(exc).strip()
+    return text.splitlines()[0] if text else type(exc).__name__
+
+
+def local_image_processor(path: Path, label: str):
+    """The folder's own image processor (``preprocessor_config.json``, local only, no
+    remote code), or None when the folder has none."""
+    if not (path / "preprocessor_config.json").is_file():
+        return None
+    from transformers import AutoImageProcessor
+
+    try:
+        return AutoImageProcessor.from_pretrained(str(path), local_files_only=True, trust_remote_code=False)
+    except (OSError, ValueError, KeyError) as exc:
+        raise BackendConfigError(f"{label}: preprocessor_config.json is unusable ({first_line(exc)})") from None
+
+
 def few(items: Iterable, n: int = 12) -> str:
     """``"a, b, c"``, cut after ``n`` items with a count of the rest."""
     items = [str(i) for i in items]
@@ -239,6 +258,17 @@ def chunks(indices: list[int], size: int) -> Iterable[list[int]]:
         yield indices[start : start + size]
 
 
+def run_in_batches(images: Sequence[np.ndarray], batch_size: int, run: Callable[[list[int]], Sequence]) -> list:
+    """One result per image, in order: images of one shape run together, at most
+    ``batch_size`` at a time; ``run(indices)`` returns the results of those images."""
+    results: list = [None] * len(images)
+    for indices in group_by_shape(images).values():
+        for part in chunks(indices, batch_size):
+            for i, result in zip(part, run(part)):
+                results[i] = result
+    return results
+
+
 def check_batch_size(batch_size, label: str) -> int:
     if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
         raise BackendConfigError(f"{label}: batch_size must be an int >= 1, got {batch_size!r}")
@@ -301,7 +331,7 @@ def load_hf_model(auto_class, path: Path, label: str, weights: list[Path]):
                 output_loading_info=True,
             )
         except (OSError, ValueError, RuntimeError, KeyError, SafetensorError) as exc:
-            first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+            first = first_line(exc)
             if "ignore_mismatched_sizes" in first:  # transformers logged a load report with the details
                 raise BackendConfigError(
                     f"{label}: the weights do not fit config.json (parameters of another shape; see the load report)"

@@ -15,9 +15,10 @@ check the session they opened with :func:`check_session_providers`.
 
 from __future__ import annotations
 
+import contextlib
 import re
 
-from .base import BackendConfigError
+from .base import BackendConfigError, BackendError
 
 DEVICE_CHOICES = "auto, cpu, cuda or cuda:N"
 _DEVICE = re.compile(r"^(auto|cpu|cuda)(?::(\d+))?$")
@@ -63,6 +64,33 @@ def amp_dtype(device):
     if device.type != "cuda":
         return None
     return torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float16
+
+
+def autocast(dtype):
+    """Autocast on CUDA at ``dtype`` (from :func:`amp_dtype`); a no-op for None (float32)."""
+    if dtype is None:
+        return contextlib.nullcontext()
+    import torch
+
+    return torch.autocast(device_type="cuda", dtype=dtype)
+
+
+def dtype_name(dtype) -> str | None:
+    """``torch.bfloat16`` -> ``"bfloat16"`` (the ``amp`` of a backend identity); None stays None."""
+    return None if dtype is None else str(dtype).removeprefix("torch.")
+
+
+@contextlib.contextmanager
+def gpu_memory_errors(label: str, what: str):
+    """CUDA out-of-memory inside the block becomes a :class:`BackendError` naming
+    ``what`` was being run (the cache is emptied first, so the next frames may fit)."""
+    import torch
+
+    try:
+        yield
+    except torch.cuda.OutOfMemoryError:
+        torch.cuda.empty_cache()
+        raise BackendError(f"{label}: out of GPU memory on {what}") from None
 
 
 def onnx_providers(device: str = "auto") -> list:

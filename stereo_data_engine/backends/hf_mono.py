@@ -28,7 +28,6 @@ post-processing is needed (field-of-view scaling, padding removal).
 
 from __future__ import annotations
 
-import contextlib
 import os
 from typing import Literal, Sequence
 
@@ -42,17 +41,17 @@ from ._util import (
     check_hf_folder,
     check_architectures,
     check_image,
-    chunks,
     content_hash,
-    group_by_shape,
     load_hf_model,
+    local_image_processor,
     mapping_classes,
     processor_size,
     require,
     resize_map,
+    run_in_batches,
 )
 from .base import BackendConfigError, BackendError, BackendIdentity, FrameRef, MonoOutput
-from .device import amp_dtype, torch_device
+from .device import amp_dtype, autocast, dtype_name, gpu_memory_errors, torch_device
 
 OUTPUTS = ("auto", "depth", "inverse")
 # Model types whose only output is metric depth (no depth_estimation_type in their config).
@@ -145,7 +144,7 @@ class HFMonoDepth:
                 "resize_back": "processor post_process_depth_estimation"
                 if model_type in _POSTPROCESS
                 else "bilinear to the frame",
-                "amp": None if self.amp_dtype is None else str(self.amp_dtype).removeprefix("torch."),
+                "amp": dtype_name(self.amp_dtype),
                 "device": str(self.device),
                 "weights": [f.name for f in weights],
                 "transformers": transformers.__version__,
@@ -153,14 +152,11 @@ class HFMonoDepth:
         )
 
     def _processor(self, config: dict):
-        from transformers import AutoImageProcessor, DPTImageProcessor
+        from transformers import DPTImageProcessor
 
-        if (self.path / "preprocessor_config.json").is_file():
-            try:
-                return AutoImageProcessor.from_pretrained(str(self.path), local_files_only=True, trust_remote_code=False)
-            except (OSError, ValueError, KeyError) as exc:
-                first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-                raise BackendConfigError(f"{self.label}: preprocessor_config.json is unusable ({first})") from None
+        processor = local_image_processor(self.path, self.label)
+        if processor is not None:
+            return processor
         if self.model_type in _DEPTH_ANYTHING_TYPES:
             # Depth Anything's published processor settings.
             patch = int(config.get("patch_size") or 14)
@@ -187,12 +183,9 @@ class HFMonoDepth:
     def predict_batch(self, images: Sequence[np.ndarray]) -> list[MonoOutput]:
         for i, im in enumerate(images):
             check_image(im, f"image[{i}]", self.label)
-        results: list[MonoOutput | None] = [None] * len(images)
-        for indices in group_by_shape(images).values():
-            for part in chunks(indices, self.batch_size):
-                for i, v in zip(part, self._run([images[i] for i in part])):
-                    results[i] = MonoOutput(values=v, kind=self.kind)
-        return results  # type: ignore[return-value]
+        return run_in_batches(images, self.batch_size, lambda part: [
+            MonoOutput(values=v, kind=self.kind) for v in self._run([images[i] for i in part])
+        ])
 
     def _run(self, images: list[np.ndarray]) -> list[np.ndarray]:
         torch = self._torch
@@ -201,27 +194,18 @@ class HFMonoDepth:
         h, w = images[0].shape[:2]
         inputs = self.processor(images=list(images), return_tensors="pt")
         pixels = inputs["pixel_values"].to(self.device)
-        autocast = (
-            torch.autocast(device_type="cuda", dtype=self.amp_dtype)
-            if self.amp_dtype is not None
-            else contextlib.nullcontext()
-        )
-        try:
-            with torch.inference_mode():
-                with autocast:
-                    outputs = self.model(pixel_values=pixels)
-                how = _POSTPROCESS.get(self.model_type)
-                if how is not None:
-                    outputs.predicted_depth = outputs.predicted_depth.float()
-                    post = self.processor.post_process_depth_estimation(outputs, **{how: [(h, w)] * len(images)})
-                    maps = torch.stack([p["predicted_depth"].reshape(h, w) for p in post])
-                else:
-                    pred = outputs.predicted_depth.float()  # (B, h', w')
-                    maps = F.interpolate(pred[:, None], size=(h, w), mode="bilinear", align_corners=False)[:, 0]
-                maps = maps.cpu().numpy()
-        except torch.cuda.OutOfMemoryError:
-            torch.cuda.empty_cache()
-            raise BackendError(f"{self.label}: out of GPU memory on {len(images)} image(s) of {w}x{h}") from None
+        with gpu_memory_errors(self.label, f"{len(images)} image(s) of {w}x{h}"), torch.inference_mode():
+            with autocast(self.amp_dtype):
+                outputs = self.model(pixel_values=pixels)
+            how = _POSTPROCESS.get(self.model_type)
+            if how is not None:
+                outputs.predicted_depth = outputs.predicted_depth.float()
+                post = self.processor.post_process_depth_estimation(outputs, **{how: [(h, w)] * len(images)})
+                maps = torch.stack([p["predicted_depth"].reshape(h, w) for p in post])
+            else:
+                pred = outputs.predicted_depth.float()  # (B, h', w')
+                maps = F.interpolate(pred[:, None], size=(h, w), mode="bilinear", align_corners=False)[:, 0]
+            maps = maps.cpu().numpy()
         return [np.ascontiguousarray(m, dtype=np.float32) for m in maps]
 
 

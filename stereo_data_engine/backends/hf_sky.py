@@ -20,7 +20,6 @@ class by name or by id. The disparity the pipeline passes is ignored.
 
 from __future__ import annotations
 
-import contextlib
 import json
 import os
 from typing import Sequence
@@ -35,17 +34,17 @@ from ._util import (
     check_hf_folder,
     check_architectures,
     check_image,
-    chunks,
     content_hash,
     few,
-    group_by_shape,
     load_hf_model,
+    local_image_processor,
     mapping_classes,
     processor_size,
     require,
+    run_in_batches,
 )
 from .base import BackendConfigError, BackendError, BackendIdentity, FrameRef
-from .device import amp_dtype, torch_device
+from .device import amp_dtype, autocast, dtype_name, gpu_memory_errors, torch_device
 
 # Universal-segmentation types not handled (their processors need more than images).
 _UNSUPPORTED = {"oneformer": "it needs a text task input", "detr": "its panoptic head is not a semantic segmenter"}
@@ -188,7 +187,7 @@ class HFSky:
                 "resize_back": "bilinear logits, argmax"
                 if self.mode == "semantic"
                 else "processor post_process_semantic_segmentation",
-                "amp": None if self.amp_dtype is None else str(self.amp_dtype).removeprefix("torch."),
+                "amp": dtype_name(self.amp_dtype),
                 "device": str(self.device),
                 "weights": [f.name for f in weights],
                 "transformers": transformers.__version__,
@@ -196,14 +195,11 @@ class HFSky:
         )
 
     def _processor(self):
-        from transformers import AutoImageProcessor, SegformerImageProcessor
+        from transformers import SegformerImageProcessor
 
-        if (self.path / "preprocessor_config.json").is_file():
-            try:
-                return AutoImageProcessor.from_pretrained(str(self.path), local_files_only=True, trust_remote_code=False)
-            except (OSError, ValueError, KeyError) as exc:
-                first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-                raise BackendConfigError(f"{self.label}: preprocessor_config.json is unusable ({first})") from None
+        processor = local_image_processor(self.path, self.label)
+        if processor is not None:
+            return processor
         if self.mode == "semantic":
             # 512x512 and ImageNet statistics: the ADE20K/Cityscapes training convention.
             return SegformerImageProcessor(do_resize=True, size={"height": 512, "width": 512}, do_reduce_labels=False)
@@ -218,39 +214,25 @@ class HFSky:
     def predict_batch(self, images: Sequence[np.ndarray]) -> list[np.ndarray]:
         for i, im in enumerate(images):
             check_image(im, f"image[{i}]", self.label)
-        results: list[np.ndarray | None] = [None] * len(images)
-        for indices in group_by_shape(images).values():
-            for part in chunks(indices, self.batch_size):
-                for i, m in zip(part, self._run([images[i] for i in part])):
-                    results[i] = m
-        return results  # type: ignore[return-value]
+        return run_in_batches(images, self.batch_size, lambda part: self._run([images[i] for i in part]))
 
     def _run(self, images: list[np.ndarray]) -> list[np.ndarray]:
         torch = self._torch
         h, w = images[0].shape[:2]
         inputs = self.processor(images=list(images), return_tensors="pt")
         feed = {k: v.to(self.device) for k, v in inputs.items() if k in ("pixel_values", "pixel_mask")}
-        autocast = (
-            torch.autocast(device_type="cuda", dtype=self.amp_dtype)
-            if self.amp_dtype is not None
-            else contextlib.nullcontext()
-        )
-        try:
-            with torch.inference_mode():
-                with autocast:
-                    outputs = self.model(**feed)
-                if self.mode == "semantic":
-                    masks = sky_from_logits(outputs.logits, self.sky_ids, (h, w))
-                else:
-                    for name in ("class_queries_logits", "masks_queries_logits"):
-                        if getattr(outputs, name, None) is not None:
-                            setattr(outputs, name, getattr(outputs, name).float())
-                    labels = self.processor.post_process_semantic_segmentation(outputs, target_sizes=[(h, w)] * len(images))
-                    masks = torch.stack([torch.isin(lab.to(self.device), self._sky) for lab in labels])
-                masks = masks.cpu().numpy()
-        except torch.cuda.OutOfMemoryError:
-            torch.cuda.empty_cache()
-            raise BackendError(f"{self.label}: out of GPU memory on {len(images)} image(s) of {w}x{h}") from None
+        with gpu_memory_errors(self.label, f"{len(images)} image(s) of {w}x{h}"), torch.inference_mode():
+            with autocast(self.amp_dtype):
+                outputs = self.model(**feed)
+            if self.mode == "semantic":
+                masks = sky_from_logits(outputs.logits, self.sky_ids, (h, w))
+            else:
+                for name in ("class_queries_logits", "masks_queries_logits"):
+                    if getattr(outputs, name, None) is not None:
+                        setattr(outputs, name, getattr(outputs, name).float())
+                labels = self.processor.post_process_semantic_segmentation(outputs, target_sizes=[(h, w)] * len(images))
+                masks = torch.stack([torch.isin(lab.to(self.device), self._sky) for lab in labels])
+            masks = masks.cpu().numpy()
         return [np.ascontiguousarray(m, dtype=bool) for m in masks]
 
 

@@ -34,13 +34,13 @@ from ._util import (
     ceil_to,
     check_batch_size,
     check_pairs,
-    chunks,
     content_hash,
-    group_by_shape,
+    first_line,
     normalization,
     normalization_json,
     resize_image,
     resize_map,
+    run_in_batches,
 )
 from .base import BackendConfigError, BackendError, BackendIdentity, FrameRef, TeacherOutput
 
@@ -150,14 +150,10 @@ class OnnxTeacher:
         """Many pairs at once (any mix of sizes; equal sizes share a run).
         Returns one :class:`TeacherOutput` per pair, in order."""
         check_pairs(lefts, rights, self.label)
-        results: list[TeacherOutput | None] = [None] * len(lefts)
-        step = self.fixed_batch or self.batch_size
-        for indices in group_by_shape(lefts).values():
-            for part in chunks(indices, step):
-                disps = self._run([lefts[i] for i in part], [rights[i] for i in part])
-                for i, d in zip(part, disps):
-                    results[i] = TeacherOutput(disparity=d, lr_consistent=None)
-        return results  # type: ignore[return-value]
+        return run_in_batches(lefts, self.fixed_batch or self.batch_size, lambda part: [
+            TeacherOutput(disparity=d, lr_consistent=None)
+            for d in self._run([lefts[i] for i in part], [rights[i] for i in part])
+        ])
 
     def _run(self, lefts: list[np.ndarray], rights: list[np.ndarray]) -> list[np.ndarray]:
         """One ``session.run`` on same-sized pairs → float32 ``(H, W)`` maps."""
@@ -181,8 +177,7 @@ class OnnxTeacher:
         try:
             (out,) = self.session.run([self.output_name], feed)
         except _onnx.ort_errors() as exc:
-            first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-            raise BackendError(f"{self.label}: inference failed on {w}x{h} input: {first}") from None
+            raise BackendError(f"{self.label}: inference failed on {w}x{h} input: {first_line(exc)}") from None
         disp = _onnx.map_output(np.asarray(out), len(lefts), rh + ph, rw + pw, self.output_name, self.label)
         disp = disp[:n, :rh, :rw]
         maps = []

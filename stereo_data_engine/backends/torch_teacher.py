@@ -18,7 +18,6 @@ pipeline's search range is ignored (the model's range is its config's
 
 from __future__ import annotations
 
-import contextlib
 import os
 from pathlib import Path
 from typing import Sequence
@@ -26,9 +25,9 @@ from typing import Sequence
 import numpy as np
 
 from ..student.checkpoint import CONFIG_FILE, WEIGHTS_FILE, CheckpointError, load_student
-from ._util import check_batch_size, check_pairs, chunks, content_hash, group_by_shape, require
-from .base import BackendConfigError, BackendError, BackendIdentity, FrameRef, TeacherOutput
-from .device import amp_dtype, torch_device
+from ._util import check_batch_size, check_pairs, content_hash, require, run_in_batches
+from .base import BackendConfigError, BackendIdentity, FrameRef, TeacherOutput
+from .device import amp_dtype, autocast, dtype_name, gpu_memory_errors, torch_device
 
 
 class TorchTeacher:
@@ -95,7 +94,7 @@ class TorchTeacher:
                 "iters": self.iters,
                 "input_range": "0-255 RGB (normalised inside the model)",
                 "pad_multiple": 32,
-                "amp": None if self.amp_dtype is None else str(self.amp_dtype).removeprefix("torch."),
+                "amp": dtype_name(self.amp_dtype),
                 "device": str(self.device),
                 "torch": torch.__version__,
             },
@@ -111,12 +110,10 @@ class TorchTeacher:
     def predict_batch(self, lefts: Sequence[np.ndarray], rights: Sequence[np.ndarray]) -> list[TeacherOutput]:
         """Many pairs; equal sizes share a forward pass of up to ``batch_size``."""
         check_pairs(lefts, rights, self.label)
-        results: list[TeacherOutput | None] = [None] * len(lefts)
-        for indices in group_by_shape(lefts).values():
-            for part in chunks(indices, self.batch_size):
-                for i, d in zip(part, self._run([lefts[i] for i in part], [rights[i] for i in part])):
-                    results[i] = TeacherOutput(disparity=d, lr_consistent=None)
-        return results  # type: ignore[return-value]
+        return run_in_batches(lefts, self.batch_size, lambda part: [
+            TeacherOutput(disparity=d, lr_consistent=None)
+            for d in self._run([lefts[i] for i in part], [rights[i] for i in part])
+        ])
 
     def _tensor(self, images: list[np.ndarray]):
         """uint8 (H, W, 3) list → float32 (B, 3, H, W) on the device (moved as uint8: 4x less traffic)."""
@@ -127,18 +124,10 @@ class TorchTeacher:
     def _run(self, lefts: list[np.ndarray], rights: list[np.ndarray]) -> list[np.ndarray]:
         torch = self._torch
         h, w = lefts[0].shape[:2]
-        autocast = (
-            torch.autocast(device_type="cuda", dtype=self.amp_dtype)
-            if self.amp_dtype is not None
-            else contextlib.nullcontext()
-        )
-        try:
-            with torch.inference_mode(), autocast:
-                out = self.model(self._tensor(lefts), self._tensor(rights), iters=self.iters)
-                disp = out.disparity.float()[:, 0].cpu().numpy()  # (B, H, W)
-        except torch.cuda.OutOfMemoryError:
-            torch.cuda.empty_cache()
-            raise BackendError(f"{self.label}: out of GPU memory on {len(lefts)} pair(s) of {w}x{h}") from None
+        oom = gpu_memory_errors(self.label, f"{len(lefts)} pair(s) of {w}x{h}")
+        with oom, torch.inference_mode(), autocast(self.amp_dtype):
+            out = self.model(self._tensor(lefts), self._tensor(rights), iters=self.iters)
+            disp = out.disparity.float()[:, 0].cpu().numpy()  # (B, H, W)
         return [np.ascontiguousarray(d, dtype=np.float32) for d in disp]
 
 
