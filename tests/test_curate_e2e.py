@@ -41,7 +41,7 @@ def clip(tmp_path_factory):
 
 def _cfg(clip, **kw) -> CurateConfig:
     base = dict(stride=1, fov_deg=clip.rig.fov_deg, mono=f"files:{clip.mono_dir}", mono_output="inverse",
-                samples_per_shard=5, min_consistent=0.3)
+                samples_per_shard=5)  # the default keep rule (min_consistent 0.6)
     base.update(kw)
     return CurateConfig(**base)
 
@@ -49,6 +49,15 @@ def _cfg(clip, **kw) -> CurateConfig:
 def _digests(out: Path) -> dict[str, str]:
     return {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(out.iterdir())
             if p.suffix == ".tar" or p.name == "index.json"}
+
+
+def _supervised_errors(sample: dict, expected: np.ndarray) -> np.ndarray:
+    """|label - truth| on every pixel the training loader supervises (its own
+    rule, sky included at its label), float (N,)."""
+    from train.loader import supervision_target
+
+    target, valid = supervision_target(sample["disparity"], sample["flags"], sample["meta"])
+    return np.abs(target[valid] - expected[valid])
 
 
 def _run(clip, out, **kw):
@@ -84,6 +93,7 @@ def test_shards_read_back_with_webdataset_and_tarfile(curated, clip):
     names = [m.name for u in urls for m in tarfile.open(u)]
     assert all(n.split(".", 1)[0] in kept for n in names)
     assert {n.split(".", 1)[1] for n in names} == {"left.jpg", "right.jpg", "disp.png", "mask.png", "json"}
+    errs = []
     for s in samples:
         meta = s["meta"]
         assert meta["key"] == s["key"] and meta["width"] == 320 and meta["height"] == 192
@@ -91,10 +101,15 @@ def test_shards_read_back_with_webdataset_and_tarfile(curated, clip):
         sky = (s["flags"] & MaskFlag.SKY) > 0
         # The default --rig unknown: sky is flagged but its disparity unknown, so unlabelled.
         assert meta["sky_disparity_px"] is None and np.isnan(s["disparity"][sky]).all()
-        # Labels are accurate where the consistency mask says so (synthetic truth).
-        gt = np.load(clip.gt_dir / f"{s['key']}.npy") + meta["disp_shift_px"]
-        ok = ((s["flags"] & MaskFlag.NORMAL_CONSISTENT) > 0) & ~sky & (gt > meta["disp_shift_px"])
-        assert np.median(np.abs(s["disparity"][ok] - gt[ok])) < 1.0
+        # Labels are accurate on every pixel a training loader supervises
+        # (mean and bad-pixel rates against the synthetic truth, sky at its label).
+        gt = np.load(clip.gt_dir / f"{s['key']}.npy")
+        errs.append(_supervised_errors(s, np.where(gt > 0, gt + meta["disp_shift_px"], meta["disp_shift_px"])))
+    err = np.concatenate(errs)
+    # Measured (SGBM with its confidence tests, default loader rule): EPE
+    # 0.485 px, bad-1 4.7 %, bad-3 2.0 % over 437688 supervised pixels.
+    assert err.size > 300000
+    assert err.mean() < 0.65 and (err > 1).mean() < 0.07 and (err > 3).mean() < 0.03
     # webdataset's own reader with raw bytes (no image decoders): same keys.
     raw_keys = [r["__key__"] for r in wds.WebDataset(urls, shardshuffle=False)]
     assert sorted(raw_keys) == sorted(kept)
@@ -141,7 +156,7 @@ def test_killed_run_resumes_to_identical_output(curated, clip, tmp_path):
     out = tmp_path / "killed"
     cmd = [sys.executable, "-m", "cli.main", "curate", str(clip.video), "--out", str(out), "--stride", "1",
            "--fov-deg", str(clip.rig.fov_deg), "--mono", f"files:{clip.mono_dir}", "--mono-output", "inverse",
-           "--samples-per-shard", "5", "--min-consistent", "0.3"]
+           "--samples-per-shard", "5"]
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.time() + 120
     while time.time() < deadline and not list(out.glob("shard-000000.stats.json")):
@@ -287,20 +302,26 @@ def test_converged_footage_is_shifted_and_judged_as_filmed(clip, tmp_path):
     mono.mkdir()
     for i in range(4):
         np.save(mono / f"converged_{i:06d}.npy", np.load(clip.mono_dir / f"clip_{i:06d}.npy"))
-    cfg = _cfg(clip, mono=f"files:{mono}", min_consistent=0.0, min_valid=0.0)
+    cfg = _cfg(clip, mono=f"files:{mono}")
     out = tmp_path / "out"
     run_curation(list(resolve_sources([str(video)])), cfg, out)
     rows = [r for p in sorted(out.glob("*.frames.parquet")) for r in pq.read_table(p).to_pylist()]
     shifted = [r for r in rows if r["status"] == "kept"]
     assert shifted and all(r["disp_shift_px"] >= converge - 1 for r in shifted)
     ref = tmp_path / "ref"
-    run_curation(list(resolve_sources([str(clip.video)])), _cfg(clip, max_frames=4, min_consistent=0.0, min_valid=0.0), ref)
+    run_curation(list(resolve_sources([str(clip.video)])), _cfg(clip, max_frames=4), ref)
     ref_rows = {r["frame_index"]: r for p in sorted(ref.glob("*.frames.parquet")) for r in pq.read_table(p).to_pylist()}
     for r in shifted:
         assert r["consistent_fraction"] > ref_rows[r["frame_index"]]["consistent_fraction"] - 0.15
+    errs = []
     for s in iter_samples(sorted(str(p) for p in out.glob("*.tar"))):
         gt = np.load(clip.gt_dir / f"clip_{s['meta']['frame_index']:06d}.npy")
-        ok = ((s["flags"] & MaskFlag.NORMAL_CONSISTENT) > 0) & (gt > 0)
         # label = disparity of the stored pair = true disparity - convergence + shift
-        expected = gt - converge + s["meta"]["disp_shift_px"]
-        assert np.median(np.abs(s["disparity"][ok] - expected[ok])) < 1.0
+        # (sky, at infinity, is at - convergence + shift too)
+        expected = np.where(gt > 0, gt, 0.0) - converge + s["meta"]["disp_shift_px"]
+        errs.append(_supervised_errors(s, expected))
+    err = np.concatenate(errs)
+    # The same bounds as the parallel clip above (EPE 0.485 px, bad-1 4.7 %,
+    # bad-3 2.0 % measured there): the shift must not cost accuracy.
+    assert err.size > 50000
+    assert err.mean() < 0.65 and (err > 1).mean() < 0.07 and (err > 3).mean() < 0.03
