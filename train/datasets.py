@@ -435,17 +435,22 @@ def folder(root: str | os.PathLike) -> BenchmarkDataset:
 # file helpers
 
 
-def read_image(path: str | os.PathLike) -> np.ndarray:
-    """An 8-bit image file → uint8 ``(H, W, 3)`` RGB (grey repeated, alpha dropped,
-    16-bit scaled to 8 bits by OpenCV)."""
-    path = Path(path)
+def _decode(path: Path, flags: int, what: str) -> np.ndarray:
+    """``cv2.imdecode`` of a file's bytes (so "missing" and "corrupt" are told apart)."""
     try:
         data = path.read_bytes()
     except FileNotFoundError:
         raise DatasetError(f"{path}: no such file") from None
-    img = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_COLOR)
+    img = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), flags)
     if img is None:
-        raise DatasetError(f"{path}: not a decodable image (truncated or corrupt?)")
+        raise DatasetError(f"{path}: not a decodable {what} (truncated or corrupt?)")
+    return img
+
+
+def read_image(path: str | os.PathLike) -> np.ndarray:
+    """An 8-bit image file → uint8 ``(H, W, 3)`` RGB (grey repeated, alpha dropped,
+    16-bit scaled to 8 bits by OpenCV)."""
+    img = _decode(Path(path), cv2.IMREAD_COLOR, "image")
     return np.ascontiguousarray(img[:, :, ::-1])
 
 
@@ -455,13 +460,7 @@ def read_nonocc_png(path: str | os.PathLike, shape: tuple[int, ...] | None = Non
     are False. (:func:`stereo_data_engine.mapio.read_mask` maps *nonzero* to
     True, which would count occluded pixels as non-occluded.)"""
     path = Path(path)
-    try:
-        data = path.read_bytes()
-    except FileNotFoundError:
-        raise DatasetError(f"{path}: no such file") from None
-    img = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
-    if img is None:
-        raise DatasetError(f"{path}: not a decodable PNG (truncated or corrupt?)")
+    img = _decode(path, cv2.IMREAD_UNCHANGED, "PNG")
     if img.dtype != np.uint8:
         raise DatasetError(f"{path}: expected an 8-bit mask (255 = non-occluded), got {img.dtype}")
     if img.ndim == 3:

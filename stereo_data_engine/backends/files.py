@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import Literal, Sequence
+from typing import Callable, Literal, Sequence
 
 import numpy as np
 
@@ -56,11 +56,23 @@ class _MapDirectory:
             raise BackendError(f"no map for key {ref.key!r} in {self.directory} (looked for {looked})")
         return path
 
-    @staticmethod
-    def _check_size(path: Path, arr: np.ndarray, frame: np.ndarray) -> None:
-        if arr.shape[:2] != frame.shape[:2]:
-            (mh, mw), (fh, fw) = arr.shape[:2], frame.shape[:2]
+    def _read(self, ref: FrameRef, frame: np.ndarray, reader: Callable[[Path], np.ndarray]) -> np.ndarray:
+        """The frame's map, read with ``reader(path)``; it must have the frame's size."""
+        path = self._locate(ref)
+        try:
+            values = reader(path)
+        except MapFormatError as e:
+            raise BackendError(str(e)) from None
+        if values.shape[:2] != frame.shape[:2]:
+            (mh, mw), (fh, fw) = values.shape[:2], frame.shape[:2]
             raise BackendError(f"{path}: map is {mw}x{mh} (WxH) but the frame is {fw}x{fh}")
+        return values
+
+
+def _png_scale(directory: str | os.PathLike, png_scale: float) -> float:
+    if not png_scale > 0:
+        raise BackendConfigError(f"files:{directory}: png_scale must be > 0, got {png_scale}")
+    return float(png_scale)
 
 
 class FilesTeacher(_MapDirectory):
@@ -72,20 +84,13 @@ class FilesTeacher(_MapDirectory):
     """
 
     def __init__(self, directory: str | os.PathLike, png_scale: float = 256.0):
-        if not png_scale > 0:
-            raise BackendConfigError(f"files:{directory}: png_scale must be > 0, got {png_scale}")
-        super().__init__(directory, MAP_EXTENSIONS, params={"role": "teacher", "png_scale": float(png_scale)})
-        self.png_scale = float(png_scale)
+        self.png_scale = _png_scale(directory, png_scale)
+        super().__init__(directory, MAP_EXTENSIONS, params={"role": "teacher", "png_scale": self.png_scale})
 
     def __call__(
         self, left: np.ndarray, right: np.ndarray, *, min_disparity: int, num_disparities: int, ref: FrameRef
     ) -> TeacherOutput:
-        path = self._locate(ref)
-        try:
-            disparity = read_map(path, png_scale=self.png_scale)
-        except MapFormatError as e:
-            raise BackendError(str(e)) from None
-        self._check_size(path, disparity, left)
+        disparity = self._read(ref, left, lambda path: read_map(path, png_scale=self.png_scale))
         return TeacherOutput(disparity=disparity, lr_consistent=None)
 
 
@@ -101,21 +106,14 @@ class FilesMono(_MapDirectory):
     ):
         if output not in ("depth", "inverse"):
             raise BackendConfigError(f"files:{directory}: output must be 'depth' or 'inverse', got {output!r}")
-        if not png_scale > 0:
-            raise BackendConfigError(f"files:{directory}: png_scale must be > 0, got {png_scale}")
+        self.png_scale = _png_scale(directory, png_scale)
         super().__init__(
-            directory, MAP_EXTENSIONS, params={"role": "mono", "output": output, "png_scale": float(png_scale)}
+            directory, MAP_EXTENSIONS, params={"role": "mono", "output": output, "png_scale": self.png_scale}
         )
         self.output: Literal["depth", "inverse"] = output
-        self.png_scale = float(png_scale)
 
     def __call__(self, left: np.ndarray, *, ref: FrameRef) -> MonoOutput:
-        path = self._locate(ref)
-        try:
-            values = read_map(path, png_scale=self.png_scale)
-        except MapFormatError as e:
-            raise BackendError(str(e)) from None
-        self._check_size(path, values, left)
+        values = self._read(ref, left, lambda path: read_map(path, png_scale=self.png_scale))
         return MonoOutput(values=values, kind=self.output)
 
 
@@ -127,13 +125,7 @@ class FilesSky(_MapDirectory):
         super().__init__(directory, MASK_EXTENSIONS, params={"role": "sky"})
 
     def __call__(self, left: np.ndarray, disparity: np.ndarray, *, ref: FrameRef) -> np.ndarray:
-        path = self._locate(ref)
-        try:
-            mask = read_mask(path)
-        except MapFormatError as e:
-            raise BackendError(str(e)) from None
-        self._check_size(path, mask, left)
-        return mask
+        return self._read(ref, left, read_mask)
 
 
 __all__ = ["FilesMono", "FilesSky", "FilesTeacher"]
