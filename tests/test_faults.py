@@ -532,3 +532,62 @@ def test_a_run_with_an_error_row_exits_1_and_names_the_reasons(tmp_path):
     assert result["errors_by_reason"] == {code: 1} and result["frames_error"] == 1 and result["exit_code"] == 1
     assert result["frames_kept"] == s["frames_kept"] and result["frames_rejected"] == s["frames_rejected"]
     assert result["shards_run"] == 0 and result["failed_shards"] == []
+
+
+def _constant_teacher(path: Path, disparity: float) -> Path:
+    """A real ONNX stereo teacher (onnx.helper, no torch): disparity is
+    ``disparity`` everywhere, [B, 1, H, W] from two [B, 3, H, W] inputs."""
+    onnx = pytest.importorskip("onnx")
+    from onnx import TensorProto, helper
+
+    image = lambda name: helper.make_tensor_value_info(name, TensorProto.FLOAT, ["b", 3, "h", "w"])  # noqa: E731
+    nodes = [
+        helper.make_node("ReduceMean", ["left"], ["mean"], axes=[1], keepdims=1),
+        helper.make_node("Mul", ["mean", "zero"], ["flat"]),
+        helper.make_node("Add", ["flat", "value"], ["disp"]),
+    ]
+    graph = helper.make_graph(
+        nodes, "constant_teacher", [image("left"), image("right")],
+        [helper.make_tensor_value_info("disp", TensorProto.FLOAT, ["b", 1, "h", "w"])],
+        initializer=[helper.make_tensor("zero", TensorProto.FLOAT, [], [0.0]),
+                     helper.make_tensor("value", TensorProto.FLOAT, [], [disparity])],
+    )
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    model.ir_version = 8
+    onnx.save(model, str(path))
+    return path
+
+
+def test_resume_refuses_a_model_file_that_changed_content_at_the_same_path(clip, tmp_path):
+    """Same SPEC, same path, other weights: finished shards were labelled by
+    the old model, so finishing the run with the new one is refused (exit 2)
+    with a message naming the file; the finished shards stay as they were."""
+    pytest.importorskip("onnxruntime")
+    from typer.testing import CliRunner
+
+    from cli.main import app
+    from stereo_data_engine.plan import PlanMismatchError
+
+    model = _constant_teacher(tmp_path / "teacher.onnx", 12.0)
+    cfg = _cfg(clip, teacher=f"onnx:{model}", sky="none", min_valid=0.0, workers=1, device="cpu")
+    out = tmp_path / "out"
+    specs = list(resolve_sources([str(clip.video)]))
+    assert run_curation(specs, cfg, out).shards_run == 3
+    (out / "shard-000002.stats.json").unlink()  # as if the run had been interrupted there
+    before = {p.name: p.stat().st_mtime_ns for p in out.iterdir() if p.name.startswith(("shard-000000", "shard-000001"))}
+    before["plan.json"] = (out / "plan.json").stat().st_mtime_ns
+
+    _constant_teacher(model, 13.0)  # retrained in place
+    with pytest.raises(PlanMismatchError, match=re.escape(f"the teacher model {model.resolve()} changed content")):
+        run_curation(specs, cfg, out)
+    assert {p.name: p.stat().st_mtime_ns for p in out.iterdir() if p.name in before} == before
+    args = ["curate", str(clip.video), "--out", str(out), "--stride", "1", "--fov-deg", str(clip.rig.fov_deg),
+            "--samples-per-shard", "4", "--min-consistent", "0", "--min-valid", "0", "--teacher", f"onnx:{model}",
+            "--sky", "none", "--device", "cpu"]
+    refused = CliRunner().invoke(app, args)
+    assert refused.exit_code == 2 and "changed content" in refused.output and "teacher.onnx" in refused.output
+
+    _constant_teacher(model, 12.0)  # the same bytes again: the run resumes and finishes
+    again = run_curation(specs, cfg, out)
+    assert again.resumed and again.shards_run == 1 and again.shards_skipped == 2
+    assert validate_output(out)["ok"]
