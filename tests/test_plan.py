@@ -1,3 +1,5 @@
+"""The work plan: every sampled frame planned once, deterministic, round-tripped, and refused on resume when options differ."""
+
 from __future__ import annotations
 
 import json
