@@ -154,3 +154,46 @@ def test_bad_arguments(kwargs, match):
 def test_apply_requires_fit():
     with pytest.raises(TypeError, match="ScaleShiftFit"):
         apply_scale_shift(np.zeros((2, 2), np.float32), (1.0, 0.0))
+
+
+# ---------------------------------------------------------------- plausibility rules
+
+
+def test_good_fit_is_plausible_and_records_spreads():
+    from stereo_data_engine.align import fit_problem
+
+    inverse = _inverse_depth()
+    fit = fit_scale_shift(inverse, _target(inverse, noise=0.2))
+    assert fit.target_spread == pytest.approx(SCALE * fit.prediction_spread, rel=0.02)
+    assert fit_problem(fit) is None
+
+
+def test_negative_scale_is_implausible():
+    from stereo_data_engine.align import REASON_MONO_FIT_IMPLAUSIBLE, fit_problem
+
+    inverse = _inverse_depth()
+    reason = fit_problem(fit_scale_shift(1.2 - inverse, _target(inverse)))  # depth-like order: upside down
+    assert reason.startswith(f"{REASON_MONO_FIT_IMPLAUSIBLE}: negative scale")
+
+
+def test_near_zero_scale_is_implausible():
+    from stereo_data_engine.align import fit_problem
+
+    inverse = _inverse_depth()
+    rng = np.random.default_rng(1)
+    # A mono that barely follows the scene: the fit flattens it to near zero.
+    flat = (0.5 + 0.01 * inverse + rng.normal(0, 0.05, inverse.shape)).astype(np.float32)
+    reason = fit_problem(fit_scale_shift(flat, _target(inverse)))
+    assert reason is not None and reason.startswith("mono_fit_implausible")
+
+
+def test_large_residual_is_implausible():
+    from stereo_data_engine.align import FitRules, fit_problem
+
+    inverse = _inverse_depth()
+    target = _target(inverse, noise=20.0, seed=3)  # ~13 px median residual on a ~70 px range
+    fit = fit_scale_shift(inverse, target)
+    assert fit.scale > 0
+    reason = fit_problem(fit)
+    assert reason is not None and "median residual" in reason
+    assert fit_problem(fit, FitRules(max_residual_ratio=1.0)) is None  # the rule, not something else, fired

@@ -302,14 +302,16 @@ def test_converged_footage_is_shifted_and_judged_as_filmed(clip, tmp_path):
     mono.mkdir()
     for i in range(4):
         np.save(mono / f"converged_{i:06d}.npy", np.load(clip.mono_dir / f"clip_{i:06d}.npy"))
-    cfg = _cfg(clip, mono=f"files:{mono}")
+    # Not a keep-rule test: it compares consistent fractions of shifted and
+    # unshifted frames, so every frame must reach the shards.
+    cfg = _cfg(clip, mono=f"files:{mono}", min_consistent=0.0, min_valid=0.0)
     out = tmp_path / "out"
     run_curation(list(resolve_sources([str(video)])), cfg, out)
     rows = [r for p in sorted(out.glob("*.frames.parquet")) for r in pq.read_table(p).to_pylist()]
     shifted = [r for r in rows if r["status"] == "kept"]
     assert shifted and all(r["disp_shift_px"] >= converge - 1 for r in shifted)
     ref = tmp_path / "ref"
-    run_curation(list(resolve_sources([str(clip.video)])), _cfg(clip, max_frames=4), ref)
+    run_curation(list(resolve_sources([str(clip.video)])), _cfg(clip, max_frames=4, min_consistent=0.0, min_valid=0.0), ref)
     ref_rows = {r["frame_index"]: r for p in sorted(ref.glob("*.frames.parquet")) for r in pq.read_table(p).to_pylist()}
     for r in shifted:
         assert r["consistent_fraction"] > ref_rows[r["frame_index"]]["consistent_fraction"] - 0.15

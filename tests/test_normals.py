@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
 
@@ -280,3 +281,52 @@ def test_bad_arguments():
         normal_angle_deg(np.zeros((4, 4, 3), np.float32), np.zeros((4, 5, 3), np.float32))
     with pytest.raises(ValueError, match=r"\(H, W, 3\)"):
         normal_angle_deg(np.zeros((4, 4), np.float32), np.zeros((4, 4), np.float32))
+
+
+# ---------------------------------------------------------------- local plane fits
+
+
+@pytest.mark.parametrize("window", [5, 12, 28])
+def test_local_planes_are_exact_on_planes_with_holes(window):
+    from stereo_data_engine.normals import local_plane_normals
+
+    K = _K()
+    normal_away = _unit(0.3, -0.5, 0.8)
+    disparity = (100.0 / _plane_depth(K, normal_away, 4.0)).astype(np.float32)
+    disparity[np.random.default_rng(0).random((H, W)) < 0.3] = np.nan  # 30% scattered holes
+    normals = local_plane_normals(disparity, K, window_px=window)
+    known = np.isfinite(normals[..., 0])
+    assert known.mean() > 0.6
+    assert _max_angle_deg(normals[known], -normal_away) < 0.05
+
+
+def test_local_planes_average_sgbm_like_noise():
+    """Correlated 0.3 px noise on a far slanted wall: per-pixel Sobel normals
+    swing by tens of degrees, the 28 px plane fit stays within a few."""
+    from stereo_data_engine.normals import compare_local_planes
+
+    K = _K()
+    normal_away = _unit(0.25, 0.0, 0.97)
+    truth = (60.0 / _plane_depth(K, normal_away, 10.0)).astype(np.float32)  # ~6 px: far
+    rng = np.random.default_rng(1)
+    noise = cv2.GaussianBlur(rng.standard_normal((H, W)).astype(np.float32), (0, 0), 4.0)
+    noisy = np.round((truth + noise * np.float32(0.3 / noise.std())) * 16) / 16
+    sobel = normal_angle_deg(normals_from_disparity(noisy, K, 1.0), normals_from_disparity(truth, K, 1.0))
+    planes = compare_local_planes(noisy, truth, K, window_px=28)
+    assert np.nanmedian(sobel) > 20.0
+    assert np.nanmedian(planes.angle_deg) < 0.5 * np.nanmedian(sobel)
+    assert np.nanmedian(planes.deviation_px) < 0.5  # under the default --normal-tolerance
+    assert planes.window_px == 28 and planes.cell_px == 4
+
+
+def test_compare_local_planes_checks_inputs():
+    from stereo_data_engine.normals import compare_local_planes, plane_grid
+
+    K = _K()
+    d = np.ones((H, W), np.float32)
+    with pytest.raises(ValueError, match="differ in shape"):
+        compare_local_planes(d, np.ones((H, W + 1), np.float32), K, window_px=28)
+    with pytest.raises(ValueError, match="window_px"):
+        plane_grid(2)
+    with pytest.raises(ValueError, match="exclude"):
+        compare_local_planes(d, d, K, window_px=28, exclude=np.zeros((H, W), np.uint8))

@@ -20,15 +20,19 @@ from stereo_data_engine.executor import run_curation
 from stereo_data_engine.sources import resolve_sources
 from stereo_data_engine.synthetic import write_demo_clip
 from stereo_data_engine.validate import validate_output
+from tests.test_faults import CRASH_HOOK, _frame_rows, _mark
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture(scope="module")
-def ray_local():
+def ray_local(tmp_path_factory):
     ray = pytest.importorskip("ray")
+    # The actors also load the test-only crash hook (it acts only on files marked by a test).
+    hook = tmp_path_factory.mktemp("hook")
+    (hook / "sitecustomize.py").write_text(CRASH_HOOK)
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False,
-             runtime_env={"env_vars": {"PYTHONPATH": str(ROOT)}})
+             runtime_env={"env_vars": {"PYTHONPATH": os.pathsep.join((str(hook), str(ROOT)))}})
     yield ray
     ray.shutdown()
 
@@ -40,7 +44,7 @@ def clip(tmp_path_factory):
 
 
 def _cfg(clip, **kw) -> CurateConfig:
-    base = dict(stride=1, fov_deg=clip.rig.fov_deg, samples_per_shard=4, min_consistent=0.3,
+    base = dict(stride=1, fov_deg=clip.rig.fov_deg, samples_per_shard=4,
                 mono=f"files:{clip.mono_dir}", mono_output="inverse")
     base.update(kw)
     return CurateConfig(**base)
@@ -106,6 +110,28 @@ def test_ray_actor_killed_mid_shard_is_replaced_and_the_shard_retried(ray_local,
     assert len(killed) == 1, "the fault was not injected"
     assert summary.exit_code == 0 and summary.retries == 1
     assert _digests(out) == _digests(reference)
+    assert validate_output(out)["ok"]
+
+
+def test_ray_frame_that_crashes_its_actor_is_skipped_and_the_shard_curated(ray_local, tmp_path):
+    """A real SIGSEGV while one frame is decoded in a Ray actor: as with the
+    local pool, that frame becomes a ``decoder_crash`` row and the shard's
+    other frames are curated as without the bad file."""
+    from stereo_data_engine.synthetic import write_image_pair_folder
+
+    folder = write_image_pair_folder(tmp_path / "pairs", num_pairs=4, width=192, height=128, seed=5)
+    cfg = CurateConfig(samples_per_shard=4, workers=1, executor="ray")
+    specs = list(resolve_sources([str(folder)]))
+    ref = run_curation(specs, cfg, tmp_path / "ref", threads_per_worker=1)
+    assert ref.exit_code == 0 and ref.frames_kept > 0
+    _mark(folder / "left" / "pair_002.png", "SEGV")
+    out = tmp_path / "out"
+    summary = run_curation(specs, cfg, out, threads_per_worker=1)
+    rows, expected = _frame_rows(out), _frame_rows(tmp_path / "ref")
+    assert summary.failed_shards == () and summary.exit_code == 1
+    assert summary.errors_by_reason == {"decoder_crash": 1} and rows[2]["reason_code"] == "decoder_crash"
+    for i in (0, 1, 3):
+        assert (rows[i]["status"], rows[i]["reason"]) == (expected[i]["status"], expected[i]["reason"])
     assert validate_output(out)["ok"]
 
 
