@@ -121,12 +121,14 @@ def _hsv_of_mean(rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return hue.astype(np.float32), sat.astype(np.float32), v.astype(np.float32)
 
 
-def robust_min_disparity(disparity: np.ndarray, percentile: float = 1.0) -> float | None:
+def robust_min_disparity(disparity: np.ndarray, percentile: float = 1.0, step: int = 2) -> float | None:
     """The frame's robust minimum disparity: the ``percentile``-th percentile
-    of its finite values (``None`` when it has none). Used as the "far"
-    reference of :func:`detect_sky_heuristic` when the pair's infinity
-    disparity is unknown (converged footage, or shifted by an unknown amount)."""
-    finite = disparity[np.isfinite(disparity)]
+    of its finite values, on every ``step``-th row and column (``None`` when
+    there are none). Used as the "far" reference of
+    :func:`detect_sky_heuristic` when the pair's infinity disparity is unknown
+    (converged footage, or shifted by an unknown amount)."""
+    sample = disparity[::step, ::step]
+    finite = sample[np.isfinite(sample)]
     return float(np.percentile(finite, percentile)) if finite.size else None
 
 
@@ -202,8 +204,9 @@ def detect_sky_heuristic(
         hue_range_deg: ``(low, high)`` degrees, ``0 <= low < high <= 360``.
         cell_px: cell size of the texture and colour averages and the
             component analysis.
-        max_working_width: wider images are first resized (area) to this
-            width, which bounds the cost on 4K frames.
+        max_working_width: wider images are first reduced (area) by the
+            smallest integer factor that brings them to this width or less,
+            which bounds the cost on 4K frames.
 
     Returns:
         :class:`SkyOutput` with ``sky`` and ``undecided``, disjoint
@@ -238,7 +241,8 @@ def detect_sky_heuristic(
 
     work = np.ascontiguousarray(image_rgb)
     if w > max_working_width:
-        work = cv2.resize(work, (max_working_width, max(3, round(h * max_working_width / w))), interpolation=cv2.INTER_AREA)
+        k = -(-w // max_working_width)  # an integer factor: OpenCV's fast INTER_AREA path
+        work = cv2.resize(work, (max(3, w // k), max(3, h // k)), interpolation=cv2.INTER_AREA)
     gray = cv2.cvtColor(work, cv2.COLOR_RGB2GRAY)
     work_h, work_w = gray.shape
     # L1 gradient |gx| + |gy| (central-difference scale, grey levels per
@@ -258,10 +262,10 @@ def detect_sky_heuristic(
     # ~(d >= limit) is True for NaN and for far disparities alike.
     limit = np.float32((reference if reference is not None else 0.0) + max_sky_disparity)
     far = ~(disparity >= limit)
-    far_share = cv2.resize(far.view(np.uint8).astype(np.float32), grid, interpolation=cv2.INTER_AREA)
+    far_share = cv2.resize(far.view(np.uint8) * np.uint8(255), grid, interpolation=cv2.INTER_AREA)
 
     min_cells = min_area_fraction * grid[0] * grid[1]
-    candidate = ((texture < texture_threshold) & (far_share >= 0.5)).astype(np.uint8)
+    candidate = ((texture < texture_threshold) & (far_share >= 128)).astype(np.uint8)
     count, labels, stats, _ = cv2.connectedComponentsWithStats(candidate, connectivity=8)
     touching = np.unique(labels[0])
     touching = touching[touching != 0]  # label 0 is the background
@@ -271,7 +275,7 @@ def detect_sky_heuristic(
 
     # Positive evidence: the cell's mean colour (noise averaged away) is blue
     # and as bright as the rest of the frame.
-    mean_rgb = cv2.resize(work.astype(np.float32), grid, interpolation=cv2.INTER_AREA)
+    mean_rgb = cv2.resize(work, grid, interpolation=cv2.INTER_AREA).astype(np.float32)
     hue, sat, val = _hsv_of_mean(mean_rgb)
     rest = val[~region]
     bright_enough = val >= (np.float32(np.median(rest)) if rest.size else np.float32(0.0))
@@ -279,17 +283,23 @@ def detect_sky_heuristic(
     sky_cells = region & blue
     undecided_cells = region & ~sky_cells
 
-    def up(mask: np.ndarray) -> np.ndarray:
-        return cv2.resize(mask.view(np.uint8), (w, h), interpolation=cv2.INTER_NEAREST).view(bool)
+    def to_work(cells: np.ndarray) -> np.ndarray:
+        return cv2.resize(cells.view(np.uint8), (work_w, work_h), interpolation=cv2.INTER_NEAREST).view(bool)
 
     # Cells straddling a low-contrast edge (sky over a beige wall) mix both
     # colours: keep only pixels that are themselves sky-coloured (half the
     # cell saturation: camera noise moves a pixel's saturation by ~0.03).
-    px_hue, px_sat, _ = _hsv_of_mean(work.astype(np.float32))
-    blue_px = (px_hue >= lo_hue) & (px_hue <= hi_hue) & (px_sat >= np.float32(0.5 * min_saturation))
-    region_px = up(region)
-    sky = up(sky_cells) & far & up(blue_px)
-    undecided = region_px & far & ~sky
+    # (OpenCV's uint8 HSV: ~10x faster than float; hue in 1/256 turns, saturation in 1/255.)
+    px_hsv = cv2.cvtColor(work, cv2.COLOR_RGB2HSV_FULL)
+    px_hue = px_hsv[..., 0]
+    blue_px = (px_hue >= np.uint8(np.ceil(lo_hue * 256 / 360))) & (px_hue <= np.uint8(min(255, np.floor(hi_hue * 256 / 360))))
+    blue_px &= px_hsv[..., 1] >= np.uint8(np.ceil(0.5 * min_saturation * 255))
+    # Both masks in one uint8 code (bit 0 sky, bit 1 candidate region), resized to full size once.
+    code = (to_work(sky_cells) & blue_px).view(np.uint8) | (to_work(region).view(np.uint8) << np.uint8(1))
+    if (work_h, work_w) != (h, w):
+        code = cv2.resize(code, (w, h), interpolation=cv2.INTER_NEAREST)
+    sky = (code & np.uint8(1)).view(bool) & far
+    undecided = (code >> np.uint8(1)).view(bool) & far & ~sky
     return SkyOutput(sky, undecided)
 
 

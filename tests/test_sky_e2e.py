@@ -81,8 +81,7 @@ def test_flat_grey_ceiling_is_neither_sky_nor_labelled_with_default_options(tmp_
 
 def test_overcast_sky_is_neither_sky_nor_labelled(tmp_path):
     o = outdoor_scene(H, W, sky="overcast")
-    row, samples = _curate(_pair_folder(tmp_path / "overcast", o.scene.left, o.scene.right), tmp_path / "out",
-                           "--rig", "parallel")
+    row, samples = _curate(_pair_folder(tmp_path / "overcast", o.scene.left, o.scene.right), tmp_path / "out")
     assert row["status"] == "kept", row["reason"]
     (s,) = samples
     assert not (s["flags"] & MaskFlag.SKY).any()
