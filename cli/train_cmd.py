@@ -1,5 +1,7 @@
-"""``sde train``: training stages of the student. Thin: options map onto
-:class:`train.distill.DistillConfig` and :func:`train.distill.train` does the work.
+"""``sde train``: the command group of the student's training stages.
+
+Thin: options map onto :class:`train.distill.DistillConfig` and
+:func:`train.distill.train` does the work.
 
 Mounted by the main app as ``app.add_typer(train_app, name="train")``.
 """

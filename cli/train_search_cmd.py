@@ -1,5 +1,6 @@
-"""``sde train search`` and ``sde train prune``: the second and third acceleration
-steps (blockwise search of the cost filter, structured pruning of the refiner).
+"""``sde train search`` and ``sde train prune``: the second and third acceleration steps.
+
+Blockwise search of the cost filter, and structured pruning of the refiner.
 
 Thin: options map onto :class:`train.search.SearchSettings` / the arguments of
 :func:`train.prune.prune_refiner` and :func:`train.prune.retrain_refiner`; data

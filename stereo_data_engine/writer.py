@@ -1,5 +1,4 @@
-"""Writer: one shard's files, written so that a crash never leaves a partial
-file under a final name.
+"""Writer: one shard's files, written so that a crash never leaves a partial file under a final name.
 
 Per shard ``shard-{id:06d}``:
 - ``.tar``: WebDataset samples (kept frames only): ``KEY.EXT`` members with a

@@ -1,5 +1,6 @@
-"""``hf:`` backends on tiny randomly initialised transformers models saved with
-``save_pretrained`` into temp folders: relative vs metric depth, resizing back
+"""``hf:`` backends on tiny randomly initialised transformers models, offline.
+
+Models are saved with ``save_pretrained`` into temp folders: relative vs metric depth, resizing back
 to the frame, the sky class lookup, and errors for bad folders and models of
 the wrong kind. Nothing is downloaded (``local_files_only`` and no sockets)."""
 

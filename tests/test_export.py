@@ -1,5 +1,6 @@
-"""ONNX export of a tiny student: parity with PyTorch, the graph's conventions,
-and the export / the checkpoint used as curation teachers."""
+"""ONNX export of a tiny student: parity with PyTorch, conventions, use as a curation teacher.
+
+Also the checkpoint itself as a teacher (``torch:DIR``) next to its export."""
 
 from __future__ import annotations
 

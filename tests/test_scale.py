@@ -1,6 +1,7 @@
-"""Scale of the bookkeeping, at test size: planning memory per source,
-plan.json written item by item, one shard's task, and `sde stats`
-computed column-wise equal to a row-by-row reference."""
+"""Scale of the bookkeeping, at test size: memory and streaming of the plan, the task, the stats.
+
+Planning memory per source, plan.json written item by item, one shard's task,
+and `sde stats` computed column-wise equal to a row-by-row reference."""
 
 from __future__ import annotations
 

@@ -1,5 +1,6 @@
-"""Object storage, against a real S3-compatible server on loopback (moto's
-server mode) reached through s3fs: outputs, resume from the remote listing,
+"""Object storage, against a real S3-compatible server on loopback (moto's server mode).
+
+Reached through s3fs: outputs, resume from the remote listing,
 uploads that fail (a loopback proxy answering HTTP 500), remote sources,
 manifests and backend folders."""
 

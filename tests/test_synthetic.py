@@ -1,6 +1,7 @@
-"""The synthetic stereo generator: its ground truth is checked against geometry
-(plane equations, f*B/Z, an independent ray cast), against its own images
-(warping right to left), and its files against what the engine expects."""
+"""The synthetic stereo generator: ground truth checked against geometry, its images and the engine.
+
+Geometry: plane equations, f*B/Z, an independent ray cast; images: warping
+right to left; files: what the engine expects."""
 
 from __future__ import annotations
 

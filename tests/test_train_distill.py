@@ -1,5 +1,6 @@
-"""The distillation loop on CPU with the tiny student: overfitting, exact resume,
-the feature-teacher path with a tiny transformers model, DDP, the CLI, errors."""
+"""The distillation loop on CPU with the tiny student: overfitting, resume, feature teacher, DDP, CLI.
+
+Exact resume; the feature-teacher path with a tiny transformers model; errors."""
 
 from __future__ import annotations
 

@@ -1,5 +1,7 @@
-"""``sde train distill``: train the student on curated shards, optionally distilling
-the features of a frozen Depth Anything V2 model.
+"""``sde train distill``: train the student on curated shards (optionally with a feature teacher).
+
+The optional feature teacher is a frozen Depth Anything V2 model
+(:mod:`train.feature_teacher`) whose features the student also learns.
 
 Structure after the torchvision reference scripts: a config dataclass
 (:class:`DistillConfig`, what ``get_args_parser`` would describe), :func:`train`

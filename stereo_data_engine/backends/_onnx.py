@@ -1,5 +1,7 @@
-"""onnxruntime sessions for the ``onnx:PATH`` backends: opening, provider
-checks, input/output validation and the weight files behind a model."""
+"""onnxruntime sessions for the ``onnx:PATH`` backends.
+
+Opening a session, provider checks, input/output validation and the weight
+files behind a model."""
 
 from __future__ import annotations
 

@@ -1,5 +1,7 @@
-"""Helpers shared by the model backends: weight hashing, optional imports,
-checkpoint-folder checks and the size arithmetic of model inputs.
+"""Helpers shared by the model backends, so that every backend loads and runs a model the same way.
+
+Weight hashing, optional imports, checkpoint-folder checks, the size
+arithmetic of model inputs and batching by image size.
 
 Nothing here imports a heavy library at module level.
 """
