@@ -84,7 +84,7 @@ def _row(spec: SourceSpec, key: str, frame_index: int, ts: float | None, shard_i
 
 def _finish(row: dict, status: FrameStatus, reason: str | None) -> dict:
     row["status"] = status.value
-    row["reason"] = reason
+    row["reason"] = None if reason is None else display_path(reason)  # a path in it may not be UTF-8
     row["reason_code"] = None if reason is None else reason_token(reason)
     return row
 
@@ -513,7 +513,7 @@ def process_shard(unit: ShardUnit, plan: WorkPlan, backends: Backends, cfg: Cura
             spec = plan.sources[seg.source_index]
 
             def source_error(reason: str) -> dict:
-                source_errors.append({"source": display_path(spec.path), "reason": reason})
+                source_errors.append({"source": display_path(spec.path), "reason": display_path(reason)})
                 return _finish(_row(spec, f"{spec.name}_source", -1, None, unit.shard_id), FrameStatus.ERROR, reason)
 
             if seg.error is not None:
@@ -538,7 +538,7 @@ def process_shard(unit: ShardUnit, plan: WorkPlan, backends: Backends, cfg: Cura
                         if isinstance(item, FrameReadError):
                             idx = item.frame_index
                             if item.reason.startswith("truncated"):
-                                source_errors.append({"source": display_path(spec.path), "reason": item.reason})
+                                source_errors.append({"source": display_path(spec.path), "reason": display_path(item.reason)})
                             yield _finish(_row(spec, sample_key(spec.name, idx), idx, item.timestamp_s, unit.shard_id),
                                           FrameStatus.ERROR, item.reason)
                         else:

@@ -287,3 +287,15 @@ def test_12_bit_pngs_are_curated_like_their_8_bit_originals(tmp_path):
     assert [r["status"] for r in results["12"]] == [r["status"] for r in results["8"]]
     for a, b in zip(results["8"], results["12"]):
         assert b["sharpness"] == pytest.approx(a["sharpness"], rel=0.05)
+
+
+def test_calibration_file_whose_name_is_not_utf8(clip, tmp_path):
+    """Its name ends up in the reason of an error row: stored printable, the run goes on."""
+    odd = os.fsdecode(os.fsencode(str(tmp_path)) + b"/rig\xff.json")
+    with open(os.fsencode(odd), "w") as fh:
+        fh.write(json.dumps({"K1": np.eye(3).tolist(), "image_size": [256, 160]}))
+    out = tmp_path / "out"
+    result = _curate(str(clip.video), "--out", str(out), "--calib", odd)
+    assert result.exit_code == 1, result.output
+    (row,) = _rows(out)
+    assert row["reason_code"] == "calibration_invalid" and "rig\\xff.json: missing field(s)" in row["reason"]
