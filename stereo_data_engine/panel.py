@@ -2,7 +2,8 @@
 
 Panel (2 rows × 3): left | right | disparity (turbo colour map, black = no
 label) / teacher normals | monocular normals | mask over the left image
-(green consistent, red labelled but inconsistent, blue sky, grey no label).
+(green consistent, red labelled but inconsistent, blue sky, yellow
+sky-undecided: left unlabelled, grey no label).
 
 Teacher normals are recomputed from ``disp.png`` and the sample's ``K``; the
 monocular normals by re-running the run's monocular backend on the left
@@ -116,6 +117,7 @@ def render_panel(out_dir: Path, key: str) -> np.ndarray:
     colour[valid] = (220, 40, 40)
     colour[(flags & MaskFlag.NORMAL_CONSISTENT) > 0] = (40, 200, 60)
     colour[(flags & MaskFlag.SKY) > 0] = (60, 110, 240)
+    colour[(flags & MaskFlag.SKY_UNDECIDED) > 0] = (230, 200, 40)
     overlay = cv2.addWeighted(overlay, 0.45, colour, 0.55, 0)
 
     top = np.hstack([_label(left, "left"), _label(right, "right"), _label(disp_rgb, f"disparity (0-{hi:.0f} px)")])

@@ -137,9 +137,15 @@ def _check_sky(o, s, target, valid, expected):
     return float(iou(sky, o.sky))
 
 
-def test_parallel_footage_sky_is_supervised_at_zero(tmp_path):
+@pytest.mark.parametrize("declared", ["option", "manifest"])
+def test_parallel_footage_sky_is_supervised_at_zero(tmp_path, declared):
     o, folder = _blue(tmp_path)
-    row, (s,) = _curate(folder, tmp_path / "out", "--rig", "parallel", "--image-format", "png")
+    if declared == "option":
+        row, (s,) = _curate(folder, tmp_path / "out", "--rig", "parallel", "--image-format", "png")
+    else:  # a manifest row's rig overrides the run's --rig
+        manifest = tmp_path / "sources.csv"
+        manifest.write_text(f"source,rig\n{folder},parallel\n")
+        row, (s,) = _curate(manifest, tmp_path / "out", "--rig", "converged", "--image-format", "png")
     assert row["disp_shift_px"] == 0 and row["sky_disparity_px"] == 0.0
     _check_sky(o, s, *_loader_target(tmp_path / "out"), expected=0.0)
     _check_readme_decoder(tmp_path / "out", s)
