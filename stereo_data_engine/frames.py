@@ -439,22 +439,18 @@ def _open_at(path: str, first: int) -> cv2.VideoCapture:
         target_ms = cap.get(cv2.CAP_PROP_POS_MSEC) + (first - 1) * period_ms
         tolerance_ms = 0.5 * period_ms
         back = 0
-        while True:
-            start = max(0, first - 1 - back)
-            if start == 0:
-                cap.release()
-                cap = _open_video(path)
-            else:
-                cap.set(cv2.CAP_PROP_POS_FRAMES, start)
+        while first - 1 - back > 0:
+            cap.set(cv2.CAP_PROP_POS_FRAMES, first - 1 - back)
             ok = cap.grab()
             t = cap.get(cv2.CAP_PROP_POS_MSEC)
+            before = ok and t < target_ms + tolerance_ms  # landed at or before the frame wanted
             while ok and t < target_ms - tolerance_ms:  # decode forward to the frame before ``first``
                 ok = cap.grab()
                 t = cap.get(cv2.CAP_PROP_POS_MSEC)
             if ok and abs(t - target_ms) <= tolerance_ms:
                 return cap
-            if start == 0:
-                break
+            if before and not ok:
+                return cap  # decoded from before it to the end: the video stops before ``first`` (truncated)
             back = max(16, 4 * back)
     cap.release()
     cap = _open_video(path)

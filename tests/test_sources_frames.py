@@ -367,3 +367,15 @@ def test_manifest_rows_that_are_not_utf8_name_their_files_byte_for_byte(tmp_path
     with pytest.raises(SourceError, match="symlink loop"):
         os.symlink("loop.csv", tmp_path / "loop.csv")
         list(resolve_sources([str(tmp_path / "loop.csv")]))
+
+
+def test_shards_past_the_real_end_of_a_truncated_video(moving_plane_video):
+    """The plan expected 20 frames, the file holds 12: a shard that starts
+    inside reads up to the end, one that starts past it reports truncation."""
+    (spec,) = resolve_sources([str(moving_plane_video)])
+    whole = list(iter_frames(spec, range(0, 12), expected_end=12))
+    inside = list(iter_frames(spec, range(9, 20, 2), expected_end=20))
+    assert [type(i).__name__ for i in inside] == ["StereoFrame", "StereoFrame", "FrameReadError"]
+    assert np.array_equal(inside[1].left, whole[11].left) and inside[2].frame_index == 13
+    (past,) = iter_frames(spec, range(14, 20, 2), expected_end=20)
+    assert isinstance(past, FrameReadError) and past.reason.startswith("truncated") and past.frame_index == 14
