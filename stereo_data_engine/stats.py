@@ -23,6 +23,7 @@ DISTRIBUTIONS = (
     ("consistent_fraction", "fraction"),
     ("valid_fraction", "fraction"),
     ("sky_fraction", "fraction"),
+    ("sky_undecided_fraction", "fraction"),  # left unlabelled by the sky heuristic
     ("vertical_error_px", "px"),
     ("disp_p50", "px"),
     ("teacher_ms", "ms"),
