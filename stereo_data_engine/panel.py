@@ -59,6 +59,17 @@ def read_sample(out_dir: Path, key: str) -> dict[str, bytes]:
     return members
 
 
+def colorize_disparity(disp: np.ndarray, vmax: float) -> np.ndarray:
+    """float ``(H, W)`` → uint8 RGB (turbo, 0..vmax px); unknown (non-finite) black.
+
+    The one colour convention of disparity pictures (``sde inspect``, ``sde eval`` panels)."""
+    known = np.isfinite(disp)
+    scaled = np.clip(np.where(known, disp, 0) / max(vmax, 1e-6), 0, 1)
+    rgb = cv2.applyColorMap((scaled * 255).astype(np.uint8), cv2.COLORMAP_TURBO)[:, :, ::-1].copy()
+    rgb[~known] = 0
+    return rgb
+
+
 def _normals_rgb(n: np.ndarray) -> np.ndarray:
     img = ((np.nan_to_num(n, nan=-1.0) + 1.0) * 127.5).clip(0, 255).astype(np.uint8)
     img[~np.isfinite(n).all(axis=2)] = 0
@@ -103,9 +114,7 @@ def render_panel(out_dir: Path, key: str) -> np.ndarray:
 
     finite = np.isfinite(disp)
     hi = float(np.percentile(disp[finite], 99)) if finite.any() else 1.0
-    disp_rgb = cv2.cvtColor(cv2.applyColorMap((np.nan_to_num(disp / max(hi, 1e-6)).clip(0, 1) * 255).astype(np.uint8),
-                                              cv2.COLORMAP_TURBO), cv2.COLOR_BGR2RGB)
-    disp_rgb[~finite] = 0
+    disp_rgb = colorize_disparity(disp, hi)
     teacher_n = _normals_rgb(normals_from_disparity(disp, K, 1.0))
     mono_n = _mono_normals(out_dir, meta, left, K)
     mono_rgb = _normals_rgb(mono_n) if mono_n is not None else np.full_like(left, 40)

@@ -45,6 +45,7 @@ import numpy as np
 from stereo_data_engine.backends import BackendError, FrameRef, build_teacher
 from stereo_data_engine.backends.base import Teacher
 from stereo_data_engine.conventions import sanitize_name
+from stereo_data_engine.panel import colorize_disparity
 
 from .datasets import BenchmarkDataset, BenchmarkSample, open_dataset
 from .metrics import (
@@ -460,15 +461,6 @@ def _fmt(v, digits: int) -> str:
 
 # ---------------------------------------------------------------------------
 # Panels
-
-
-def colorize_disparity(disp: np.ndarray, vmax: float) -> np.ndarray:
-    """float ``(H, W)`` → uint8 RGB (turbo, 0..vmax px); unknown black."""
-    known = np.isfinite(disp)
-    scaled = np.clip(np.where(known, disp, 0) / max(vmax, 1e-6), 0, 1)
-    rgb = cv2.applyColorMap((scaled * 255).astype(np.uint8), cv2.COLORMAP_TURBO)[:, :, ::-1].copy()
-    rgb[~known] = 0
-    return rgb
 
 
 def render_panel(sample: BenchmarkSample, pred: np.ndarray, *, error_max_px: float = 4.0, title: str = "") -> np.ndarray:
