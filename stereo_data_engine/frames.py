@@ -2,8 +2,13 @@
 
 Video is decoded with OpenCV's FFmpeg backend one frame at a time (never a
 whole video in memory); frames between samples are ``grab()``-bed, not
-converted. Packed layouts are split into eyes here, so everything downstream
-sees two ``(H, W, 3)`` RGB images.
+converted; a shard that starts mid-video seeks there and verifies the seek
+by timestamp (:func:`_open_at`). Packed layouts are split into eyes here, so
+everything downstream sees two ``(H, W, 3)`` uint8 RGB images. Image files
+are read as bytes and decoded by ``cv2.imdecode`` (any file name; 16-bit
+data scaled by its real bit depth; alpha dropped, grey made 3-channel). An
+image or frame that cannot be used is a :class:`FrameReadError` for that
+frame only; a source that cannot be read at all is a :class:`SourceReadError`.
 
 Also here: the two cheap per-frame gates that run before any model, the
 near-duplicate check (static camera) and the blur check.
