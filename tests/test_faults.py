@@ -22,6 +22,8 @@ import cv2
 import pyarrow.parquet as pq
 import pytest
 
+from crash_hook import frame_rows, mark_crash, write_crash_hook
+
 from stereo_data_engine.config import CurateConfig
 from stereo_data_engine.executor import run_curation
 from stereo_data_engine.sources import resolve_sources
@@ -383,73 +385,12 @@ def test_no_reader_in_the_project_unpickles():
 
 
 # ------------------------------------------------ a frame that crashes its worker
-# A test-only hook, never in the shipped code: a sitecustomize module on the
-# workers' PYTHONPATH wraps OpenCV's and numpy's readers so that reading a
-# file whose bytes carry a marker crashes the process for real (a NULL read:
-# SIGSEGV; abort(): SIGABRT; or the process kills itself with SIGKILL, as
-# the OOM killer would).
-CRASH_HOOK = r'''
-import ctypes, os, signal
-import cv2
-import numpy as np
-
-_CRASHES = {b"SDE-TEST-SEGV": lambda: ctypes.string_at(0), b"SDE-TEST-ABRT": os.abort,
-            b"SDE-TEST-KILL": lambda: os.kill(os.getpid(), signal.SIGKILL)}
-
-
-def _check(data):
-    for mark, crash in _CRASHES.items():
-        if mark in data:
-            crash()
-
-
-def _check_path(path):
-    try:
-        with open(os.fsencode(os.fspath(path)), "rb") as fh:
-            _check(fh.read())
-    except (OSError, TypeError):
-        pass
-
-
-_imread, _imdecode, _load = cv2.imread, cv2.imdecode, np.load
-
-
-def imread(path, *args, **kwargs):
-    _check_path(path)
-    return _imread(path, *args, **kwargs)
-
-
-def imdecode(buf, *args, **kwargs):
-    _check(np.asarray(buf).tobytes())
-    return _imdecode(buf, *args, **kwargs)
-
-
-def load(file, *args, **kwargs):
-    if isinstance(file, (str, bytes, os.PathLike)):
-        _check_path(file)
-    return _load(file, *args, **kwargs)
-
-
-cv2.imread, cv2.imdecode, np.load = imread, imdecode, load
-'''
-
-
 @pytest.fixture
 def crash_hook(tmp_path, monkeypatch):
-    hook = tmp_path / "hook"
-    hook.mkdir()
-    (hook / "sitecustomize.py").write_text(CRASH_HOOK)
+    """The workers started by this test load the crash hook (tests/crash_hook.py)."""
+    hook = write_crash_hook(tmp_path / "hook")
     monkeypatch.setenv("PYTHONPATH", os.pathsep.join(p for p in (str(hook), os.environ.get("PYTHONPATH")) if p))
     return hook
-
-
-def _mark(path: Path, crash: str) -> None:
-    with path.open("ab") as fh:  # after the PNG's IEND / the array's data: the file still decodes
-        fh.write(b"SDE-TEST-" + crash.encode())
-
-
-def _frame_rows(out: Path) -> dict[int, dict]:
-    return {r["frame_index"]: r for p in sorted(out.glob("*.frames.parquet")) for r in _rows(p)}
 
 
 def test_a_frame_that_crashes_its_decoder_is_skipped_and_the_shard_curated(crash_hook, tmp_path):
@@ -462,14 +403,14 @@ def test_a_frame_that_crashes_its_decoder_is_skipped_and_the_shard_curated(crash
     specs = list(resolve_sources([str(folder)]))
     ref = run_curation(specs, cfg, tmp_path / "ref")
     assert ref.exit_code == 0 and ref.frames_kept > 0
-    _mark(folder / "left" / "pair_001.png", "SEGV")
-    _mark(folder / "right" / "pair_004.png", "ABRT")
+    mark_crash(folder / "left" / "pair_001.png", "SEGV")
+    mark_crash(folder / "right" / "pair_004.png", "ABRT")
     events = []
     out = tmp_path / "out"
     summary = run_curation(specs, cfg, out, on_frame=lambda event, tally: events.append((event, tally.as_dict())))
     assert summary.failed_shards == () and summary.retries == 4  # per shard: pipelined death, serial death
     assert summary.exit_code == 1 and summary.errors_by_reason == {"decoder_crash": 2}
-    rows, expected = _frame_rows(out), _frame_rows(tmp_path / "ref")
+    rows, expected = frame_rows(out), frame_rows(tmp_path / "ref")
     assert rows[1]["reason_code"] == rows[4]["reason_code"] == "decoder_crash"
     assert "SIGSEGV" in rows[1]["reason"] and "SIGABRT" in rows[4]["reason"]
     for i in (0, 2, 3, 5):
@@ -493,11 +434,11 @@ def test_a_frame_that_kills_its_worker_in_a_model_stage_is_a_worker_crash(crash_
     the stage; a single random kill elsewhere never convicts a frame (see
     test_worker_killed_mid_shard_is_retried_to_identical_output)."""
     folder = write_image_pair_folder(tmp_path / "pairs", num_pairs=4, width=192, height=128, seed=6)
-    _mark(folder / "gt" / "pair_002.npy", "KILL")
+    mark_crash(folder / "gt" / "pair_002.npy", "KILL")
     cfg = CurateConfig(samples_per_shard=4, workers=1, teacher=f"files:{folder / 'gt'}")
     out = tmp_path / "out"
     summary = run_curation(list(resolve_sources([str(folder)])), cfg, out)
-    rows = _frame_rows(out)
+    rows = frame_rows(out)
     assert summary.failed_shards == () and summary.exit_code == 1
     assert rows[2]["reason_code"] == "worker_crash"
     assert "SIGKILL" in rows[2]["reason"] and "models stage" in rows[2]["reason"]

@@ -14,13 +14,13 @@ import time
 from pathlib import Path
 
 import pytest
+from crash_hook import frame_rows, mark_crash, write_crash_hook
 
 from stereo_data_engine.config import CurateConfig
 from stereo_data_engine.executor import run_curation
 from stereo_data_engine.sources import resolve_sources
 from stereo_data_engine.synthetic import write_demo_clip
 from stereo_data_engine.validate import validate_output
-from tests.test_faults import CRASH_HOOK, _frame_rows, _mark
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -29,8 +29,7 @@ ROOT = Path(__file__).resolve().parents[1]
 def ray_local(tmp_path_factory):
     ray = pytest.importorskip("ray")
     # The actors also load the test-only crash hook (it acts only on files marked by a test).
-    hook = tmp_path_factory.mktemp("hook")
-    (hook / "sitecustomize.py").write_text(CRASH_HOOK)
+    hook = write_crash_hook(tmp_path_factory.mktemp("hook"))
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False,
              runtime_env={"env_vars": {"PYTHONPATH": os.pathsep.join((str(hook), str(ROOT)))}})
     yield ray
@@ -124,10 +123,10 @@ def test_ray_frame_that_crashes_its_actor_is_skipped_and_the_shard_curated(ray_l
     specs = list(resolve_sources([str(folder)]))
     ref = run_curation(specs, cfg, tmp_path / "ref", threads_per_worker=1)
     assert ref.exit_code == 0 and ref.frames_kept > 0
-    _mark(folder / "left" / "pair_002.png", "SEGV")
+    mark_crash(folder / "left" / "pair_002.png", "SEGV")
     out = tmp_path / "out"
     summary = run_curation(specs, cfg, out, threads_per_worker=1)
-    rows, expected = _frame_rows(out), _frame_rows(tmp_path / "ref")
+    rows, expected = frame_rows(out), frame_rows(tmp_path / "ref")
     assert summary.failed_shards == () and summary.exit_code == 1
     assert summary.errors_by_reason == {"decoder_crash": 1} and rows[2]["reason_code"] == "decoder_crash"
     for i in (0, 1, 3):
