@@ -17,7 +17,7 @@ import queue
 import threading
 import time
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Callable, Mapping
 
@@ -195,6 +195,7 @@ def prepare_frame(frame: StereoFrame, ctx: SourceContext, cfg: CurateConfig, sha
         # Sky is supervised only at the stored pair's known infinity (calibrated or declared parallel).
         p.sky_disparity_px = sky_disparity(calibrated=ctx.rectifier is not None, rig=spec.rig or cfg.rig,
                                            shift_px=p.shift_px)
+        p.ref = replace(p.ref, infinity_px=p.sky_disparity_px)
         p.row.update(disp_shift_px=p.shift_px, search_min_disparity=p.min_disparity,
                      search_num_disparities=p.num_disparities, sky_disparity_px=p.sky_disparity_px)
         if p.shift_px:
@@ -265,8 +266,8 @@ def run_models(batch: list[PendingFrame], backends: Backends) -> None:
         if hasattr(teacher, "predict_batch") else None,
         store_teacher, "teacher_failed",
     )
-    # The stored pair's disparity: the heuristic judges "far" against the
-    # frame's robust minimum, right whatever the (possibly unknown) infinity.
+    # The stored pair's disparity: the heuristic judges "far" against its known
+    # infinity (p.ref.infinity_px) or, when unknown, the frame's robust minimum.
     _call_model(
         batch, "sky",
         lambda p: sky(p.left, p.disparity, ref=p.ref),

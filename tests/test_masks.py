@@ -535,3 +535,16 @@ def test_plane_tolerance_rescues_only_small_deviations():
     assert not strict.normal_consistent.any()
     with pytest.raises(ValueError, match="tolerance_px"):
         compute_masks(disparity, None, None, angle, threshold_deg=30.0, plane_deviation_px=deviation, tolerance_px=-1.0)
+
+
+def test_heuristic_backend_uses_the_known_infinity_from_the_frame_ref(blue):
+    from stereo_data_engine.backends import FrameRef, build_sky
+
+    scene, disparity = blue
+    matched = disparity.copy()
+    matched[scene.sky] = 3.2  # the teacher answered in the sky at the far hills' disparity (3 px)
+    sky = build_sky("heuristic")
+    unknown = sky(scene.scene.left, matched, ref=FrameRef(key="k_000000"))  # robust minimum: ~3 px is far
+    parallel = sky(scene.scene.left, matched, ref=FrameRef(key="k_000000", infinity_px=0.0))
+    assert iou(unknown.sky, scene.sky) > 0.8
+    assert not parallel.sky.any()  # 3.2 px is not infinity on a parallel rig

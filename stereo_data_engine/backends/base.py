@@ -34,6 +34,10 @@ class FrameRef:
 
     key: str  # the sample key, e.g. ``clip-a_000120``
     stem: str | None = None  # left image file stem for image-pair folders
+    # The stored pair's disparity of infinity when known (calibrated or
+    # --rig parallel footage: 0 + disp_shift_px), else None. The heuristic
+    # sky detector judges "far" against it (or the frame's robust minimum).
+    infinity_px: float | None = None
 
 
 @dataclass(frozen=True)
