@@ -1,4 +1,4 @@
-"""``OUT/index.json``: every shard of a run with its sample count, bytes and sha256, plus the run's options and backends."""
+"""``OUT/index.json``: every shard with its samples, bytes and sha256, plus the run's options and backends."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""The driver's bookkeeping of one curation run: the plan in OUT, which shards are done, attempts and faults per shard, failed-shard records.
+"""Driver-side bookkeeping of one curation run: the plan in OUT, done shards, attempts and faults, failed shards.
 
 The shard is the unit of work and of recovery. A shard is a pure function
 of its plan segments and the output options, so any worker, on any attempt,
@@ -50,7 +50,7 @@ from .writer import TMP_SUFFIX, ShardWriter, shard_paths, shard_stem
 
 log = logging.getLogger(__name__)
 
-# Every file this tool writes in OUT (and nothing else: --overwrite and resume remove only these).
+# Every file this tool writes in OUT: --overwrite and resume remove these and nothing else.
 OWN_FILES = re.compile(r"^(shard-\d{6}\.(tar|frames\.parquet|stats\.json)|plan\.json|index\.json)(\.tmp)?$")
 
 

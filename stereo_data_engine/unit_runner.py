@@ -1,4 +1,4 @@
-"""One worker's side of a run, shared by the local and Ray executors: backends built once, shards run and published, outcomes classified.
+"""A worker's side of a run, shared by both executors: backends built once, shards run, outcomes classified.
 
 A task is the plan of one shard (:meth:`~stereo_data_engine.plan.WorkPlan.for_shard`),
 so a worker never holds the whole plan. Workers are started either as child

@@ -414,7 +414,8 @@ def test_a_frame_that_crashes_its_decoder_is_skipped_and_the_shard_curated(crash
     assert rows[1]["reason_code"] == rows[4]["reason_code"] == "decoder_crash"
     assert "SIGSEGV" in rows[1]["reason"] and "SIGABRT" in rows[4]["reason"]
     for i in (0, 2, 3, 5):
-        assert {k: rows[i][k] for k in ("key", "status", "reason")} == {k: expected[i][k] for k in ("key", "status", "reason")}
+        assert (rows[i]["key"], rows[i]["status"], rows[i]["reason"]) == (
+            expected[i]["key"], expected[i]["status"], expected[i]["reason"])
     kept = {r["key"] for r in rows.values() if r["status"] == "kept"}
     members = {m.name.split(".")[0] for p in sorted(out.glob("*.tar")) for m in tarfile.open(p).getmembers()}
     assert members == kept == {r["key"] for i, r in expected.items() if r["status"] == "kept" and i not in (1, 4)}
@@ -515,7 +516,8 @@ def test_resume_refuses_a_model_file_that_changed_content_at_the_same_path(clip,
     specs = list(resolve_sources([str(clip.video)]))
     assert run_curation(specs, cfg, out).shards_run == 3
     (out / "shard-000002.stats.json").unlink()  # as if the run had been interrupted there
-    before = {p.name: p.stat().st_mtime_ns for p in out.iterdir() if p.name.startswith(("shard-000000", "shard-000001"))}
+    finished = ("shard-000000", "shard-000001")
+    before = {p.name: p.stat().st_mtime_ns for p in out.iterdir() if p.name.startswith(finished)}
     before["plan.json"] = (out / "plan.json").stat().st_mtime_ns
 
     _constant_teacher(model, 13.0)  # retrained in place
