@@ -310,14 +310,16 @@ def test_converged_footage_is_shifted_and_judged_as_filmed(clip, tmp_path):
     rows = [r for p in sorted(out.glob("*.frames.parquet")) for r in pq.read_table(p).to_pylist()]
     shifted = [r for r in rows if r["status"] == "kept"]
     assert shifted and all(r["disp_shift_px"] >= converge - 1 for r in shifted)
-    ref = tmp_path / "ref"
-    run_curation(list(resolve_sources([str(clip.video)])), _cfg(clip, max_frames=4, min_consistent=0.0, min_valid=0.0), ref)
-    ref_rows = {r["frame_index"]: r for p in sorted(ref.glob("*.frames.parquet")) for r in pq.read_table(p).to_pylist()}
-    for r in shifted:
-        assert r["consistent_fraction"] > ref_rows[r["frame_index"]]["consistent_fraction"] - 0.15
-    errs = []
+    # The shift puts the caption's disparity (0 as filmed) inside the search
+    # range, so the teacher labels it (the parallel pair leaves it a hole):
+    # the check, run on the pair as stored, must flag those wrong labels.
+    errs, caption_labelled, caption_flagged = [], 0, 0
     for s in iter_samples(sorted(str(p) for p in out.glob("*.tar"))):
         gt = np.load(clip.gt_dir / f"clip_{s['meta']['frame_index']:06d}.npy")
+        caption = cv2.imread(str(clip.fooled_dir / f"clip_{s['meta']['frame_index']:06d}.png"), cv2.IMREAD_UNCHANGED) == 3
+        labelled = caption & ((s["flags"] & MaskFlag.TEACHER_VALID) > 0)
+        caption_labelled += int(labelled.sum())
+        caption_flagged += int((labelled & ((s["flags"] & MaskFlag.NORMAL_CONSISTENT) == 0)).sum())
         # label = disparity of the stored pair = true disparity - convergence + shift
         # (sky, at infinity, is at - convergence + shift too)
         expected = np.where(gt > 0, gt, 0.0) - converge + s["meta"]["disp_shift_px"]
@@ -327,3 +329,4 @@ def test_converged_footage_is_shifted_and_judged_as_filmed(clip, tmp_path):
     # bad-3 2.0 % measured there): the shift must not cost accuracy.
     assert err.size > 50000
     assert err.mean() < 0.65 and (err > 1).mean() < 0.07 and (err > 3).mean() < 0.03
+    assert caption_labelled > 500 and caption_flagged / caption_labelled > 0.8
