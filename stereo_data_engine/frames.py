@@ -306,18 +306,19 @@ def _read_bytes(path: Path) -> bytes:
 def _jpeg_is_truncated(data: bytes) -> bool:
     """True when a JPEG's entropy-coded data has no end-of-image marker.
 
-    libjpeg decodes a truncated file and fills the missing rows with grey,
-    with only a warning; a torn image must not become a stereo pair. The
-    marker segments before the first start-of-scan are skipped by their
-    lengths (an EXIF thumbnail carries its own FFD9), then FFD9 is searched
-    for: entropy-coded data never contains it (0xFF is byte-stuffed), and
-    data appended after the image (motion photos) does not matter.
+    libjpeg can decode a truncated file, filling the missing rows with grey
+    with only a warning (OpenCV 4 returns that image); a torn image must not
+    become a stereo pair. The marker segments before the first start-of-scan
+    are skipped by their lengths (an EXIF thumbnail carries its own FFD9),
+    then FFD9 is searched for: entropy-coded data never contains it (0xFF
+    is byte-stuffed), and data appended after the image (motion photos)
+    does not matter. Headers it cannot follow are left to the decoder.
     """
     pos = 2
     n = len(data)
     while pos + 4 <= n:
         if data[pos] != 0xFF:
-            return True  # not a marker where one must be
+            return False  # stray bytes between segments: libjpeg copes, so let it judge
         marker = data[pos + 1]
         if marker == 0xFF:  # fill byte
             pos += 1
