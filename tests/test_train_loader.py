@@ -377,3 +377,17 @@ def test_broken_samples_raise_or_are_skipped(tmp_path):
         got = _take(stream, 2)
     assert [s["key"] for s in got] == ["brk_000000", "brk_000002"]
     assert [s["position"].tolist() for s in got] == [[0, 1], [0, 3]]  # the skipped sample still counts
+
+
+@pytest.mark.parametrize("bad", [-1.0, "0", float("nan"), True])
+def test_decode_sample_rejects_a_bad_sky_disparity(bad):
+    import json
+
+    from stereo_data_engine.shards import SampleDecodeError, decode_sample
+
+    flags, _ = _flag_regions()
+    left = np.zeros(flags.shape + (3,), np.uint8)
+    sample = curated_sample("cam", 0, left, left, np.full(flags.shape, 2.0, np.float32), flags)
+    raw = {"__key__": sample.key, **sample.members, "json": json.dumps({**sample.metadata, "sky_disparity_px": bad}).encode()}
+    with pytest.raises(SampleDecodeError, match="sky_disparity_px must be a number >= 0 or null"):
+        decode_sample(raw)
