@@ -501,10 +501,13 @@ def process_shard(unit: ShardUnit, plan: WorkPlan, backends: Backends, cfg: Cura
             idx = next(planned, None)
             if idx is not None:
                 emit(sample_key(spec.name, idx), idx, "decode")
-            item = next(items, None)
-            if item is None:
-                if idx is not None:
+            item = None
+            try:
+                item = next(items, None)
+            finally:  # the source ended or failed (a SourceReadError becomes the source's row)
+                if item is None and idx is not None:
                     emit(sample_key(spec.name, idx), idx, ABSENT)
+            if item is None:
                 return
             yield item
 
