@@ -25,7 +25,7 @@ from typing import Iterable
 
 from .config import CurateConfig
 from .frames import SourceInfo, SourceReadError, first_pair_size, frame_range_for_times, local_source, probe_source
-from .rectify import CalibrationError, load_calibration
+from .rectify import CalibrationError, frame_size_problem, load_calibration
 from .sources import SourceSpec, display_path
 
 PLAN_FILE = "plan.json"
@@ -150,6 +150,9 @@ def _source_segments(index: int, spec: SourceSpec, cfg: CurateConfig,
         return 0, Segment(index, 0, 0, stride, None, error=f"source_unreadable: {exc}")
     if calib_problem is not None:  # one error for the source, before any frame is decoded
         return 0, Segment(index, 0, 0, stride, None, error=calib_problem)
+    too_small = frame_size_problem(*info.eye_size) if info.eye_size is not None else None
+    if too_small is not None:  # a video's frames share one size: one error, not one per frame
+        return 0, Segment(index, 0, 0, stride, None, error=too_small)
     if end is None:
         stop = None if cfg.max_frames is None else first + cfg.max_frames * stride
         return (cfg.max_frames, Segment(index, first, stop, stride, None))

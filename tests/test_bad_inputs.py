@@ -43,7 +43,7 @@ def test_broken_sources_are_error_rows_and_exit_1(clip, tmp_path):
     missing = tmp_path / "missing.mp4"
     out = tmp_path / "out"
     result = _curate(str(junk), str(clip.video), str(truncated), str(missing), "--out", str(out),
-                     "--fov-deg", "60", "--min-consistent", "0")
+                     "--fov-deg", "60")
     assert result.exit_code == 1, result.output
     rows = _rows(out)
     by_source = {}
@@ -64,7 +64,7 @@ def test_pair_folder_with_mismatched_sizes(tmp_path):
     right = folder / "right" / "pair_001.png"
     cv2.imwrite(str(right), cv2.resize(cv2.imread(str(right)), (190, 128)))
     out = tmp_path / "out"
-    result = runner.invoke(app, ["curate", str(folder), "--out", str(out), "--min-consistent", "0"])
+    result = runner.invoke(app, ["curate", str(folder), "--out", str(out)])
     assert result.exit_code == 1, result.output  # the source could be read, one frame could not: an error row
     rows = {r["frame_index"]: r for r in _rows(out)}
     assert rows[1]["status"] == "error" and rows[1]["reason"].startswith("size_mismatch")
@@ -299,3 +299,17 @@ def test_calibration_file_whose_name_is_not_utf8(clip, tmp_path):
     assert result.exit_code == 1, result.output
     (row,) = _rows(out)
     assert row["reason_code"] == "calibration_invalid" and "rig\\xff.json: missing field(s)" in row["reason"]
+
+
+def test_video_of_tiny_frames_is_one_source_error(clip, tmp_path):
+    from conftest import write_sbs_video
+
+    tiny = write_sbs_video(tmp_path / "tiny.avi", [(np.full((32, 48, 3), i * 20, np.uint8),) * 2 for i in range(6)])
+    out = tmp_path / "out"
+    result = _curate(str(tiny), str(clip.video), "--out", str(out), "--stride", "1")
+    assert result.exit_code == 1, result.output
+    rows = _rows(out)
+    tiny_rows = [r for r in rows if r["source"].endswith("tiny.avi")]
+    assert len(tiny_rows) == 1 and tiny_rows[0]["reason_code"] == "frame_too_small"
+    assert "48x32 px" in tiny_rows[0]["reason"] and tiny_rows[0]["frame_index"] == -1
+    assert len([r for r in rows if r["source"].endswith("clip.mp4")]) == 6  # the other source: every frame
