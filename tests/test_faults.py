@@ -42,7 +42,7 @@ def clip(tmp_path_factory):
 
 
 def _cfg(clip, **kw) -> CurateConfig:
-    base = dict(stride=1, fov_deg=clip.rig.fov_deg, samples_per_shard=4, min_consistent=0.0, mono="none")
+    base = dict(stride=1, fov_deg=clip.rig.fov_deg, samples_per_shard=4, mono="none")
     base.update(kw)
     return CurateConfig(**base)
 
@@ -175,7 +175,7 @@ def test_hanging_source_times_out_and_is_recorded(tmp_path):
     (folder / "left" / "pair_003.png").unlink()
     os.mkfifo(folder / "left" / "pair_003.png")  # no writer ever: open() blocks inside the decoder
     assert _blocks_reading(folder / "left" / "pair_003.png")
-    cfg = CurateConfig(samples_per_shard=2, min_consistent=0.0, unit_timeout_s=4, max_retries=1, workers=2)
+    cfg = CurateConfig(samples_per_shard=2, unit_timeout_s=4, max_retries=1, workers=2)
     out = tmp_path / "out"
     specs = list(resolve_sources([str(folder)]))
     t0 = time.monotonic()
@@ -216,7 +216,7 @@ def test_output_that_cannot_grow_stops_the_run_cleanly_then_resumes(clip, refere
     cannot be written."""
     out = tmp_path / "out"
     cmd = [sys.executable, "-m", "cli.main", "curate", str(clip.video), "--out", str(out), "--stride", "1",
-           "--fov-deg", str(clip.rig.fov_deg), "--samples-per-shard", "4", "--min-consistent", "0", "--workers", "2"]
+           "--fov-deg", str(clip.rig.fov_deg), "--samples-per-shard", "4", "--workers", "2"]
     full = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=120,
                           preexec_fn=_limit_file_size(64 * 1024))
     assert full.returncode != 0
@@ -306,7 +306,7 @@ def test_hostile_source_names_cannot_escape_out_or_forge_members(tmp_path):
     manifest.write_text("\n".join(rows) + "\n", encoding="utf-8")
     before = sorted(p.name for p in tmp_path.iterdir())
     out = tmp_path / "out"
-    summary = run_curation(list(resolve_sources([str(manifest)])), CurateConfig(min_consistent=0.0, min_valid=0.0), out)
+    summary = run_curation(list(resolve_sources([str(manifest)])), CurateConfig(min_valid=0.0), out)
     assert summary.exit_code == 0
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted(before + ["out"])  # nothing written beside OUT
     assert all(p.is_file() and p.parent == out for p in out.rglob("*"))  # no sub-folders in OUT either
@@ -525,7 +525,7 @@ def test_resume_refuses_a_model_file_that_changed_content_at_the_same_path(clip,
         run_curation(specs, cfg, out)
     assert {p.name: p.stat().st_mtime_ns for p in out.iterdir() if p.name in before} == before
     args = ["curate", str(clip.video), "--out", str(out), "--stride", "1", "--fov-deg", str(clip.rig.fov_deg),
-            "--samples-per-shard", "4", "--min-consistent", "0", "--min-valid", "0", "--teacher", f"onnx:{model}",
+            "--samples-per-shard", "4", "--min-valid", "0", "--teacher", f"onnx:{model}",
             "--sky", "none", "--device", "cpu"]
     refused = CliRunner().invoke(app, args)
     assert refused.exit_code == 2 and "changed content" in refused.output and "teacher.onnx" in refused.output
@@ -534,3 +534,47 @@ def test_resume_refuses_a_model_file_that_changed_content_at_the_same_path(clip,
     again = run_curation(specs, cfg, out)
     assert again.resumed and again.shards_run == 1 and again.shards_skipped == 2
     assert validate_output(out)["ok"]
+
+
+def test_the_book_convicts_a_frame_only_on_a_repeated_death_with_it_alone_in_flight(tmp_path):
+    """The driver's rule, on the events alone: one death never convicts; a
+    serial death with the frame in flight at an earlier death does; a death
+    that convicts does not spend a retry."""
+    from stereo_data_engine.frame_events import FrameEvent
+    from stereo_data_engine.plan import make_plan
+    from stereo_data_engine.run_state import ShardBook
+    from stereo_data_engine.storage import OutputStore
+
+    folder = write_image_pair_folder(tmp_path / "pairs", num_pairs=4, width=96, height=64, seed=1)
+    cfg = CurateConfig(samples_per_shard=4, max_retries=2)
+    plan = make_plan(list(resolve_sources([str(folder)])), cfg)
+    (tmp_path / "out").mkdir()
+    book = ShardBook(plan, cfg, OutputStore(tmp_path / "out"), [0], {}, None)
+
+    def attempt(*events):
+        assert book.next() == 0
+        book.started(0)
+        for key, stage in events:
+            book.frame_event(0, FrameEvent(0, key, int(key[-6:]), stage, *(("kept", None) if stage == "written" else ())))
+
+    attempt(("pairs_000000", "decode"), ("pairs_000000", "prepare"), ("pairs_000001", "decode"))
+    assert book.attempt_options(0) == ({}, False)
+    book.worker_died(0, "signal SIGSEGV")  # pipelined: two frames in flight, nothing convicted
+    assert book.attempt_options(0) == ({}, True) and book.tally.done == 0
+    attempt(("pairs_000000", "decode"), ("pairs_000000", "written"), ("pairs_000001", "decode"))
+    assert book.tally.as_dict() == {"planned": 4, "done": 1, "kept": 1, "rejected": 0, "error": 0}
+    book.worker_died(0, "signal SIGSEGV")  # serial, alone, and in flight before: convicted
+    skip, serial = book.attempt_options(0)
+    assert serial and list(skip) == ["pairs_000001"] and skip["pairs_000001"].startswith("decoder_crash: ")
+    assert book.tally.done == 0 and list(book.pending) == [0] and not book.failed
+    attempt(("pairs_000002", "decode"), ("pairs_000002", "prepare"), ("pairs_000002", "models"))
+    book.worker_died(0, "signal SIGKILL")  # first death on this frame: a retry is spent, none convicted
+    assert list(book.attempt_options(0)[0]) == ["pairs_000001"] and list(book.pending) == [0]
+    attempt(("pairs_000002", "decode"), ("pairs_000002", "prepare"), ("pairs_000002", "models"))
+    book.worker_died(0, "signal SIGKILL")  # again, alone: convicted in its stage, one more attempt
+    reason = book.attempt_options(0)[0]["pairs_000002"]
+    assert reason.startswith("worker_crash: ") and "in the models stage" in reason
+    attempt(("pairs_000003", "decode"))
+    book.worker_died(0, "signal SIGKILL")  # a new frame, the third unexplained death: the shard fails whole
+    assert book.failed == [0] and not book.pending
+    assert book.results[0]["failed"] and book.results[0]["attempts"] == 5
