@@ -140,7 +140,8 @@ def detect_sky_heuristic(
     texture_threshold: float = 3.0,
     max_sky_disparity: float = 1.0,
     min_area_fraction: float = 0.01,
-    min_saturation: float = 0.12,
+    min_saturation: float = 0.1,
+    seed_saturation: float = 0.2,
     hue_range_deg: tuple[float, float] = (180.0, 260.0),
     cell_px: int = 4,
     max_working_width: int = 1024,
@@ -174,20 +175,25 @@ def detect_sky_heuristic(
     at least ``min_saturation`` (the cell mean removes camera noise, so a
     neutral grey scores ~0; pale horizon blue ~0.14, deep blue 0.5+) -- and
     at least as bright as the median of the frame's non-candidate cells (sky
-    is the light source; a blue-painted wall in shade is not sky), and of
-    those cells only the pixels whose own colour is blue, at half
-    the saturation (a cell straddling a low-contrast edge mixes two colours).
+    is the light source; a blue-painted wall in shade is not sky), in
+    8-connected groups that hold at least one cell of ``seed_saturation``
+    (hysteresis: a pale horizon joins the saturated sky above it, while a
+    blue-grey ceiling under daylight white balance, ~0.15 everywhere, has
+    no seed); and of those cells only the pixels whose own colour is blue,
+    at half ``min_saturation`` (a cell straddling a low-contrast edge mixes
+    two colours).
     Undecided: the rest of the candidate regions. Both are upsampled
     (nearest) and intersected with the per-pixel far rule; near a skyline the
     texture average is high, so the masks stop a few pixels short of it.
 
-    What it can tell apart: clear blue sky from grey or white smooth
-    surfaces (ceilings, walls, overcast or white sky), from smooth regions
-    that do not touch the top, from textured tops (trees, buildings), and
-    from smooth near surfaces the teacher matched. What it cannot: overcast
-    or hazy sky from a grey ceiling (both undecided: unlabelled, not
-    supervised); a bright, blue, smooth, top-touching surface (a pale-blue
-    ceiling, a blue wall) from sky (called sky); sky the teacher smeared
+    What it can tell apart: clear blue sky from grey, white or blue-grey
+    smooth surfaces (ceilings, walls, also under daylight white balance;
+    overcast or white sky), from smooth regions that do not touch the top,
+    from textured tops (trees, buildings), and from smooth near surfaces the
+    teacher matched. What it cannot: overcast or hazy sky from a grey
+    ceiling (both undecided: unlabelled, not supervised); a bright,
+    saturated-blue, smooth, top-touching surface (a blue-painted ceiling or
+    wall, far or unmatched) from sky (called sky); sky the teacher smeared
     foreground disparity into (missed). For real footage use a segmentation
     model: ``--sky hf:PATH`` (e.g. SegFormer/Mask2Former trained on ADE20K).
 
@@ -200,7 +206,8 @@ def detect_sky_heuristic(
         texture_threshold: grey levels per pixel (of the working image).
         max_sky_disparity: px, in the disparity's own units.
         min_area_fraction: in ``[0, 1]``, of the whole image.
-        min_saturation: in ``[0, 1]``.
+        min_saturation: in ``[0, 1]``, to join sky.
+        seed_saturation: in ``[min_saturation, 1]``, to seed it.
         hue_range_deg: ``(low, high)`` degrees, ``0 <= low < high <= 360``.
         cell_px: cell size of the texture and colour averages and the
             component analysis.
@@ -229,8 +236,10 @@ def detect_sky_heuristic(
         raise ValueError(f"infinity_disparity must be finite or None, got {infinity_disparity}")
     if not 0.0 <= min_area_fraction <= 1.0:
         raise ValueError(f"min_area_fraction must be in [0, 1], got {min_area_fraction}")
-    if not 0.0 <= min_saturation <= 1.0:
-        raise ValueError(f"min_saturation must be in [0, 1], got {min_saturation}")
+    if not 0.0 <= min_saturation <= seed_saturation <= 1.0:
+        raise ValueError(
+            f"min_saturation and seed_saturation must satisfy 0 <= min <= seed <= 1, got {min_saturation}, {seed_saturation}"
+        )
     lo_hue, hi_hue = hue_range_deg
     if not 0.0 <= lo_hue < hi_hue <= 360.0:
         raise ValueError(f"hue_range_deg must be (low, high) with 0 <= low < high <= 360, got {hue_range_deg}")
@@ -279,8 +288,12 @@ def detect_sky_heuristic(
     hue, sat, val = _hsv_of_mean(mean_rgb)
     rest = val[~region]
     bright_enough = val >= (np.float32(np.median(rest)) if rest.size else np.float32(0.0))
-    blue = (hue >= lo_hue) & (hue <= hi_hue) & (sat >= np.float32(min_saturation)) & bright_enough
-    sky_cells = region & blue
+    blue = region & (hue >= lo_hue) & (hue <= hi_hue) & (sat >= np.float32(min_saturation)) & bright_enough
+    count, groups = cv2.connectedComponents(blue.view(np.uint8), connectivity=8)
+    seeded = np.zeros(count, dtype=bool)
+    seeded[np.unique(groups[blue & (sat >= np.float32(seed_saturation))])] = True
+    seeded[0] = False  # label 0 is the background
+    sky_cells = seeded[groups]
     undecided_cells = region & ~sky_cells
 
     def to_work(cells: np.ndarray) -> np.ndarray:

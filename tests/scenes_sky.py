@@ -9,8 +9,9 @@ the true sky mask is exactly where it stays visible.
   or an overcast grey one over a foliage tree line that reaches the top
   border, fractal-textured hills, a flat-walled building, a tall flat white
   wall touching the top border, and a slanted fractal ground.
-- indoor scenes come from :func:`scenes_texture.textured_room` (flat grey
-  ceiling + camera noise over a textured room).
+- indoor scenes: :func:`scenes_texture.textured_room` (flat grey ceiling +
+  camera noise over a textured room) and :func:`room_with_ceiling` (the same
+  room under a ceiling of any colour, e.g. daylight-balanced blue-grey).
 """
 
 from __future__ import annotations
@@ -19,7 +20,15 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from scenes_texture import Layer, StereoScene, flat_texture, foliage_texture, fractal_texture, render_scene
+from scenes_texture import (
+    Layer,
+    StereoScene,
+    flat_texture,
+    foliage_texture,
+    fractal_texture,
+    render_scene,
+    wood_texture,
+)
 
 BLUE_ZENITH = (0.30, 0.50, 0.85)
 BLUE_HORIZON = (0.72, 0.82, 0.94)
@@ -105,6 +114,28 @@ def sky_over_negative_ground(h: int, w: int, *, ground_d: float = -9.0, seed: in
     scene = render_scene(layers, h, w, noise_sigma=2.0, seed=seed + 99)
     none = np.zeros((h, w), bool)
     return OutdoorScene(scene=scene, sky=scene.layer == 0, white_wall=none, flat_wall=none)
+
+
+def room_with_ceiling(h: int, w: int, *, ceiling_rgb: tuple[float, float, float], flat_top: float = 0.35,
+                      noise_sigma: float = 2.0, seed: int = 0) -> StereoScene:
+    """An indoor view like :func:`scenes_texture.textured_room` (fractal back
+    wall at 12 px, slanted floor, a wooden box at 30 px) under a flat ceiling
+    of one colour ``ceiling_rgb`` in [0, 1] (e.g. a white ceiling that
+    daylight white balance turns pale blue-grey) with camera noise only."""
+    m = 80
+    rows = int(round(h * flat_top))
+    floor_y0 = rows + (h - rows) // 2
+    slope = 18.0 / max(h - floor_y0, 1)
+    ceiling = np.broadcast_to(np.asarray(ceiling_rgb, np.float32), (h, w + m, 3)).copy()
+    layers = [
+        Layer(fractal_texture(h, w + m, seed=seed), d0=12.0),
+        Layer(ceiling, d0=12.2 + 0.05 * rows, dy=-0.05, box=(-m, 0, w + m, rows), flat=True),
+        Layer(fractal_texture(h, w + m, seed=seed + 11), d0=12.01 - slope * floor_y0, dy=slope,
+              box=(-m, floor_y0, w + m, h)),
+        Layer(wood_texture(h, w + m, seed=seed + 21), d0=30.0, box=(int(0.55 * w), max(rows - h // 8, 0),
+                                                                     int(0.8 * w), h - h // 10)),
+    ]
+    return render_scene(layers, h, w, noise_sigma=noise_sigma, seed=seed + 99)
 
 
 def iou(a: np.ndarray, b: np.ndarray) -> float:

@@ -26,7 +26,7 @@ from stereo_data_engine.masks import (
     sky_disparity,
     SkyOutput,
 )
-from scenes_sky import default_teacher_disparity, iou, outdoor_scene
+from scenes_sky import default_teacher_disparity, iou, outdoor_scene, room_with_ceiling
 from scenes_texture import textured_room
 
 H, W = 4, 5
@@ -402,6 +402,17 @@ def test_flat_grey_ceiling_with_camera_noise_is_not_sky(room):
     assert not out.undecided[~ceiling].any()
 
 
+@pytest.mark.parametrize("ceiling_rgb", [(0.45, 0.48, 0.53), (0.55, 0.58, 0.65)])  # saturation ~0.15
+def test_blue_grey_ceiling_under_daylight_white_balance_is_not_sky(ceiling_rgb):
+    """A white ceiling that the camera's white balance turns pale blue-grey:
+    blue hue, some saturation, bright, smooth, unmatched, at the top. Without
+    a saturated seed it stays undecided."""
+    scene = room_with_ceiling(SH, SW, ceiling_rgb=ceiling_rgb)
+    out = detect_sky_heuristic(scene.left, default_teacher_disparity(scene.left, scene.right))
+    assert not out.sky.any()
+    assert out.undecided[scene.flat].mean() > 0.8  # measured 0.87-0.89
+
+
 def test_far_is_judged_against_the_frames_robust_minimum_or_the_known_infinity(blue):
     scene, disparity = blue
     left, sky_truth = scene.scene.left, scene.sky
@@ -459,6 +470,7 @@ def test_sky_on_wide_frame_is_downsampled_and_upsampled(blue):
         (np.zeros((20, 30, 3), np.uint8), np.zeros((20, 30), np.float32), dict(texture_threshold=0), "texture"),
         (np.zeros((20, 30, 3), np.uint8), np.zeros((20, 30), np.float32), dict(min_area_fraction=2), "min_area"),
         (np.zeros((20, 30, 3), np.uint8), np.zeros((20, 30), np.float32), dict(min_saturation=1.5), "min_saturation"),
+        (np.zeros((20, 30, 3), np.uint8), np.zeros((20, 30), np.float32), dict(seed_saturation=0.05), "seed_saturation"),
         (np.zeros((20, 30, 3), np.uint8), np.zeros((20, 30), np.float32), dict(hue_range_deg=(250, 200)), "hue_range"),
         (np.zeros((20, 30, 3), np.uint8), np.zeros((20, 30), np.float32), dict(infinity_disparity=np.nan), "infinity"),
     ],
