@@ -346,7 +346,7 @@ def test_curation_with_an_onnx_teacher_stores_its_disparity_exactly(models, tmp_
 
     clip = write_demo_clip(tmp_path / "clip", width=256, height=160, num_frames=3, duplicate_frames=(), blurred_frames=())
     cfg = CurateConfig(stride=1, fov_deg=clip.rig.fov_deg, teacher=f"onnx:{models['ramp']}", mono="none", sky="none",
-                       min_consistent=0, min_valid=0)
+                       min_valid=0)
     out = tmp_path / "out"
     summary = run_curation(list(resolve_sources([str(clip.video)])), cfg, out)
     assert summary.exit_code == 0 and summary.frames_kept == 3

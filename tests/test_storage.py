@@ -141,7 +141,7 @@ def clip(tmp_path_factory):
 
 
 def _cfg(clip, **kw) -> CurateConfig:
-    base = dict(stride=1, fov_deg=clip.rig.fov_deg, samples_per_shard=4, min_consistent=0.0, mono="none")
+    base = dict(stride=1, fov_deg=clip.rig.fov_deg, samples_per_shard=4, mono="none")
     base.update(kw)
     return CurateConfig(**base)
 
