@@ -343,7 +343,7 @@ def finish_frame(p: PendingFrame, cfg: CurateConfig, identities: dict) -> FrameR
             "disp.png": encode_png(encode_disparity(np.where(masks.sky, np.float32(np.nan), label), cfg.disp_scale)),
             "mask.png": encode_png(encode_mask_flags(masks, lr_checked=p.teacher.lr_consistent is not None)),
         }
-    row["disp_clipped_px"] = int(np.count_nonzero((label * cfg.disp_scale > 65535) & np.isfinite(label)))
+    row["disp_clipped_px"] = int(np.count_nonzero((label * cfg.disp_scale > 65535) & np.isfinite(label) & ~masks.sky))
     ctx, h, w = p.ctx, row["height"], row["width"]
     meta = {
         "key": p.ref.key,
