@@ -21,11 +21,10 @@ from pathlib import Path
 from typing import List, Optional
 
 import typer
-from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-console = Console(stderr=True)
-out_console = Console()
+from cli.console import console, fail, out_console
+
 
 _MODEL_HELP = (
     "Models to compare: a student checkpoint folder (config.json + model.safetensors), an .onnx file "
@@ -33,11 +32,6 @@ _MODEL_HELP = (
     "(precomputed maps named after each pair)."
 )
 _DEVICE_HELP = "Where model backends run: auto, cpu, cuda or cuda:N (auto: the GPU when there is one)."
-
-
-def _fail(message: str, code: int = 2) -> None:
-    console.print(f"[bold red]error:[/] {message}", highlight=False)
-    raise typer.Exit(code)
 
 
 def _user_errors() -> tuple[type[BaseException], ...]:
@@ -87,7 +81,7 @@ def eval_cmd(
                 region=region, progress=on_image,
             )
     except _user_errors() as exc:
-        _fail(str(exc))
+        fail(str(exc))
     if as_json:
         sys.stdout.write(json.dumps(result.to_json(), indent=1) + "\n")
     else:
@@ -127,9 +121,9 @@ def export_cmd(
         report, code = exc.report, 1
         console.print(f"[red]parity check failed:[/] {exc}", highlight=False)
     except ExportError as exc:
-        _fail(str(exc), 1)
+        fail(str(exc), 1)
     except _user_errors() as exc:
-        _fail(str(exc))
+        fail(str(exc))
     if as_json:
         sys.stdout.write(json.dumps(report.to_json(), indent=1) + "\n")
     else:
@@ -168,7 +162,7 @@ def bench_cmd(
         report = bench(models, height=height, width=width, device=device, iters=iters, amp=amp, batch=batch,
                        warmup=warmup, repeats=repeats, max_disparity=max_disparity)
     except _user_errors() as exc:
-        _fail(str(exc))
+        fail(str(exc))
     text = json.dumps(report.to_json(), indent=1)
     if out is not None:
         out.parent.mkdir(parents=True, exist_ok=True)

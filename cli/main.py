@@ -1,5 +1,7 @@
-"""``sde``: the command line. Thin: options map onto config dataclasses and
-library calls; all logic lives in ``stereo_data_engine`` and ``train``."""
+"""``sde``: the command line, thin over the library.
+
+Options map onto config dataclasses and library calls; all logic lives in
+``stereo_data_engine`` and ``train``."""
 
 from __future__ import annotations
 
@@ -9,10 +11,12 @@ from pathlib import Path
 from typing import List, Optional
 
 import typer
-from rich.console import Console
 from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
+
+from cli.console import console, out_console
+from cli.console import fail as _fail
 
 app = typer.Typer(
     name="sde",
@@ -21,13 +25,6 @@ app = typer.Typer(
     add_completion=False,
     pretty_exceptions_enable=False,
 )
-console = Console(stderr=True)
-out_console = Console()
-
-
-def _fail(message: str, code: int = 2) -> None:
-    console.print(f"[bold red]error:[/] {escape(message)}", highlight=False)
-    raise typer.Exit(code)
 
 
 @app.command()

@@ -14,8 +14,9 @@ from pathlib import Path
 from typing import Optional, Tuple
 
 import typer
-from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+from cli.console import console, fail
 
 train_app = typer.Typer(
     help="Train the real-time stereo student on curated shards (distillation stage).",
@@ -23,18 +24,12 @@ train_app = typer.Typer(
     add_completion=False,
     pretty_exceptions_enable=False,
 )
-console = Console(stderr=True)
 
 
 @train_app.callback()
 def _train_group() -> None:
     """Train the real-time stereo student on curated shards."""
     # A callback keeps ``train`` a command group even with a single stage in it.
-
-
-def _fail(message: str, code: int = 2) -> None:
-    console.print(f"[bold red]error:[/] {message}", highlight=False)
-    raise typer.Exit(code)
 
 
 @train_app.command()
@@ -97,7 +92,7 @@ def distill(
             val_samples=val_samples, seed=seed, device=device, deterministic=deterministic, resume=resume,
         )
     except ValueError as exc:
-        _fail(str(exc))
+        fail(str(exc))
 
     progress = Progress(
         TextColumn("[bold]distill"), BarColumn(), MofNCompleteColumn(), TextColumn("steps"),
@@ -123,7 +118,7 @@ def distill(
         with progress:
             summary = train(cfg, on_progress=on_progress)
     except (ValueError, FileNotFoundError, FileExistsError, ImportError) as exc:
-        _fail(str(exc))
+        fail(str(exc))
     if as_json:
         sys.stdout.write(json.dumps(summary, indent=1) + "\n")
     else:

@@ -20,16 +20,9 @@ from pathlib import Path
 from typing import List, Optional, Tuple
 
 import typer
-from rich.console import Console
 from rich.table import Table
 
-console = Console(stderr=True)
-out_console = Console()
-
-
-def _fail(message: str, code: int = 2) -> None:
-    console.print(f"[bold red]error:[/] {message}", highlight=False)
-    raise typer.Exit(code)
+from cli.console import console, fail, out_console
 
 
 def _device(name: str) -> str:
@@ -38,7 +31,7 @@ def _device(name: str) -> str:
     if name == "auto":
         return "cuda" if torch.cuda.is_available() else "cpu"
     if name.startswith("cuda") and not torch.cuda.is_available():
-        _fail(f"--device {name}: CUDA is not available here")
+        fail(f"--device {name}: CUDA is not available here")
     return name
 
 
@@ -52,10 +45,10 @@ def _split_shards(shards: str, val_shards: Optional[str]) -> tuple[List[str], Li
         val = expand_shards(val_shards)
         overlap = sorted(set(train) & set(val))
         if overlap:
-            _fail(f"--val-shards overlaps --shards ({overlap[:3]}...): held-out data must be unseen")
+            fail(f"--val-shards overlaps --shards ({overlap[:3]}...): held-out data must be unseen")
         return train, val
     if len(train) < 2:
-        _fail("one shard only: give --val-shards, or curate at least two shards so one can be held out")
+        fail("one shard only: give --val-shards, or curate at least two shards so one can be held out")
     n_val = max(1, len(train) // 10)
     return train[:-n_val], train[-n_val:]
 
@@ -76,7 +69,7 @@ def _reference(path: Path):
     try:
         load_config(path)
     except (FileNotFoundError, CheckpointError) as err:
-        _fail(f"--reference: {err}")
+        fail(f"--reference: {err}")
 
 
 def search(
@@ -109,14 +102,14 @@ def search(
     from train.search import InfeasibleBudget, SearchSettings, load_restriction, run_search
 
     if solver not in ("scipy", "pulp"):
-        _fail(f"--solver must be scipy or pulp, got {solver!r}")
+        fail(f"--solver must be scipy or pulp, got {solver!r}")
     if min(steps, workers, batch_size, train_batches, val_batches, repeats) < 1 or warmup < 0:
-        _fail("--steps, --workers, --batch-size, --train-batches, --val-batches and --repeats must be >= 1")
+        fail("--steps, --workers, --batch-size, --train-batches, --val-batches and --repeats must be >= 1")
     _reference(reference)
     try:
         restriction = load_restriction(candidates) if candidates else None
     except (OSError, ValueError) as err:
-        _fail(f"--candidates: {err}")
+        fail(f"--candidates: {err}")
     settings = SearchSettings(
         steps=steps, lr=lr, workers=workers, device=_device(device), budget_ms=budget_ms, time_size=tuple(time_size),
         warmup=warmup, repeats=repeats, eval_iters=eval_iters, solver=solver, require_faster=require_faster, seed=seed,
@@ -127,15 +120,15 @@ def search(
         train = _fixed_batches(train_urls, train_batches, batch_size, crop, seed)
         val = _fixed_batches(val_urls, val_batches, batch_size, crop, seed)
     except (FileNotFoundError, ValueError) as err:
-        _fail(str(err))
+        fail(str(err))
     start = time.perf_counter()
     try:
         summary = run_search(reference, out, train, val, settings, restriction,
                              log=lambda m: console.print(m, highlight=False))
     except InfeasibleBudget as err:
-        _fail(str(err))
+        fail(str(err))
     except ValueError as err:
-        _fail(str(err))
+        fail(str(err))
     summary["seconds"] = round(time.perf_counter() - start, 1)
     rows = summary.pop("rows")
     _print_table(rows)
@@ -193,9 +186,9 @@ def prune(
     from train.search import evaluate_epe
 
     if not 0.0 <= ratio < 1.0:
-        _fail(f"--ratio must be in [0, 1), got {ratio}")
+        fail(f"--ratio must be in [0, 1), got {ratio}")
     if round_to < 1 or importance_batches < 1 or batch_size < 1 or retrain_steps < 0 or val_batches < 0:
-        _fail("--round-to, --importance-batches and --batch-size must be >= 1; --retrain-steps, --val-batches >= 0")
+        fail("--round-to, --importance-batches and --batch-size must be >= 1; --retrain-steps, --val-batches >= 0")
     _reference(reference)
     dev = _device(device)
     torch.manual_seed(seed)
@@ -209,7 +202,7 @@ def prune(
         imp_batches = _fixed_batches(train_urls, importance_batches, batch_size, crop, seed)
         held_out = _fixed_batches(val_urls, val_batches, batch_size, crop, seed) if val_batches else []
     except (FileNotFoundError, ValueError) as err:
-        _fail(str(err))
+        fail(str(err))
     model = load_student(reference, map_location=dev).eval()
     start = time.perf_counter()
     result = prune_refiner(model, imp_batches, ratio=ratio, round_to=round_to, iters=iters, gamma=gamma)

@@ -1,0 +1,41 @@
+"""Every ``sde`` command fails the same way: ``error:`` and the message as written, exit code 2.
+
+Paths and values can hold square brackets (``/data/[2024] trip``); rich would take
+``[...]`` for markup and silently drop it from the message, so the one ``fail`` of
+:mod:`cli.console` escapes what it prints.
+"""
+
+from __future__ import annotations
+
+from typer.testing import CliRunner
+
+from cli.main import app
+
+BRACKETED = "[red]trip"  # a folder name that is also a valid rich style tag
+
+
+def _error_text(result) -> str:
+    return " ".join(result.output.split())
+
+
+def test_eval_error_shows_the_path_as_written(tmp_path):
+    folder = tmp_path / BRACKETED
+    folder.mkdir()
+    result = CliRunner().invoke(app, ["eval", "sgbm", "--dataset", f"kitti2015:{folder}"])
+    assert result.exit_code == 2, result.output
+    assert f"{BRACKETED}" in _error_text(result) and "not a KITTI 2015 folder" in _error_text(result)
+
+
+def test_train_search_error_shows_the_path_as_written(tmp_path):
+    reference = tmp_path / BRACKETED / "ckpt"
+    result = CliRunner().invoke(app, ["train", "search", "--reference", str(reference), "--shards", str(tmp_path),
+                                      "--out", str(tmp_path / "run")])
+    assert result.exit_code == 2, result.output
+    assert f"{BRACKETED}/ckpt" in _error_text(result) and "--reference" in _error_text(result)
+
+
+def test_curate_error_shows_the_value_as_written(tmp_path):
+    result = CliRunner().invoke(app, ["curate", str(tmp_path / "clip.mp4"), "--out", str(tmp_path / "out"),
+                                      "--layout", BRACKETED])
+    assert result.exit_code == 2, result.output
+    assert f"unknown layout '{BRACKETED}'" in _error_text(result)
