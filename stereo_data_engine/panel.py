@@ -8,7 +8,9 @@ sky-undecided: left unlabelled, grey no label).
 Teacher normals are recomputed from ``disp.png`` and the sample's ``K``; the
 monocular normals by re-running the run's monocular backend on the left
 image (``files:`` backends just read their map again), so shards need not
-carry debug members.
+carry debug members. Both are the local-plane normals the check compared
+(window ``normal_window_px`` of the metadata; the mono aligned to the label
+by the same scale-and-shift fit), not per-pixel ones.
 """
 
 from __future__ import annotations
@@ -23,7 +25,8 @@ import numpy as np
 import pyarrow.dataset as ds
 
 from .conventions import MaskFlag, decode_disparity
-from .normals import normals_from_depth, normals_from_disparity
+from .align import apply_scale_shift, fit_scale_shift
+from .normals import local_plane_normals
 
 KEY_RE = re.compile(r"^[A-Za-z0-9-]+_[0-9]{6,}$")
 
@@ -83,7 +86,8 @@ def _label(img: np.ndarray, text: str) -> np.ndarray:
     return img
 
 
-def _mono_normals(out_dir: Path, meta: dict, left: np.ndarray, K: np.ndarray) -> np.ndarray | None:
+def _mono_normals(out_dir: Path, meta: dict, left: np.ndarray, K: np.ndarray, disp: np.ndarray,
+                  window: int, sky: np.ndarray) -> np.ndarray | None:
     spec = meta.get("mono", {}).get("spec", "none")
     if spec == "none":
         return None
@@ -94,11 +98,13 @@ def _mono_normals(out_dir: Path, meta: dict, left: np.ndarray, K: np.ndarray) ->
     mono = build_mono(spec, options.get("mono_output", "auto"))
     out = mono(left, ref=FrameRef(key=meta["key"]))
     values = np.where(np.isfinite(out.values) & (out.values > 0), out.values, np.nan).astype(np.float32)
-    # Inverse depth only needs its affine fit for angles; for a picture the
-    # relative map's own normals show the shape it predicts.
-    if out.kind == "inverse":
-        return normals_from_disparity(values, K, 1.0)
-    return normals_from_depth(values, K, 1.0)
+    inverse = values if out.kind == "inverse" else np.divide(np.float32(1.0), values)
+    inverse[sky] = np.nan  # left out of the check, as in the pipeline
+    try:  # as the pipeline: aligned to the label, then local planes
+        inverse = apply_scale_shift(inverse, fit_scale_shift(inverse, disp, valid=np.isfinite(disp) & (disp > 0)))
+    except ValueError:  # too few labels to align: the map's own shape
+        pass
+    return local_plane_normals(inverse, K, window_px=window)
 
 
 def render_panel(out_dir: Path, key: str) -> np.ndarray:
@@ -115,8 +121,9 @@ def render_panel(out_dir: Path, key: str) -> np.ndarray:
     finite = np.isfinite(disp)
     hi = float(np.percentile(disp[finite], 99)) if finite.any() else 1.0
     disp_rgb = colorize_disparity(disp, hi)
-    teacher_n = _normals_rgb(normals_from_disparity(disp, K, 1.0))
-    mono_n = _mono_normals(out_dir, meta, left, K)
+    window = int(meta.get("normal_window_px", 28))
+    teacher_n = _normals_rgb(local_plane_normals(disp, K, window_px=window))
+    mono_n = _mono_normals(out_dir, meta, left, K, disp, window, (flags & MaskFlag.SKY) > 0)
     mono_rgb = _normals_rgb(mono_n) if mono_n is not None else np.full_like(left, 40)
 
     overlay = left.copy()
