@@ -329,9 +329,12 @@ class FrameMasks:
             ``teacher_valid``). Without a check it equals ``teacher_valid``
             and ``lr_checked`` is False.
         sky: sky (from the sky detector).
-        normal_consistent: teacher and mono normals agree within the threshold,
-            teacher-valid, not sky. All False when the check was skipped.
-        mono_known: the monocular normal is known. All False when skipped.
+        normal_consistent: teacher and mono local planes agree (normals within
+            the threshold, or planes within the tolerance), teacher-valid, not
+            sky, not undecided. All False when the check was skipped.
+        mono_known: the (aligned) monocular value is known; diagnostic only
+            (``num_checked``), it does not change ``consistent_fraction``.
+            All False when skipped.
         normal_check_skipped: True when there was no monocular model.
         lr_checked: True when the teacher ran a left-right check. Flag 8
             (``MaskFlag.LR_CONSISTENT``) is written only then; a frame whose
