@@ -1,8 +1,12 @@
 """Depth, disparity and surface normals: pure NumPy/OpenCV functions.
 
-The pseudo-labelling step turns the teacher disparity and the monocular depth
-into normal maps with the same camera, and compares them per pixel
-(:func:`normal_angle_deg`). Everything here follows
+The pseudo-labelling step fits local planes to the teacher disparity and to
+the aligned monocular inverse depth over the same pixels and compares their
+normals (and the planes themselves) per cell: :func:`compare_local_planes`,
+the check the pipeline runs. The per-pixel Sobel normals
+(:func:`normals_from_disparity`, :func:`normals_from_depth`,
+:func:`normal_angle_deg`) are the building blocks and the reference; on
+SGBM's quantised, correlated noise they are too noisy to judge labels by. Everything here follows
 :mod:`stereo_data_engine.conventions`: depth and disparity ``float32 (H, W)``
 with ``NaN`` for unknown, normals ``float32 (H, W, 3)`` unit vectors in the
 camera frame (x right, y down, z forward), ``K`` a ``(3, 3)`` pinhole matrix
