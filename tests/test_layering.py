@@ -58,7 +58,7 @@ LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
         "stereo_data_engine.ray_executor", "stereo_data_engine.index", "stereo_data_engine.executor",
     )),
     ("entry", ("stereo_data_engine.demo",)),
-    ("train-base", ("train", "train.loader", "train.datasets", "train.losses", "train.metrics")),
+    ("train-base", ("train", "train.loader", "train.augment", "train.datasets", "train.losses", "train.metrics")),
     ("train", ("train.*",)),
     ("cli", ("cli", "cli.*")),
 )
