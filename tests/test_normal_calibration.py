@@ -73,8 +73,9 @@ def parallel_clip(tmp_path_factory):
     root = tmp_path_factory.mktemp("calib")
     clip = write_demo_clip(root / "clip", width=320, height=192, num_frames=4, seed=1,
                            duplicate_frames=(), blurred_frames=())
-    teacher, exact, flipped, noise = (root / n for n in ("teacher", "exact", "flipped", "noise"))
-    for d in (teacher, exact, flipped, noise):
+    teacher, exact, flipped, noise, hole, beyond = (
+        root / n for n in ("teacher", "exact", "flipped", "noise", "hole", "beyond"))
+    for d in (teacher, exact, flipped, noise, hole, beyond):
         d.mkdir()
     rng = np.random.default_rng(5)
     for i in range(clip.num_frames):
@@ -86,6 +87,11 @@ def parallel_clip(tmp_path_factory):
         np.save(exact / f"{key}.npy", inv)
         np.save(flipped / f"{key}.npy", (inv.max() + 0.1 - inv).astype(np.float32))  # upside down: negative scale
         np.save(noise / f"{key}.npy", rng.uniform(0.1, 1.0, gt.shape).astype(np.float32))  # shapeless: huge residual
+        lower = np.zeros(gt.shape, bool)
+        lower[int(0.7 * gt.shape[0]):] = True  # the bottom 30% (all non-sky)
+        np.save(hole / f"{key}.npy", np.where(lower, 0.0, inv).astype(np.float32))  # mono hole (value <= 0)
+        # Positive but far below the fitted line: aligned inverse depth <= 0 there.
+        np.save(beyond / f"{key}.npy", np.where(lower, 1e-4, inv).astype(np.float32))
     return clip, root
 
 
@@ -118,3 +124,17 @@ def test_large_residual_mono_is_rejected(parallel_clip, tmp_path):
     clip, root = parallel_clip
     rows = _rows(clip, root, "noise", tmp_path / "out")
     assert rows and all(r["status"] == "rejected" and r["reason_code"] == "mono_fit_implausible" for r in rows)
+
+
+@pytest.mark.parametrize("mono", ["hole", "beyond"])
+def test_pixels_the_mono_cannot_judge_count_against_consistency(parallel_clip, tmp_path, mono):
+    """The bottom 30% of every frame has no usable mono (a hole, or values the
+    fit maps to inverse depth <= 0): those pixels count as not consistent,
+    they do not drop out of the fraction."""
+    clip, root = parallel_clip
+    exact = {r["frame_index"]: r for r in _rows(clip, root, "exact", tmp_path / "exact")}
+    rows = _rows(clip, root, mono, tmp_path / "out")
+    assert len(rows) == clip.num_frames
+    for r in rows:
+        assert r["consistent_fraction"] is not None, r["reason"]
+        assert r["consistent_fraction"] < exact[r["frame_index"]]["consistent_fraction"] - 0.25
