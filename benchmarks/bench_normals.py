@@ -80,7 +80,8 @@ def consistent_after(labels, mono, sky, K):
     planes = nrm.compare_local_planes(labels, mono, K, window_px=CFG.normal_window_px, exclude=sky)
     masks = compute_masks(labels, None, sky, planes.angle_deg, threshold_deg=CFG.normal_threshold_deg,
                           mono_known=np.isfinite(mono), plane_deviation_px=planes.deviation_px,
-                          tolerance_px=CFG.normal_tolerance_px)
+                          tolerance_px=CFG.normal_tolerance_px,
+                          plane_residual_px=planes.residual_px, max_residual_px=CFG.normal_residual_px)
     return masks.normal_consistent
 
 
@@ -141,7 +142,7 @@ def main(argv=None) -> None:
     cv2.setNumThreads(1)
     report = {
         "defaults": {"normal_window_px": CFG.normal_window_px, "normal_threshold_deg": CFG.normal_threshold_deg,
-                     "normal_tolerance_px": CFG.normal_tolerance_px},
+                     "normal_tolerance_px": CFG.normal_tolerance_px, "normal_residual_px": CFG.normal_residual_px},
         "demo": scene_figures(default_scene(args.width, args.height, seed=0), args.frames, 0),
         "street": scene_figures(street_scene(args.width, args.height, seed=0), args.frames, 10),
         "ms_540x960": timing_ms(),

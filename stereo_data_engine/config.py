@@ -48,10 +48,12 @@ class CurateConfig:
     # masks and keep decision
     # Local plane fits over normal_window_px (see normals.compare_local_planes);
     # a pixel is consistent when the planes' normals differ by < threshold or
-    # the planes themselves by < tolerance px across the window.
+    # the planes themselves by < tolerance px across the window, and its cell
+    # departs from its plane as the mono's does (within residual px).
     normal_threshold_deg: float = 30.0
     normal_window_px: int = 28
     normal_tolerance_px: float = 0.5
+    normal_residual_px: float = 1.0  # max |teacher - mono| departure from the local plane, per cell
     min_consistent: float = 0.6
     min_valid: float = 0.3
     max_sky: float = 0.9
@@ -112,6 +114,7 @@ class CurateConfig:
             (isinstance(self.normal_window_px, int) and 3 <= self.normal_window_px <= 256,
              f"--normal-window must be an integer in [3, 256] px, got {self.normal_window_px}"),
             (0.0 <= self.normal_tolerance_px <= 16.0, f"--normal-tolerance must be in [0, 16] px, got {self.normal_tolerance_px}"),
+            (0.0 < self.normal_residual_px <= 64.0, f"--normal-residual must be in (0, 64] px, got {self.normal_residual_px}"),
         ]
         for ok, message in checks:
             if not ok:

@@ -330,8 +330,9 @@ class FrameMasks:
             and ``lr_checked`` is False.
         sky: sky (from the sky detector).
         normal_consistent: teacher and mono local planes agree (normals within
-            the threshold, or planes within the tolerance), teacher-valid, not
-            sky, not undecided. All False when the check was skipped.
+            the threshold, or planes within the tolerance; and the cell's
+            residual against its plane alike), teacher-valid, not sky, not
+            undecided. All False when the check was skipped.
         mono_known: the (aligned) monocular value is known; diagnostic only
             (``num_checked``), it does not change ``consistent_fraction``.
             All False when skipped.
@@ -375,6 +376,8 @@ def compute_masks(
     sky_undecided: np.ndarray | None = None,
     plane_deviation_px: np.ndarray | None = None,
     tolerance_px: float = 0.0,
+    plane_residual_px: np.ndarray | None = None,
+    max_residual_px: float = float("inf"),
 ) -> FrameMasks:
     """Build the masks of a frame.
 
@@ -383,7 +386,8 @@ def compute_masks(
         planes = compare_local_planes(disparity, aligned_mono, K, window_px=28, exclude=sky)
         masks = compute_masks(disparity, teacher.lr_consistent, sky, planes.angle_deg,
                               threshold_deg=30.0, mono_known=np.isfinite(aligned_mono),
-                              plane_deviation_px=planes.deviation_px, tolerance_px=1.0)
+                              plane_deviation_px=planes.deviation_px, tolerance_px=0.5,
+                              plane_residual_px=planes.residual_px, max_residual_px=1.0)
 
     Args:
         disparity: ``float (H, W)`` teacher disparity, ``NaN`` unknown.
@@ -419,6 +423,12 @@ def compute_masks(
             the normal by tens of degrees, yet the label is right to that
             fraction of a pixel.
         tolerance_px: ``>= 0``, used with ``plane_deviation_px`` only.
+        plane_residual_px: optional ``float (H, W)``
+            (:attr:`stereo_data_engine.normals.PlaneComparison.residual_px`);
+            a pixel is consistent only where it is below ``max_residual_px``
+            (``NaN`` fails): the labels of its cell must sit on their local
+            plane as the mono's do, whatever the normals say.
+        max_residual_px: ``> 0``, used with ``plane_residual_px`` only.
 
     Consistent pixels are always teacher-valid, not sky and not undecided;
     a pixel where either normal (or plane) is unknown is not consistent.
@@ -441,8 +451,8 @@ def compute_masks(
         lr, lr_checked = _check_mask("lr_consistent", lr_consistent, shape) & teacher_valid, True
 
     if normal_angle_deg is None:
-        if mono_known is not None or plane_deviation_px is not None:
-            raise ValueError("mono_known or plane_deviation_px given without normal_angle_deg; pass both or neither")
+        if mono_known is not None or plane_deviation_px is not None or plane_residual_px is not None:
+            raise ValueError("mono_known or plane maps given without normal_angle_deg; pass both or neither")
         skipped = True
         consistent = np.zeros(shape, bool)
         known = np.zeros(shape, bool)
@@ -463,6 +473,13 @@ def compute_masks(
             if deviation.shape != shape:
                 raise ValueError(f"plane_deviation_px must have shape {shape}, got {deviation.shape}")
             agree |= deviation < tolerance_px
+        if plane_residual_px is not None:
+            if not max_residual_px > 0:
+                raise ValueError(f"max_residual_px must be > 0, got {max_residual_px}")
+            residual = _check_float_map("plane_residual_px", plane_residual_px)
+            if residual.shape != shape:
+                raise ValueError(f"plane_residual_px must have shape {shape}, got {residual.shape}")
+            agree &= residual < max_residual_px
         consistent = agree & ~sky & teacher_valid
     return FrameMasks(
         teacher_valid=teacher_valid,

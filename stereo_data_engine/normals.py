@@ -386,12 +386,20 @@ class PlaneComparison:
         deviation_px: ``float32 (H, W)`` how far apart the two planes tilt
             over the window: ``R * |grad d_teacher - grad d_mono|`` with ``R``
             half the effective window, in disparity px; ``NaN`` where unknown.
+        residual_px: ``float32 (H, W)`` how differently the two maps depart
+            from their planes in the pixel's cell: ``|r_teacher - r_mono|``
+            with ``r`` the cell's mean minus its window's plane, in disparity
+            px; ``NaN`` where unknown. A labelled blob, strip or caption whose
+            disparity is off by a few px from the surface around it moves
+            ``r_teacher`` but not ``r_mono``, even when its normal looks right
+            (a constant offset on a fronto-parallel surface).
         known: ``bool (H, W)``, both planes known (same support for both).
         cell_px, window_px: the fit's grid (see :func:`plane_grid`).
     """
 
     angle_deg: np.ndarray
     deviation_px: np.ndarray
+    residual_px: np.ndarray
     known: np.ndarray
     cell_px: int
     window_px: int
@@ -456,19 +464,22 @@ def compare_local_planes(
     pt = grid.fit(d)
     pm = grid.fit(m)
     known = grid.ok & (pt[0] > 0) & (pm[0] > 0)
-    nt = grid.normals(*pt, K)
-    nm = grid.normals(*pm, K)
+    nt = grid.normals(*pt[:3], K)
+    nm = grid.normals(*pm[:3], K)
     dot = np.einsum("ijk,ijk->ij", nt, nm)
     np.clip(dot, -1.0, 1.0, out=dot)
     angle = np.degrees(np.arccos(dot)).astype(np.float32)
     half = 0.5 * cell * (2 * radius + 1)
     deviation = (half * np.hypot(pt[1] - pm[1], pt[2] - pm[2])).astype(np.float32)
+    residual = np.abs(pt[3] - pm[3]).astype(np.float32)
     angle[~known] = np.nan
     deviation[~known] = np.nan
+    residual[~known] = np.nan
     h, w = d.shape
     return PlaneComparison(
         angle_deg=grid.upsample(angle, h, w),
         deviation_px=grid.upsample(deviation, h, w),
+        residual_px=grid.upsample(residual, h, w),
         known=grid.upsample(known.view(np.uint8), h, w).view(bool),
         cell_px=cell,
         window_px=cell * (2 * radius + 1),
@@ -494,7 +505,7 @@ def local_plane_normals(inverse_depth: np.ndarray, K: np.ndarray, *, window_px: 
     cell, radius = plane_grid(window_px)
     grid = _PlaneGrid(np.isfinite(d) & (d > 0), cell, radius)
     planes = grid.fit(d)
-    n = grid.normals(*planes, K)
+    n = grid.normals(*planes[:3], K)
     n[~(grid.ok & (planes[0] > 0))] = np.nan
     h, w = d.shape
     return grid.upsample(n, h, w)
@@ -526,6 +537,7 @@ class _PlaneGrid:
         # Window sums, positions relative to each window's centre cell
         # (small numbers: no cancellation): sum_i n_i (x_i - x0)^k ...
         x_rel, y_rel = x - self.xc, y - self.yc  # centroid offsets inside the cell
+        self.x_rel, self.y_rel = x_rel, y_rel
         self.k = 2 * radius + 1
         box = self._box
         # sum n (x_i - x0) = sum n x_rel + sum n (xc_i - x0): the second term
@@ -570,9 +582,11 @@ class _PlaneGrid:
     def _box(self, a: np.ndarray) -> np.ndarray:
         return cv2.boxFilter(a, cv2.CV_64F, (self.k, self.k), normalize=False, borderType=cv2.BORDER_CONSTANT)
 
-    def fit(self, values: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Planes of ``values`` on the support: ``(a, b, c)`` float64
-        ``(hc, wc)``: value at the cell centre and gradients per px."""
+    def fit(self, values: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Planes of ``values`` on the support: ``(a, b, c, r)`` float64
+        ``(hc, wc)``: value at the cell centre, gradients per px, and the
+        residual of the cell's own mean against its window's plane (at the
+        cell's centroid)."""
         vals = np.where(self.support, values, np.float32(0)).astype(np.float32, copy=False)
         nv = self._pool(vals)  # sum of values per cell = n_i * mean_i
         box, sep, ramp, ones = self._box, self._sep, self._ramp, self._ones
@@ -586,7 +600,8 @@ class _PlaneGrid:
         b = (self.cyy * cxd - self.cxy * cyd) * self.inv_det
         c = (self.cxx * cyd - self.cxy * cxd) * self.inv_det
         a = md - b * self.mx - c * self.my  # at the window centre (x - x0 = 0)
-        return a, b, c
+        r = dmean - (a + b * self.x_rel + c * self.y_rel)
+        return a, b, c, r
 
     def normals(self, a: np.ndarray, b: np.ndarray, c: np.ndarray, K: np.ndarray) -> np.ndarray:
         """float32 (hc, wc, 3) camera-facing unit normals of the planes (see

@@ -288,7 +288,7 @@ def finish_frame(p: PendingFrame, cfg: CurateConfig, identities: dict) -> FrameR
     if p.result is not None:
         return p.result
     disparity, sky, K, row = p.disparity, p.sky, p.K, p.row
-    angle = mono_known = deviation = None
+    angle = mono_known = deviation = residual = None
     # Normals use the disparity of the stored pair. For shifted (converged)
     # footage the parallel-rig disparity is that plus an unknown constant, so
     # shape is judged up to that offset (see README, --negative-disparity).
@@ -313,12 +313,13 @@ def finish_frame(p: PendingFrame, cfg: CurateConfig, identities: dict) -> FrameR
                 return p.close(FrameStatus.REJECTED, problem)
             aligned = apply_scale_shift(inverse, fit)  # <= 0 where the fit puts a pixel beyond infinity: unknown
             planes = nrm.compare_local_planes(disparity, aligned, K, window_px=cfg.normal_window_px, exclude=sky)
-            angle, deviation = planes.angle_deg, planes.deviation_px
+            angle, deviation, residual = planes.angle_deg, planes.deviation_px, planes.residual_px
             mono_known = np.isfinite(aligned) & (aligned > 0)
 
     masks = compute_masks(disparity, p.teacher.lr_consistent, sky, angle, threshold_deg=cfg.normal_threshold_deg,
                           mono_known=mono_known, sky_undecided=p.sky_undecided,
-                          plane_deviation_px=deviation, tolerance_px=cfg.normal_tolerance_px)
+                          plane_deviation_px=deviation, tolerance_px=cfg.normal_tolerance_px,
+                          plane_residual_px=residual, max_residual_px=cfg.normal_residual_px)
     fr = frame_fractions(masks)
     label = label_disparity(disparity, masks, sky_disparity_px=p.sky_disparity_px)
     labelled = label[np.isfinite(label) & (label > 0) & ~masks.sky]
@@ -364,6 +365,7 @@ def finish_frame(p: PendingFrame, cfg: CurateConfig, identities: dict) -> FrameR
         "normal_threshold_deg": cfg.normal_threshold_deg,
         "normal_window_px": cfg.normal_window_px,
         "normal_tolerance_px": cfg.normal_tolerance_px,
+        "normal_residual_px": cfg.normal_residual_px,
         "vertical_error_px": p.vertical_error_px,
         "valid_fraction": fr.valid_fraction,
         "sky_fraction": fr.sky_fraction,

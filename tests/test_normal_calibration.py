@@ -38,7 +38,8 @@ def _consistent(labels, mono, sky, K):
     planes = compare_local_planes(labels, mono, K, window_px=CFG.normal_window_px, exclude=sky)
     return compute_masks(labels, None, sky, planes.angle_deg, threshold_deg=CFG.normal_threshold_deg,
                          mono_known=np.isfinite(mono), plane_deviation_px=planes.deviation_px,
-                         tolerance_px=CFG.normal_tolerance_px)
+                         tolerance_px=CFG.normal_tolerance_px,
+                          plane_residual_px=planes.residual_px, max_residual_px=CFG.normal_residual_px)
 
 
 @pytest.mark.parametrize("make_scene", [default_scene, street_scene], ids=["demo", "street"])
@@ -58,7 +59,7 @@ def test_correct_labels_pass_and_a_wrong_region_is_flagged(make_scene):
     bad = labels.copy()
     bad[region] = float(gt[region].max()) + 3.5
     flagged = region & ~_consistent(bad, mono, sky, K).normal_consistent
-    assert flagged.sum() / region.sum() >= 0.6
+    assert flagged.sum() / region.sum() >= 0.8
     # ... and the rest of the frame is still judged correct.
     outside = ~region & ~sky
     assert (masks.normal_consistent & outside).sum() / outside.sum() >= 0.85

@@ -330,3 +330,21 @@ def test_compare_local_planes_checks_inputs():
         plane_grid(2)
     with pytest.raises(ValueError, match="exclude"):
         compare_local_planes(d, d, K, window_px=28, exclude=np.zeros((H, W), np.uint8))
+
+
+def test_residual_flags_an_offset_patch_whose_normals_look_right():
+    """A fronto-parallel wall whose labels are 4 px too large in a patch: the
+    normals there are exactly right (a constant offset does not tilt a
+    fronto-parallel plane), the residual against the local plane is not."""
+    from stereo_data_engine.normals import compare_local_planes
+
+    K = _K()
+    truth = np.full((H, W), 8.0, np.float32)
+    labels = truth.copy()
+    labels[24:36, 30:46] += 4.0  # 12 x 16 px, wrong by 4 px
+    planes = compare_local_planes(labels, truth, K, window_px=28)  # the default window, larger than the patch
+    patch = np.zeros((H, W), bool)
+    patch[24:36, 30:46] = True
+    assert np.nanmean(planes.residual_px[patch]) > 1.0
+    assert np.nanmedian(planes.residual_px[~patch]) < 0.05
+    assert np.nanmean(planes.residual_px[patch] > 1.0) >= 0.8
