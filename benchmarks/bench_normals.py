@@ -11,6 +11,9 @@ mono (the true inverse depth) and the engine's default options:
   *correct* labels: the truth plus SGBM-like error (spatially correlated noise
   of 0.3 px std, correlated over ~8 px as measured on the demo's SGBM output,
   quantised to 1/16 px). Target >= 0.85.
+- ``correct_consistent_rough_mono``: the same with a rough mono instead of
+  the exact one: its edges blurred (Gaussian, 4 px) and a smooth relative
+  error of 10% (as a relative mono model's), aligned by the engine's fit.
 - ``corrupted_recall``: share flagged (not consistent) of a region whose
   labels were replaced by a constant wrong by > 3 px everywhere (a caption
   or smeared region on the ground).
@@ -46,7 +49,8 @@ from stereo_data_engine.backends.base import FrameRef  # noqa: E402
 from stereo_data_engine.backends.sgbm import SGBMTeacher  # noqa: E402
 from stereo_data_engine.config import CurateConfig  # noqa: E402
 from stereo_data_engine.masks import compute_masks, frame_fractions  # noqa: E402
-from stereo_data_engine.synthetic import default_scene, render_frame  # noqa: E402
+from stereo_data_engine.align import apply_scale_shift, fit_scale_shift  # noqa: E402
+from stereo_data_engine.synthetic import default_scene, mono_inverse_depth, render_frame  # noqa: E402
 from stereo_data_engine.synthetic.street import street_scene  # noqa: E402
 
 CFG = CurateConfig()
@@ -90,14 +94,18 @@ METHODS = {"before": consistent_before, "after": consistent_after}
 
 def scene_figures(scene, frames: int, seed: int) -> dict:
     teacher = SGBMTeacher()
-    acc = {m: {k: [] for k in ("correct_consistent", "corrupted_recall", "sgbm_good_consistent", "sgbm_wrong_recall")}
-           for m in METHODS}
+    keys = ("correct_consistent", "correct_consistent_rough_mono", "corrupted_recall", "sgbm_good_consistent",
+            "sgbm_wrong_recall")
+    acc = {m: {k: [] for k in keys} for m in METHODS}
     for i in range(frames):
         f = render_frame(scene, 0.7 * i)
         K, sky, gt = f.K, f.sky_gt, f.disparity_gt
         mono = np.where(sky, np.nan, gt).astype(np.float32)  # exact inverse depth, in disparity units
         labels = sgbm_like_labels(gt, sky, seed + i)
         bad, region = corrupt(labels, gt, sky)
+        rough = cv2.GaussianBlur(mono_inverse_depth(f.depth_gt, 1.0, 0.05, noise_seed=seed + i, noise_rel=0.1), (0, 0), 4.0)
+        rough = np.where(sky, np.nan, rough).astype(np.float32)
+        rough = apply_scale_shift(rough, fit_scale_shift(rough, labels, valid=np.isfinite(labels)))
         rng = np.random.default_rng(seed + 100 + i)
         noisy = [np.clip(v.astype(np.float32) + rng.normal(0, 2.0, v.shape), 0, 255).astype(np.uint8) for v in (f.left, f.right)]
         out = teacher(noisy[0], noisy[1], min_disparity=0, num_disparities=64, ref=FrameRef(key="k", stem="k"))
@@ -108,6 +116,8 @@ def scene_figures(scene, frames: int, seed: int) -> dict:
         for name, judge in METHODS.items():
             a = acc[name]
             a["correct_consistent"].append(np.count_nonzero(judge(labels, mono, sky, K)) / np.count_nonzero(non_sky))
+            a["correct_consistent_rough_mono"].append(
+                np.count_nonzero(judge(labels, rough, sky, K)) / np.count_nonzero(non_sky))
             a["corrupted_recall"].append(np.count_nonzero(region & ~judge(bad, mono, sky, K)) / np.count_nonzero(region))
             c = judge(sg, mono, sky, K)
             a["sgbm_good_consistent"].append(np.count_nonzero(good & c) / max(np.count_nonzero(good), 1))
