@@ -26,13 +26,13 @@ from cli.console import console, fail, out_console
 
 
 def _device(name: str) -> str:
-    import torch
+    """``--device`` as the trainer reads it (:func:`train.distributed.resolve_device`), or a usage error."""
+    from train.distributed import resolve_device
 
-    if name == "auto":
-        return "cuda" if torch.cuda.is_available() else "cpu"
-    if name.startswith("cuda") and not torch.cuda.is_available():
-        fail(f"--device {name}: CUDA is not available here")
-    return name
+    try:
+        return str(resolve_device(name))
+    except ValueError as err:
+        fail(f"--device: {err}")
 
 
 def _split_shards(shards: str, val_shards: Optional[str]) -> tuple[List[str], List[str]]:

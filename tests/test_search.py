@@ -351,3 +351,19 @@ def test_search_command_end_to_end_and_resume(reference, reference_dir, tmp_path
                    restriction)
     bad = CliRunner().invoke(app, [*args[:-1], "--budget-ms", "-1e6"])
     assert bad.exit_code == 2 and "fastest combination" in " ".join(bad.output.split())
+
+
+@pytest.mark.parametrize("device, message", [("gpu", "unknown device 'gpu'"), ("cuda:x", "unknown device")])
+def test_search_and_prune_commands_reject_an_unknown_device(reference_dir, tmp_path, device, message):
+    """``--device`` means what it means for ``sde train distill``; a typo is a usage error
+    before any data is read, not a torch error deep in the run."""
+    from typer.testing import CliRunner
+
+    from cli.main import app
+
+    for command in ("search", "prune"):
+        result = CliRunner().invoke(app, ["train", command, "--reference", str(reference_dir), "--shards",
+                                          str(tmp_path / "no-shards"), "--out", str(tmp_path / command),
+                                          "--device", device])
+        assert result.exit_code == 2, result.output
+        assert message in " ".join(result.output.split()), result.output

@@ -13,6 +13,8 @@ from typing import Any
 import torch
 import torch.distributed as dist
 
+from stereo_data_engine.backends.device import parse_device
+
 from .loader import StreamState
 
 
@@ -34,21 +36,24 @@ class DistEnv:
 
 
 def resolve_device(spec: str, local_rank: int = 0, distributed: bool = False) -> torch.device:
-    """``auto`` | ``cpu`` | ``cuda`` | ``cuda:N`` -> a device that exists."""
-    if spec == "auto":
-        spec = "cuda" if torch.cuda.is_available() else "cpu"
-    if spec == "cpu":
+    """``auto`` | ``cpu`` | ``cuda`` | ``cuda:N`` (the syntax of every ``--device``,
+    :func:`stereo_data_engine.backends.device.parse_device`) -> a device that exists."""
+    try:
+        kind, index = parse_device(spec)
+    except ValueError:
+        raise ValueError(f"unknown device {spec!r}; expected auto, cpu, cuda or cuda:N") from None
+    if kind == "auto":
+        kind = "cuda" if torch.cuda.is_available() else "cpu"
+    if kind == "cpu":
         return torch.device("cpu")
-    if spec == "cuda" or spec.startswith("cuda:"):
-        if not torch.cuda.is_available():
-            raise ValueError(f"device {spec!r} requested but CUDA is not available (use --device cpu)")
-        if distributed:
-            return torch.device("cuda", local_rank)  # torchrun: one GPU per local rank
-        index = int(spec.split(":", 1)[1]) if ":" in spec else 0
-        if index >= torch.cuda.device_count():
-            raise ValueError(f"device {spec!r} requested but only {torch.cuda.device_count()} GPU(s) are visible")
-        return torch.device("cuda", index)
-    raise ValueError(f"unknown device {spec!r}; expected auto, cpu, cuda or cuda:N")
+    if not torch.cuda.is_available():
+        raise ValueError(f"device {spec!r} requested but CUDA is not available (use --device cpu)")
+    if distributed:
+        return torch.device("cuda", local_rank)  # torchrun: one GPU per local rank
+    index = index or 0
+    if index >= torch.cuda.device_count():
+        raise ValueError(f"device {spec!r} requested but only {torch.cuda.device_count()} GPU(s) are visible")
+    return torch.device("cuda", index)
 
 
 def init_distributed(device_spec: str) -> tuple[DistEnv, torch.device]:
