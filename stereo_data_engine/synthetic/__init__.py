@@ -44,8 +44,10 @@ Modules, in the order a clip is made: :mod:`.scene` (what is in the world),
 :mod:`.textures` (surface patterns and their mip chains), :mod:`.render` (ray
 casting with ground truth), :mod:`.mono` (simulated mono prediction),
 :mod:`.video` (container fallback), :mod:`.clips` (files on disk),
-:mod:`.scoring` (label accuracy against ground truth). Every public name is
-re-exported here.
+:mod:`.scoring` (label accuracy against ground truth). Every public name of
+these is re-exported here. Scenes for one purpose live in their own modules
+and are imported from there: :mod:`.street` (a real-looking street that a
+correct teacher should pass, for calibrating the normal check).
 """
 
 from .clips import SOURCE_NAME, DemoClip, write_demo_clip, write_image_pair_folder
