@@ -12,11 +12,11 @@ from typing import List, Optional
 
 import typer
 from rich.markup import escape
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
 from cli.console import console, out_console
 from cli.console import fail as _fail
+from cli.progress import FrameProgress, format_bytes, print_reasons, top_reasons
 
 app = typer.Typer(
     name="sde",
@@ -74,6 +74,7 @@ def curate(
     threads_per_worker: Optional[int] = typer.Option(None, "--threads-per-worker", help="OpenCV/torch threads per worker (default: cores / workers)."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Delete this tool's files in OUT and start afresh."),
     as_json: bool = typer.Option(False, "--json", help="Print the run summary as JSON on stdout."),
+    progress_every: float = typer.Option(10.0, "--progress-every", help="Seconds between plain progress lines when stderr is not a terminal (a cluster job's log); a terminal gets a live bar."),
 ) -> None:
     """Curate stereo sources into pseudo-labelled WebDataset shards in OUT.
 
@@ -104,31 +105,25 @@ def curate(
     except (ValueError, SourceError) as exc:
         _fail(str(exc))
 
-    progress = Progress(TextColumn("[bold]curate"), BarColumn(), MofNCompleteColumn(), TextColumn("shards"),
-                        TextColumn("{task.fields[kept]} kept / {task.fields[seen]} frames"), TimeElapsedColumn(),
-                        console=console, transient=False, disable=not console.is_terminal)
-    task = None
-    seen = kept = 0
+    if not progress_every > 0:
+        _fail(f"--progress-every must be > 0 seconds, got {progress_every}")
+    progress = FrameProgress(console, every_s=progress_every)
 
     def on_plan(plan, todo):
-        nonlocal task
         skipped = len(plan.shards) - todo
         console.print(f"plan: {len(plan.sources)} source(s), {len(plan.shards)} shard(s)"
                       + (f", {skipped} already done (resuming)" if skipped else ""))
-        task = progress.add_task("curate", total=todo, kept=0, seen=0)
+        progress.on_plan(plan, todo)
 
     def on_shard_done(stats):
-        nonlocal seen, kept
-        seen += stats["frames_total"]
-        kept += stats["samples"]
-        progress.update(task, advance=1, kept=kept, seen=seen)
+        progress.on_shard_done(stats)
         for err in stats.get("source_errors", []):
-            console.print(f"[yellow]source error:[/] {err['reason']}", highlight=False)
+            console.print(f"[yellow]source error:[/] {escape(str(err['reason']))}", highlight=False)
 
     try:
         with progress:
             summary = run_curation(specs, cfg, out, threads_per_worker=threads_per_worker,
-                                   on_plan=on_plan, on_shard_done=on_shard_done)
+                                   on_plan=on_plan, on_shard_done=on_shard_done, on_frame=progress.on_frame)
     except (BackendConfigError, PlanMismatchError, SourceError) as exc:
         _fail(str(exc))
     except CurationError as exc:  # e.g. the output is full: finished shards are kept, re-run to go on
@@ -140,16 +135,20 @@ def curate(
         "frames_error": summary.frames_error, "errors_by_reason": summary.errors_by_reason,
         "rejected_by_reason": summary.rejected_by_reason, "failed_shards": list(summary.failed_shards),
         "retries": summary.retries, "source_errors": summary.source_errors, "exit_code": summary.exit_code,
+        "top_rejection_reasons": top_reasons(summary.rejected_by_reason, summary.examples_by_reason.get("rejected", {})),
+        "top_error_reasons": top_reasons(summary.errors_by_reason, summary.examples_by_reason.get("error", {})),
+        "output_bytes": summary.output_bytes,
     }
     if as_json:
         out_console.print_json(json.dumps(result))
     else:
         console.print(f"done: {summary.frames_kept} of {summary.frames_total} frames kept, {summary.frames_rejected} "
-                      f"rejected, {summary.frames_error} error(s) in {summary.shards_total} shard(s) → "
-                      f"{escape(str(summary.out_dir))}", highlight=False)
-        if summary.errors_by_reason:
-            reasons = ", ".join(f"{code} {n}" for code, n in summary.errors_by_reason.items())
-            console.print(f"[red]errors by reason:[/] {escape(reasons)}", highlight=False)
+                      f"rejected, {summary.frames_error} error(s) in {summary.shards_total} shard(s), "
+                      f"{format_bytes(summary.output_bytes)} of shards → {escape(str(summary.out_dir))}", highlight=False)
+        print_reasons(console, "rejected by reason", "yellow", summary.rejected_by_reason,
+                      summary.examples_by_reason.get("rejected", {}))
+        print_reasons(console, "errors by reason", "red", summary.errors_by_reason,
+                      summary.examples_by_reason.get("error", {}))
         if summary.failed_shards:
             console.print(f"[red]{len(summary.failed_shards)} shard(s) failed every attempt[/]; re-run the same "
                           "command to retry them", highlight=False)

@@ -23,7 +23,7 @@ from typing import Callable, Iterable
 
 from .backends import MONO_KINDS, SKY_KINDS, TEACHER_KINDS, parse_spec
 from .config import CurateConfig
-from .frame_events import FrameEvent, FrameTally
+from .frame_events import FrameEvent, FrameTally, merge_examples
 from .index import write_index
 from .local_executor import run_local
 from .plan import WorkPlan
@@ -50,6 +50,9 @@ class RunSummary:
     frames_error: int = 0  # ``error`` rows, source-level rows included
     errors_by_reason: dict = field(default_factory=dict)  # reason code -> error rows, over every shard
     rejected_by_reason: dict = field(default_factory=dict)
+    # {"rejected"|"error": {reason code: up to 3 example keys}}, over every shard
+    examples_by_reason: dict = field(default_factory=dict)
+    output_bytes: int = 0  # the shards' tars (index.json's bytes), over every shard
 
     @property
     def exit_code(self) -> int:
@@ -144,4 +147,6 @@ def run_curation(
         frames_error=sum(int(results[i].get("frames_error", 0)) for i in range(len(plan.shards))),
         errors_by_reason=dict(sorted(errors.items())),
         rejected_by_reason=dict(sorted(rejected.items())),
+        examples_by_reason=merge_examples(results[i].get("examples_by_reason") for i in range(len(plan.shards))),
+        output_bytes=sum(int(s["bytes"]) for s in index["shards"]),
     )

@@ -80,3 +80,33 @@ class FrameTally:
     def as_dict(self) -> dict:
         return {"planned": self.planned, "done": self.done, "kept": self.kept, "rejected": self.rejected,
                 "error": self.error}
+
+
+EXAMPLES_PER_REASON = 3
+
+
+def reason_examples(rows, limit: int = EXAMPLES_PER_REASON) -> dict[str, dict[str, list[str]]]:
+    """Up to ``limit`` example keys per reason code of the rejected and
+    error rows, in row order: ``{"rejected": {code: [key, ...]}, "error":
+    {...}}`` (a shard's stats; the run summary merges them)."""
+    out: dict[str, dict[str, list[str]]] = {"rejected": {}, "error": {}}
+    for r in rows:
+        by_code = out.get(r["status"])
+        if by_code is None:
+            continue
+        keys = by_code.setdefault(str(r["reason_code"]), [])
+        if len(keys) < limit:
+            keys.append(r["key"])
+    return {status: dict(sorted(codes.items())) for status, codes in out.items()}
+
+
+def merge_examples(per_shard, limit: int = EXAMPLES_PER_REASON) -> dict[str, dict[str, list[str]]]:
+    """:func:`reason_examples` of many shards (in shard order) merged into
+    one, still at most ``limit`` keys per reason."""
+    out: dict[str, dict[str, list[str]]] = {"rejected": {}, "error": {}}
+    for ex in per_shard:
+        for status, codes in (ex or {}).items():
+            for code, keys in codes.items():
+                got = out.setdefault(status, {}).setdefault(code, [])
+                got.extend(keys[: max(0, limit - len(got))])
+    return {status: dict(sorted(codes.items())) for status, codes in out.items()}

@@ -28,7 +28,7 @@ from .align import REASON_MONO_FIT_FAILED, apply_scale_shift, fit_problem, fit_s
 from .backends import Backends, BackendError, FrameRef, MonoOutput, TeacherOutput
 from .config import CurateConfig
 from .conventions import SCHEMA_VERSION, FrameStatus, encode_disparity, intrinsics_from_fov, sample_key
-from .frame_events import ABSENT, WRITTEN, FrameEvent
+from .frame_events import ABSENT, WRITTEN, FrameEvent, reason_examples
 from .frames import FrameReadError, SourceReadError, StereoFrame, frame_change, iter_frames, sharpness_score, thumbnail
 from .masks import (
     KeepThresholds,
@@ -631,6 +631,7 @@ def process_shard(unit: ShardUnit, plan: WorkPlan, backends: Backends, cfg: Cura
                 "frames_error": statuses.count(FrameStatus.ERROR.value),
                 "rejected_by_reason": by_reason(FrameStatus.REJECTED.value),
                 "errors_by_reason": by_reason(FrameStatus.ERROR.value),
+                "examples_by_reason": reason_examples(writer.rows),
                 "source_errors": source_errors,
                 "backends": identities,
                 "elapsed_s": round(time.perf_counter() - started, 3),

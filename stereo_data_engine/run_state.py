@@ -42,7 +42,7 @@ from typing import Callable, Iterable
 
 from .config import CurateConfig
 from .conventions import FrameStatus, sample_key
-from .frame_events import WRITTEN, FrameEvent, FrameTally, planned_frames
+from .frame_events import WRITTEN, FrameEvent, FrameTally, planned_frames, reason_examples
 from .plan import PLAN_FILE, PlanMismatchError, WorkPlan, check_stored_plan, load_or_make_plan, make_plan, plan_file_bytes
 from .sources import SourceSpec
 from .storage import OutputStore
@@ -148,6 +148,7 @@ def write_failed_shard(store: OutputStore, plan: WorkPlan, shard_index: int, why
         "frames_error": len(rows),
         "rejected_by_reason": {},
         "errors_by_reason": dict(sorted(Counter(r["reason_code"] for r in rows).items())),
+        "examples_by_reason": reason_examples(rows),
         "source_errors": [{"source": s, "reason": reason} for s in sources],
         "backends": {},
         "failed": True, "failure": reason, "attempts": attempts,
