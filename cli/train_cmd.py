@@ -11,7 +11,7 @@ from __future__ import annotations
 import json
 import sys
 from pathlib import Path
-from typing import Optional, Tuple
+from typing import List, Optional, Tuple
 
 import typer
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
@@ -36,9 +36,17 @@ def _train_group() -> None:
 def distill(
     shards: str = typer.Option(..., "--shards", help="Curated shards: a brace pattern (OUT/shard-{000000..000099}.tar), a glob, a curation folder, or URLs joined by '::'."),
     out: Path = typer.Option(..., "--out", "-o", help="Run folder: run.json, metrics.jsonl, checkpoints/, student/."),
-    feature_teacher: Optional[str] = typer.Option(None, "--feature-teacher", help="hf:DIR, a local Depth Anything V2 transformers folder; its features are distilled into the student's (never downloaded)."),
-    feature_weight: float = typer.Option(1.0, "--feature-weight", help="Weight of the feature MSE against the disparity loss."),
-    config: str = typer.Option("default", "--config", help="Student: tiny, default (EdgeNeXt-small), a config JSON, or a checkpoint folder whose config is used."),
+    feature_teacher: Optional[str] = typer.Option(None, "--feature-teacher", help="Features distilled into the student's: torch:CKPT, a stereo model in the student checkpoint format (the method's choice: the stereo teacher's own features), or hf:DIR, a local Depth Anything V2 transformers folder (fallback; never downloaded)."),
+    feature_weight: float = typer.Option(0.1, "--feature-weight", help="lambda of the feature term, sum over strides of squared channel norms (the method: 0.1)."),
+    config: str = typer.Option("default", "--config", help="Student: tiny, default (EdgeNeXt-small), a config JSON, or a checkpoint folder whose config only is used (weights re-initialised; see --init)."),
+    init: Optional[Path] = typer.Option(None, "--init", help="Start from this checkpoint folder's config AND weights (strict: a name or shape mismatch lists the tensors). Unlike --resume, a new run: fresh optimizer and schedule."),
+    train_only: Optional[List[str]] = typer.Option(None, "--train-only", help="Train only these parts (repeatable): features, volume, cost_filter, refiner; the rest is frozen, BatchNorm statistics included."),
+    hidden_teacher: Optional[Path] = typer.Option(None, "--hidden-teacher", help="Unpruned checkpoint whose refiner hidden states the --init (pruned) student matches on the kept channels (pruning retrain)."),
+    hidden_weight: float = typer.Option(0.1, "--hidden-weight", help="lambda of the hidden-state term, sum over iterations of squared channel norms (the method: 0.1)."),
+    init_loss: bool = typer.Option(True, "--init-loss/--no-init-loss", help="Supervise the initial (soft-argmin) disparity; the method's pruning retrain leaves it out."),
+    gamma: float = typer.Option(0.9, "--gamma", help="Iteration weight decay: iteration k of K weighs gamma^(K-k) (the method: 0.9)."),
+    synthetic: Optional[Path] = typer.Option(None, "--synthetic", help="Folder of ground-truth pairs (left/, right/, disparity/) mixed with the curated pseudo-labels."),
+    synthetic_weight: float = typer.Option(0.5, "--synthetic-weight", help="Probability that a sample comes from --synthetic rather than the shards, in (0, 1)."),
     backbone_weights: Optional[Path] = typer.Option(None, "--backbone-weights", help="Local timm backbone weights (.safetensors or weights-only .pt/.pth)."),
     steps: int = typer.Option(100_000, "--steps", help="Optimisation steps of the whole run (a resume must keep the same value: it sets the schedule)."),
     batch_size: int = typer.Option(8, "--batch-size", "-b", help="Samples per step and per GPU."),
@@ -69,7 +77,7 @@ def distill(
     seed: int = typer.Option(0, "--seed", help="Seed of the initialisation, the data order and the augmentation."),
     device: str = typer.Option("auto", "--device", help="auto, cpu, cuda or cuda:N (under torchrun each rank takes cuda:LOCAL_RANK)."),
     deterministic: bool = typer.Option(False, "--deterministic", help="Deterministic kernels (slower); makes CUDA resumes bit-exact too."),
-    resume: bool = typer.Option(True, "--resume/--no-resume", help="Continue from the newest checkpoint in OUT; --no-resume refuses an OUT that has checkpoints."),
+    resume: bool = typer.Option(True, "--resume/--no-resume", help="Continue the run in OUT from its newest checkpoint (weights, optimizer, schedule, data position); --no-resume refuses an OUT that has checkpoints. Not --init, which starts a new run from weights."),
     as_json: bool = typer.Option(False, "--json", help="Print the run summary as JSON on stdout."),
 ) -> None:
     """Distil the student from curated pseudo-labels (and optionally Depth Anything V2 features).
@@ -82,6 +90,10 @@ def distill(
     try:
         cfg = DistillConfig(
             shards=shards, out=str(out), student=config, feature_teacher=feature_teacher, feature_weight=feature_weight,
+            init=str(init) if init else None, train_only=tuple(train_only or ()),
+            hidden_teacher=str(hidden_teacher) if hidden_teacher else None, hidden_weight=hidden_weight,
+            init_loss=init_loss, gamma=gamma, synthetic=str(synthetic) if synthetic else None,
+            synthetic_weight=synthetic_weight,
             backbone_weights=str(backbone_weights) if backbone_weights else None, steps=steps, batch_size=batch_size,
             crop=tuple(crop), train_iters=iters, max_disparity=max_disparity, lr=lr, weight_decay=weight_decay,
             schedule=schedule, warmup_steps=warmup_steps, min_lr_ratio=min_lr_ratio, grad_clip=grad_clip, amp=amp,

@@ -185,7 +185,7 @@ def test_distillation_with_a_tiny_depth_anything_teacher(shards, tmp_path):
 
 
 def test_bad_feature_teacher_paths_give_clear_errors(shards, tmp_path):
-    with pytest.raises(ValueError, match="must be hf:DIR"):
+    with pytest.raises(ValueError, match="must be torch:CKPT .* or hf:DIR"):
         load_feature_teacher(str(tmp_path))
     with pytest.raises(FileNotFoundError, match="does not exist"):
         load_feature_teacher(f"hf:{tmp_path / 'missing'}")

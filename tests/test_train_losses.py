@@ -9,7 +9,14 @@ import torch
 from torch import nn
 
 from stereo_data_engine.student.model import StereoOutput
-from train.losses import bad_pixel_rate, epe, feature_distillation_loss, make_projections, sequence_loss
+from train.losses import (
+    bad_pixel_rate,
+    epe,
+    feature_distillation_loss,
+    hidden_state_loss,
+    make_projections,
+    sequence_loss,
+)
 
 
 def _const(value: float, shape=(2, 1, 4, 5)) -> torch.Tensor:
@@ -111,14 +118,15 @@ def test_projections_only_where_channels_differ():
         make_projections({4: 16}, {4: 16, 64: 8})
 
 
-def test_feature_distillation_loss_is_mse_after_projection_and_resize():
+def test_feature_distillation_loss_sums_squared_channel_norms_over_strides():
+    """The method's Σ_i ‖x̄_i − x_i‖²: channels summed (C × MSE), strides summed, pixels averaged."""
     g = torch.Generator().manual_seed(0)
     student = {4: torch.randn(4, 6, 8, 12, generator=g), 8: torch.randn(4, 6, 4, 6, generator=g)}
     teacher = {4: torch.randn(4, 3, 8, 12, generator=g), 8: torch.randn(4, 6, 2, 3, generator=g)}  # 8: coarser
     proj = make_projections({4: 6, 8: 6}, {4: 3, 8: 6})
     loss = feature_distillation_loss(student, teacher, proj)
     up = nn.functional.interpolate(teacher[8], size=(4, 6), mode="bilinear", align_corners=False)
-    expected = (((proj["4"](student[4]) - teacher[4]) ** 2).mean() + ((student[8] - up) ** 2).mean()) / 2
+    expected = 3 * ((proj["4"](student[4]) - teacher[4]) ** 2).mean() + 6 * ((student[8] - up) ** 2).mean()
     assert loss.item() == pytest.approx(expected.item(), rel=1e-6)
     # Perfect features: zero loss; gradients reach the projection, never the teacher.
     matched = {4: proj["4"](student[4]).detach(), 8: student[8]}
@@ -133,3 +141,22 @@ def test_feature_distillation_loss_errors():
         feature_distillation_loss({4: torch.zeros(2, 1, 2, 2)}, {}, {})
     with pytest.raises(ValueError, match="stride 8"):
         feature_distillation_loss({4: torch.zeros(2, 1, 2, 2)}, {8: torch.zeros(2, 1, 2, 2)}, {"8": nn.Identity()})
+
+
+def test_hidden_state_loss_sums_steps_and_sequence_loss_can_leave_out_the_initial_term():
+    g = torch.Generator().manual_seed(1)
+    states = [torch.randn(2, 4, 3, 5, generator=g) for _ in range(3)]
+    targets = [torch.randn(2, 4, 3, 5, generator=g) for _ in range(3)]
+    expected = sum(((h - t) ** 2).sum(1).mean() for h, t in zip(states, targets))
+    assert hidden_state_loss(states, targets).item() == pytest.approx(expected.item(), rel=1e-6)
+    with pytest.raises(ValueError, match="against"):
+        hidden_state_loss(states, targets[:2])
+
+    class Out:
+        init_disparity = torch.full((1, 1, 2, 2), 10.0)
+        disparities = [torch.full((1, 1, 2, 2), 3.0), torch.full((1, 1, 2, 2), 1.0)]
+
+    target, valid = torch.zeros(1, 1, 2, 2), torch.ones(1, 1, 2, 2, dtype=torch.bool)
+    # Without the initial term: 0.9 * |3| + 1 * |1|; with it, smooth-L1(10) = 9.5 more.
+    assert sequence_loss(Out(), target, valid, 0.9, init_weight=0.0).item() == pytest.approx(3.7)
+    assert sequence_loss(Out(), target, valid, 0.9).item() == pytest.approx(3.7 + 9.5)

@@ -1,7 +1,20 @@
 """``sde train distill``: train the student on curated shards (optionally with a feature teacher).
 
-The optional feature teacher is a frozen Depth Anything V2 model
-(:mod:`train.feature_teacher`) whose features the student also learns.
+The optional feature teacher (:mod:`train.feature_teacher`) is a frozen model
+whose pyramid features the student also learns: a stereo model in the student's
+checkpoint format (``torch:CKPT``, e.g. the heavy reference the recipe trains
+first) or, as the fallback, Depth Anything V2 (``hf:DIR``).
+
+Start, three ways (never mixed up):
+
+- fresh: ``student`` names a config (``tiny``, ``default``, a JSON, or a checkpoint
+  folder whose *config only* is used); the weights are initialised.
+- ``init``: a checkpoint folder whose config *and* weights are loaded, strictly
+  (every tensor by name and shape; a mismatch lists the offending tensors). The
+  weights carry over bit for bit. This is how a searched or pruned student is
+  fine-tuned by this trainer (``train_only`` freezes the other parts).
+- resume: ``RUN/checkpoints`` holds a checkpoint; the run continues from it
+  (weights, optimizer, schedule, data position). ``init`` is then not read again.
 
 Structure after the torchvision reference scripts: a config dataclass
 (:class:`DistillConfig`, what ``get_args_parser`` would describe), :func:`train`
@@ -16,10 +29,15 @@ Run directory::
     RUN/student/                      the final student (config + weights only)
     RUN/tensorboard/                  when TensorBoard is installed
 
-Loss: ``sequence_loss`` (smooth-L1 on the initial disparity + Σ γ^(K−k) L1 over
-the K iterations) on pixels supervised by the loader and with a target below
-``max_disparity``, plus ``feature_weight`` × the feature MSE when a feature
-teacher is given.
+Loss (the method's, §3.3 / §5): ``sequence_loss`` (smooth-L1 on the initial
+disparity — left out with ``init_loss=False``, as in the pruning retrain — +
+Σ γ^(K−k) L1 over the K iterations, γ = ``gamma`` = 0.9) on pixels supervised by
+the loader and with a target below ``max_disparity``, plus
+``feature_weight`` (λ = 0.1) × Σ_strides ‖proj(x_s) − x̄_s‖² with a feature
+teacher, plus ``hidden_weight`` (λ = 0.1) × Σ_k ‖h_k − h̄_k‖² with a
+``hidden_teacher`` (the unpruned refiner's hidden states, the kept channels).
+Squared norms are over channels, averaged over pixels, the way the disparity
+terms average their per-pixel errors (:func:`train.losses.squared_norm_loss`).
 
 Learning rate: AdamW (no weight decay on biases and norm parameters), linear
 warm-up over ``warmup_steps``, then either ``cosine`` decay to
@@ -57,7 +75,7 @@ import typing
 from dataclasses import dataclass, field
 from itertools import islice
 from pathlib import Path
-from typing import Callable, Iterable
+from typing import Callable, Iterable, Sequence
 
 import numpy as np
 import torch
@@ -67,6 +85,7 @@ from torch import nn
 from stereo_data_engine.student.checkpoint import (
     CONFIG_FILE,
     TRAINING_STATE_FILE,
+    CheckpointError,
     load_config,
     load_student,
     load_training_state,
@@ -80,7 +99,9 @@ from .loader import (
     DEFAULT_CROP,
     AugmentConfig,
     CuratedShards,
+    MixedStream,
     Reader,
+    StereoFolderDataset,
     StreamState,
     SupervisionConfig,
     logical_workers,
@@ -88,10 +109,25 @@ from .loader import (
 )
 from .distributed import DistEnv, gather_states, init_distributed
 from .feature_teacher import FeatureTeacher, load_feature_teacher
-from .losses import bad_pixel_rate, epe, feature_distillation_loss, make_projections, sequence_loss
+from .losses import (
+    bad_pixel_rate,
+    epe,
+    feature_distillation_loss,
+    hidden_state_loss,
+    make_projections,
+    sequence_loss,
+)
 
 TRAINING_STATE_FORMAT = 1
 SCHEDULES = ("cosine", "step")
+# Trainable parts of the student for ``train_only``: part -> its top-level modules.
+PARTS: dict[str, tuple[str, ...]] = {
+    "features": ("features",),
+    "volume": ("concat_proj",),
+    "cost_filter": ("cost_filter", "classifier"),
+    "refiner": ("context", "update"),
+}
+PRUNE_FILE = "prune.json"  # written by train.prune.save_pruned: the kept channels of a pruned checkpoint
 # Fields that may differ between a run and its resumption: they do not change
 # what is computed.
 RESUMABLE_CHANGES = frozenset(
@@ -111,7 +147,15 @@ class DistillConfig:
     ``train_iters`` (refinement iterations; None = the config's),
     ``max_disparity`` (targets at or above are not supervised; None = the
     student's ``max_disparity``).
-    Teacher: ``feature_teacher`` (``hf:DIR``), ``feature_weight``.
+    Start: ``init`` (a checkpoint folder: config and weights, strict; ``student``
+    must then stay ``default``), ``train_only`` (parts of :data:`PARTS` to train;
+    empty = all; the others are frozen, BatchNorm statistics included).
+    Teachers: ``feature_teacher`` (``torch:CKPT`` or ``hf:DIR``), ``feature_weight``;
+    ``hidden_teacher`` (the unpruned checkpoint of a pruned ``init``), ``hidden_weight``;
+    ``init_loss`` (the smooth-L1 term on the initial disparity).
+    Mixing: ``synthetic`` (a folder of ground-truth pairs, see
+    :class:`train.loader.StereoFolderDataset`) drawn with probability
+    ``synthetic_weight`` against the curated shards (:class:`train.loader.MixedStream`).
     Optimisation: see the module doc. ``grad_clip`` 0 disables clipping;
     ``amp`` applies on CUDA only (bf16 where supported, else fp16 + GradScaler).
     Bookkeeping: ``ckpt_every``, ``keep_checkpoints`` (older ones are deleted),
@@ -125,8 +169,15 @@ class DistillConfig:
     out: str
     student: str = "default"
     backbone_weights: str | None = None
+    init: str | None = None
+    train_only: tuple[str, ...] = ()
     feature_teacher: str | None = None
-    feature_weight: float = 1.0
+    feature_weight: float = 0.1
+    hidden_teacher: str | None = None
+    hidden_weight: float = 0.1
+    init_loss: bool = True
+    synthetic: str | None = None
+    synthetic_weight: float = 0.5
     steps: int = 100_000
     batch_size: int = 8
     crop: tuple[int, int] = DEFAULT_CROP
@@ -161,6 +212,7 @@ class DistillConfig:
 
     def __post_init__(self) -> None:
         self.crop = tuple(int(c) for c in self.crop)
+        self.train_only = tuple(self.train_only)
         if isinstance(self.supervision, dict):
             self.supervision = SupervisionConfig(**self.supervision)
         problems = []
@@ -180,6 +232,17 @@ class DistillConfig:
             problems.append(f"schedule must be one of {SCHEDULES}, got {self.schedule!r}")
         if not self.lr > 0 or self.weight_decay < 0 or self.grad_clip < 0 or self.feature_weight < 0:
             problems.append("lr must be > 0; weight_decay, grad_clip and feature_weight >= 0")
+        if self.hidden_weight < 0:
+            problems.append("hidden_weight must be >= 0")
+        if not 0 < self.synthetic_weight < 1:
+            problems.append(f"synthetic_weight must be in (0, 1), got {self.synthetic_weight}")
+        unknown = [p for p in self.train_only if p not in PARTS]
+        if unknown:
+            problems.append(f"train_only: unknown part(s) {unknown}; expected some of {sorted(PARTS)}")
+        if self.init is not None and self.student != "default":
+            problems.append("init takes the config from the checkpoint: give init or student, not both")
+        if self.hidden_teacher is not None and self.init is None:
+            problems.append("hidden_teacher needs init (the pruned checkpoint whose refiner it teaches)")
         if not 0 < self.min_lr_ratio <= 1 or not 0 < self.decay_at <= 1 or not 0 < self.decay_factor <= 1:
             problems.append("min_lr_ratio, decay_at and decay_factor must be in (0, 1]")
         if not 0 < self.gamma <= 1:
@@ -227,6 +290,87 @@ def student_config(spec: str) -> StudentConfig:
     raise FileNotFoundError(f"student config {spec!r}: expected tiny, default, a config JSON or a checkpoint folder")
 
 
+def init_student(path: str | Path) -> StudentStereo:
+    """The student of checkpoint folder ``path``: its config and its weights, loaded
+    strictly (:func:`stereo_data_engine.student.checkpoint.load_student`); a mismatch
+    is a ``ValueError`` naming every offending tensor with its shapes."""
+    path = Path(path).expanduser()
+    if not path.is_dir():
+        raise FileNotFoundError(f"--init {path}: not a checkpoint folder (config.json + model.safetensors)")
+    try:
+        return load_student(path)
+    except CheckpointError as err:
+        raise ValueError(f"--init: {err}") from None
+
+
+def freeze_parts(student: StudentStereo, train_only: Iterable[str]) -> list[nn.Module]:
+    """Freeze every top-level module outside the ``train_only`` parts (:data:`PARTS`);
+    returns the frozen modules (to be kept in eval mode: a frozen part's BatchNorm
+    statistics must not move either). Empty ``train_only``: nothing is frozen."""
+    train_only = tuple(train_only)
+    if not train_only:
+        return []
+    keep = {name for part in train_only for name in PARTS[part]}
+    frozen = []
+    for name, child in student.named_children():
+        if name not in keep:
+            child.requires_grad_(False)
+            frozen.append(child)
+    return frozen
+
+
+def kept_hidden_channels(init: str | Path, teacher: StudentStereo, student: StudentStereo) -> list[int]:
+    """The teacher's hidden channels that the pruned ``init`` checkpoint kept
+    (its ``prune.json``), or all of them when the widths agree."""
+    hidden, ref_hidden = student.config.refiner.hidden, teacher.config.refiner.hidden
+    record = Path(init) / PRUNE_FILE
+    if record.is_file():
+        kept = json.loads(record.read_text())["kept"]["hidden"]
+    elif hidden == ref_hidden:
+        kept = list(range(hidden))
+    else:
+        raise ValueError(f"--hidden-teacher: hidden widths differ ({hidden} vs {ref_hidden}) and {record} is missing")
+    if len(kept) != hidden or max(kept) >= ref_hidden:
+        raise ValueError(f"{record}: {len(kept)} kept hidden channels for a hidden state of {hidden} "
+                         f"(teacher {ref_hidden})")
+    return [int(k) for k in kept]
+
+
+class HiddenStates:
+    """Collects a student's hidden state after each refinement step (a forward hook
+    on its update block) while in a ``with`` block; ``states``: K tensors (B, hidden, h, w)."""
+
+    def __init__(self, student: StudentStereo) -> None:
+        self.student, self.states, self._handle = student, [], None
+
+    def __enter__(self) -> "HiddenStates":
+        self.states = []
+        self._handle = self.student.update.register_forward_hook(lambda _m, _i, out: self.states.append(out[0]))
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._handle.remove()
+
+
+class HiddenTeacher(nn.Module):
+    """The frozen unpruned student: its hidden states, restricted to the channels the
+    pruned student kept (``kept``), are the targets of the hidden-state term."""
+
+    def __init__(self, teacher: StudentStereo, kept: Sequence[int]) -> None:
+        super().__init__()
+        self.teacher = teacher.eval().requires_grad_(False)
+        self.register_buffer("kept", torch.as_tensor(list(kept), dtype=torch.long), persistent=False)
+
+    def train(self, mode: bool = True) -> "HiddenTeacher":
+        return super().train(False)
+
+    @torch.no_grad()
+    def forward(self, left: torch.Tensor, right: torch.Tensor, iters: int | None) -> list[torch.Tensor]:
+        with HiddenStates(self.teacher) as hs:
+            self.teacher(left, right, iters=iters)
+        return [h[:, self.kept] for h in hs.states]
+
+
 class DistillModule(nn.Module):
     """The trained parameters: the student and, with a feature teacher, the 1×1
     projections of its features (one module, so DDP and the optimizer see both)."""
@@ -238,6 +382,13 @@ class DistillModule(nn.Module):
 
     def forward(self, left: torch.Tensor, right: torch.Tensor, iters: int | None = None):
         return self.student(left, right, iters=iters, return_features=self.projections is not None)
+
+
+def set_train_mode(module: nn.Module, frozen: Iterable[nn.Module]) -> None:
+    """Train mode, except the ``frozen`` parts (eval: their BatchNorm statistics stay)."""
+    module.train()
+    for part in frozen:
+        part.eval()
 
 
 # --- schedule, checkpoints, RNG ---------------------------------------------------------
@@ -334,6 +485,7 @@ def train_one_step(
     cfg: DistillConfig,
     device: torch.device,
     amp_dtype: torch.dtype | None = None,
+    hidden_teacher: HiddenTeacher | None = None,
 ) -> dict[str, torch.Tensor]:
     """One optimisation step on a loader batch; returns detached scalar tensors
     (no host sync except the finiteness check of the gradient norm)."""
@@ -346,16 +498,22 @@ def train_one_step(
 
     autocast = torch.autocast(device.type, dtype=amp_dtype) if amp_dtype is not None else contextlib.nullcontext()
     with autocast:
-        output = module(left, right, iters=cfg.train_iters)
+        with HiddenStates(raw.student) as hidden:
+            output = module(left, right, iters=cfg.train_iters)
         if teacher is not None:
             teacher_feats = teacher(pad_to_multiple(torch.cat([left, right], 0))[0])  # both eyes, as the student
             loss_feat = feature_distillation_loss(output.features, teacher_feats, raw.projections)
         else:
             loss_feat = torch.zeros((), device=device)
+        if hidden_teacher is not None:
+            loss_hidden = hidden_state_loss(hidden.states, hidden_teacher(left, right, cfg.train_iters))
+        else:
+            loss_hidden = torch.zeros((), device=device)
     init = output.init_disparity.float()
     iterations = [d.float() for d in output.disparities]
-    loss_disp = sequence_loss(output._replace(init_disparity=init, disparities=iterations), target, valid, cfg.gamma)
-    loss = loss_disp + cfg.feature_weight * loss_feat
+    loss_disp = sequence_loss(output._replace(init_disparity=init, disparities=iterations), target, valid, cfg.gamma,
+                              init_weight=1.0 if cfg.init_loss else 0.0)
+    loss = loss_disp + cfg.feature_weight * loss_feat + cfg.hidden_weight * loss_hidden
 
     optimizer.zero_grad(set_to_none=True)
     lr = torch.tensor(optimizer.param_groups[0]["lr"])
@@ -380,6 +538,7 @@ def train_one_step(
         "loss": loss.detach(),
         "loss_disp": loss_disp.detach(),
         "loss_feat": loss_feat.detach().float(),
+        "loss_hidden": loss_hidden.detach().float(),
         "epe": epe(final, target, valid),
         "bad_3": bad_pixel_rate(final, target, valid, 3.0),
         "grad_norm": grad_norm.detach().float(),
@@ -478,23 +637,38 @@ def _train(cfg: DistillConfig, env: DistEnv, device: torch.device, on_progress) 
     torch.manual_seed(cfg.seed)  # identical initialisation on every rank
 
     # Inputs first: a bad path fails before anything is built or written.
-    stream = CuratedShards(cfg.shards, supervision=cfg.supervision, augment=cfg.augment_config(),
-                           shuffle_buffer=cfg.shuffle_buffer, seed=cfg.seed)
+    curated = CuratedShards(cfg.shards, supervision=cfg.supervision, augment=cfg.augment_config(),
+                            shuffle_buffer=cfg.shuffle_buffer, seed=cfg.seed)
     readers = env.world_size * logical_workers(cfg.num_workers)
-    if len(stream.urls) < readers:
+    if len(curated.urls) < readers:
         raise ValueError(
-            f"{len(stream.urls)} shard(s) for {readers} readers ({env.world_size} rank(s) x "
+            f"{len(curated.urls)} shard(s) for {readers} readers ({env.world_size} rank(s) x "
             f"{logical_workers(cfg.num_workers)} worker(s)); every reader needs a shard: use fewer --num-workers"
         )
+    stream = curated
+    if cfg.synthetic:
+        synthetic = StereoFolderDataset(cfg.synthetic).stream(augment=cfg.augment_config(), seed=cfg.seed)
+        stream = MixedStream([curated, synthetic], [1 - cfg.synthetic_weight, cfg.synthetic_weight], seed=cfg.seed)
     teacher = load_feature_teacher(cfg.feature_teacher).to(device) if cfg.feature_teacher else None
 
-    student = StudentStereo(student_config(cfg.student))
-    if cfg.backbone_weights:
-        load_backbone_weights(student.features.backbone, cfg.backbone_weights)
+    if cfg.init:
+        student = init_student(cfg.init)
+        if cfg.backbone_weights:
+            raise ValueError("--backbone-weights and --init both set the backbone's weights: give one")
+    else:
+        student = StudentStereo(student_config(cfg.student))
+        if cfg.backbone_weights:
+            load_backbone_weights(student.features.backbone, cfg.backbone_weights)
+    hidden_teacher = None
+    if cfg.hidden_teacher:
+        reference = init_student(cfg.hidden_teacher)
+        hidden_teacher = HiddenTeacher(reference, kept_hidden_channels(cfg.init, reference, student)).to(device)
+    frozen = freeze_parts(student, cfg.train_only)
     projections = None
     if teacher is not None:
         projections = make_projections(dict(zip((4, 8, 16, 32), student.config.feature_channels)), teacher.channels)
-    module: nn.Module = DistillModule(student, projections).to(device).train()
+    module: nn.Module = DistillModule(student, projections).to(device)
+    set_train_mode(module, frozen)
     optimizer = make_optimizer(module, cfg)
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda step: lr_factor(step, cfg))
     amp_dtype = None
@@ -516,7 +690,7 @@ def _train(cfg: DistillConfig, env: DistEnv, device: torch.device, on_progress) 
     if env.distributed:
         # With no refinement iterations the GRU takes no part in the loss.
         module = nn.parallel.DistributedDataParallel(module, device_ids=[device.index] if device.type == "cuda" else None,
-                                                     find_unused_parameters=cfg.train_iters == 0)
+                                                     find_unused_parameters=cfg.train_iters == 0 or not cfg.init_loss)
     position = data_state or StreamState(logical_workers(cfg.num_workers))
     batches = iter(make_loader(stream.resume(data_state), cfg.batch_size, cfg.num_workers,
                                pin_memory=device.type == "cuda"))
@@ -552,7 +726,8 @@ def _train(cfg: DistillConfig, env: DistEnv, device: torch.device, on_progress) 
     val_stream = None
     for step in range(start_step, cfg.steps):
         batch = next(batches)
-        metrics = train_one_step(module, teacher, batch, optimizer, scheduler, scaler, cfg, device, amp_dtype)
+        metrics = train_one_step(module, teacher, batch, optimizer, scheduler, scaler, cfg, device, amp_dtype,
+                                 hidden_teacher)
         position.update(batch)
         for key, value in metrics.items():
             finite = torch.isfinite(value)
@@ -578,6 +753,7 @@ def _train(cfg: DistillConfig, env: DistEnv, device: torch.device, on_progress) 
                                            augment=AugmentConfig.off(crop=None), shuffle_buffer=0, seed=cfg.seed)
             val = evaluate(_unwrap(module).student, validation_batches(val_stream), device, cfg.train_iters,
                            cfg.val_samples)
+            set_train_mode(_unwrap(module), frozen)  # evaluate() put every part back in train mode
             record = {**(record or {"step": done}), **val}
         if record is not None and env.is_main:
             logger.log(record)

@@ -1,4 +1,11 @@
-"""The feature teacher of distillation: a frozen local Depth Anything V2 giving features at the student's strides."""
+"""The feature teacher of distillation: a frozen stereo model (or Depth Anything V2) giving features at the student's strides.
+
+``torch:CKPT`` — a stereo network in the student checkpoint format (config +
+weights; e.g. the heavy reference of ``sde train recipe``): its own feature
+pyramid is the target, as the method distils the stereo teacher's features.
+``hf:DIR`` — Depth Anything V2's neck (the fallback when no stereo teacher in a
+loadable form is at hand).
+"""
 
 from __future__ import annotations
 
@@ -56,10 +63,50 @@ class FeatureTeacher(nn.Module):
         return dict(zip(self.strides, feats))
 
 
-def load_feature_teacher(spec: str) -> FeatureTeacher:
-    """``hf:DIR`` -> :class:`FeatureTeacher`; DIR is a local transformers folder, never downloaded."""
+class StereoFeatureTeacher(nn.Module):
+    """A frozen stereo network's own feature pyramid (a student-format checkpoint).
+
+    Input (N, 3, H, W) 0–255 RGB with H, W multiples of 32 (both eyes stacked, as the
+    student's features are); output ``{stride: (N, C_stride, H / stride, W / stride)}``
+    for strides 4, 8, 16, 32, normalised inside as the network was trained.
+    """
+
+    def __init__(self, model: nn.Module) -> None:
+        super().__init__()
+        self.model = model.eval().requires_grad_(False)
+        self.strides = (4, 8, 16, 32)
+        self.channels = dict(zip(self.strides, (int(c) for c in model.config.feature_channels)))
+
+    def train(self, mode: bool = True) -> "StereoFeatureTeacher":
+        return super().train(False)
+
+    @torch.no_grad()
+    def forward(self, images: torch.Tensor) -> dict[int, torch.Tensor]:
+        h, w = images.shape[-2:]
+        if h % 32 or w % 32:
+            raise ValueError(f"teacher input must be padded to multiples of 32, got {h}x{w}")
+        feats = self.model.features((images - self.model.mean) / self.model.std)
+        return dict(zip(self.strides, feats))
+
+
+def load_feature_teacher(spec: str) -> FeatureTeacher | StereoFeatureTeacher:
+    """``torch:CKPT`` -> :class:`StereoFeatureTeacher`; ``hf:DIR`` -> :class:`FeatureTeacher`
+    (DIR is a local transformers folder, never downloaded)."""
+    if spec.startswith("torch:") and len(spec) > 6:
+        from stereo_data_engine.student.checkpoint import CheckpointError, load_student
+
+        path = Path(spec[6:]).expanduser()
+        if not path.is_dir():
+            raise FileNotFoundError(f"feature teacher {path}: not a student checkpoint folder")
+        try:
+            return StereoFeatureTeacher(load_student(path))
+        except CheckpointError as err:
+            raise ValueError(f"feature teacher: {err}") from None
     if not spec.startswith("hf:") or len(spec) == 3:
-        raise ValueError(f"--feature-teacher must be hf:DIR (a local Depth Anything V2 folder), got {spec!r}")
+        raise ValueError(
+            f"--feature-teacher must be torch:CKPT (a stereo checkpoint folder) or hf:DIR (a local Depth Anything V2 "
+            f"folder), got {spec!r}"
+        )
     path = Path(spec[3:]).expanduser()
     if not path.is_dir():
         raise FileNotFoundError(f"feature teacher folder {path} does not exist")

@@ -50,9 +50,12 @@ def _masked_mean(values: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
 
 
 def sequence_loss(
-    output: DisparityOutput, target: torch.Tensor, valid: torch.Tensor, gamma: float = 0.9
+    output: DisparityOutput, target: torch.Tensor, valid: torch.Tensor, gamma: float = 0.9, init_weight: float = 1.0
 ) -> torch.Tensor:
     """Masked smooth-L1 on the initial disparity + ``Σ_k γ^(K−k)`` masked L1 on each iteration.
+
+    ``init_weight`` scales the initial-disparity term (0: left out, as in the
+    method's pruning retrain, where only the refiner learns).
 
     ``L = smoothL1(d_0, t) + Σ_{k=1..K} γ^(K−k) · L1(d_k, t)`` with ``K = len(output.disparities)``:
     the last iteration has weight 1 and earlier ones decay geometrically
@@ -74,8 +77,10 @@ def sequence_loss(
         raise ValueError(f"gamma must be in (0, 1], got {gamma}")
     init = output.init_disparity
     _check(init, target, valid)
+    if init_weight < 0:
+        raise ValueError(f"init_weight must be >= 0, got {init_weight}")
     safe_target = torch.where(valid, target, torch.zeros_like(target))
-    loss = _masked_mean(F.smooth_l1_loss(init, safe_target, reduction="none", beta=1.0), valid)
+    loss = init_weight * _masked_mean(F.smooth_l1_loss(init, safe_target, reduction="none", beta=1.0), valid)
     iterations = list(output.disparities)
     k_total = len(iterations)
     for k, disparity in enumerate(iterations, start=1):
@@ -102,17 +107,47 @@ def make_projections(student_channels: Mapping[int, int], teacher_channels: Mapp
     )
 
 
+def squared_norm_loss(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """``‖pred − target‖²`` per pixel (the squared L2 norm over channels), averaged over
+    the batch and the pixels: the method's ``‖x̄ − x‖²`` with pixels weighed the way
+    the disparity terms weigh them (a mean), channels summed as the norm says.
+
+    Equals ``C × MSE`` (``C`` channels). Args: (N, C, ...) tensors of equal shape.
+    Returns a float32 scalar.
+    """
+    if pred.shape != target.shape:
+        raise ValueError(f"prediction {tuple(pred.shape)} and target {tuple(target.shape)} must agree")
+    return (pred.float() - target.detach().float()).pow(2).sum(1).mean()
+
+
+def hidden_state_loss(states: Sequence[torch.Tensor], teacher_states: Sequence[torch.Tensor]) -> torch.Tensor:
+    """``Σ_k ‖h_k − h̄_k‖²`` over the refinement steps (:func:`squared_norm_loss` each):
+    the pruning retrain's term matching the unpruned refiner's hidden states.
+
+    Args:
+        states: K tensors (B, C, h, w), the student's hidden state after each step.
+        teacher_states: K tensors of the same shapes (the kept channels), no gradient.
+    """
+    if len(states) != len(teacher_states):
+        raise ValueError(f"{len(states)} hidden states against {len(teacher_states)} of the teacher")
+    if not states:
+        raise ValueError("no hidden state to match (no refinement iteration)")
+    return torch.stack([squared_norm_loss(h, t) for h, t in zip(states, teacher_states)]).sum()
+
+
 def feature_distillation_loss(
     student_feats: Mapping[int, torch.Tensor],
     teacher_feats: Mapping[int, torch.Tensor],
     projections: Mapping[str, nn.Module],
 ) -> torch.Tensor:
-    """Mean over the teacher's strides of ``MSE(proj_s(student_s), resize(teacher_s))``.
+    """``Σ_strides ‖proj_s(student_s) − resize(teacher_s)‖²`` (:func:`squared_norm_loss`).
 
-    Both eyes are in every tensor (left images first, then right: 2B entries),
-    as :class:`stereo_data_engine.student.model.StereoOutput.features` gives them. The teacher map is
-    resized bilinearly to the student's resolution when the two differ; each
-    MSE is a mean over all elements (batch, channels, pixels).
+    The method's feature term, summed over the teacher's strides (weight it with
+    λ = 0.1). Both eyes are in every tensor (left images first, then right: 2B
+    entries), as :class:`stereo_data_engine.student.model.StereoOutput.features`
+    gives them. The teacher map is resized bilinearly to the student's resolution
+    when the two differ; each stride's term is the squared channel norm averaged
+    over the 2B images and their pixels.
 
     Args:
         student_feats: stride -> (2B, C_s, h_s, w_s).
@@ -136,8 +171,8 @@ def feature_distillation_loss(
             )
         if teacher.shape[-2:] != student.shape[-2:]:
             teacher = F.interpolate(teacher, size=student.shape[-2:], mode="bilinear", align_corners=False)
-        terms.append(F.mse_loss(student.float(), teacher.detach().float()))
-    return torch.stack(terms).mean()
+        terms.append(squared_norm_loss(student, teacher))
+    return torch.stack(terms).sum()
 
 
 def epe(pred: torch.Tensor, target: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:

@@ -41,7 +41,11 @@ How (:func:`prune_refiner`):
    from it and the pruned weights are loaded *strictly* into it. A pruned model is
    therefore an ordinary checkpoint (config + safetensors).
 
-Retraining (:func:`retrain_refiner`) trains only the refiner:
+Retraining: the full retrain is ``sde train distill --init PRUNED --train-only refiner
+--hidden-teacher REFERENCE --no-init-loss`` (the real trainer: schedule, checkpoints,
+resume, AMP, augmentation, DDP; ``sde train recipe`` runs it as its fine-tune stage).
+:func:`retrain_refiner` is the short in-process version ``sde train prune`` runs
+with ``--retrain-steps``; both minimise
 ``L = Σ_k γ^(K−k) ‖d_k − d̄‖₁ + λ Σ_k ‖h̄_k[kept] − h_k‖²`` (the initial disparity
 excluded), where h_k is the hidden state after step k and h̄_k the unpruned
 refiner's. Widths differ, so h̄_k is projected by selecting the kept hidden
@@ -61,12 +65,13 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import torch
-import torch.nn.functional as F
 from torch import nn
 
 from stereo_data_engine.student.checkpoint import save_student
 from stereo_data_engine.student.config import RefinerConfig
 from stereo_data_engine.student.model import StudentStereo
+
+from .losses import hidden_state_loss
 
 # Width field of RefinerConfig -> the convolutions whose *output* channels it counts.
 WIDTH_ROOTS: dict[str, tuple[str, ...]] = {
@@ -458,7 +463,8 @@ class RetrainResult:
 
 def retrain_loss(model: StudentStereo, reference: StudentStereo, batch: Batch, kept_hidden: torch.Tensor, *,
                  gamma: float = 0.9, lam: float = 0.1, iters: int | None = None) -> torch.Tensor:
-    """``Σ_k γ^(K−k) ‖d_k − d̄‖₁ + λ Σ_k mean((h̄_k[:, kept] − h_k)²)`` for one batch.
+    """``Σ_k γ^(K−k) ‖d_k − d̄‖₁ + λ Σ_k ‖h̄_k[:, kept] − h_k‖²`` for one batch (squared norms
+    over channels, averaged over pixels: :func:`train.losses.hidden_state_loss`).
 
     ``d_k`` (B, 1, H, W) are ``model``'s refinement outputs, ``h_k`` (B, hidden', H/4, W/4)
     its hidden states; ``h̄_k`` (B, hidden, H/4, W/4) the reference's, without gradient.
@@ -477,7 +483,7 @@ def retrain_loss(model: StudentStereo, reference: StudentStereo, batch: Batch, k
     if len(states.states) != len(ref_states.states):
         raise RuntimeError("the model and the reference ran a different number of refinement steps")
     loss = iteration_loss(out.disparities, batch["disparity"], batch["valid"], gamma)
-    feature = sum(F.mse_loss(h, h_ref[:, kept_hidden]) for h, h_ref in zip(states.states, ref_states.states))
+    feature = hidden_state_loss(states.states, [h_ref[:, kept_hidden] for h_ref in ref_states.states])
     return loss + lam * feature
 
 

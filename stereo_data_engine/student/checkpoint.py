@@ -55,7 +55,9 @@ def load_config(path: str | Path) -> StudentConfig:
 
 
 def load_student(path: str | Path, map_location: str | torch.device = "cpu") -> StudentStereo:
-    """Rebuild the model from ``config.json`` and load its weights (strict)."""
+    """Rebuild the model from ``config.json`` and load its weights (strict): a
+    :class:`CheckpointError` lists every missing, unexpected and mis-shaped tensor
+    with its shape (the first ten of each)."""
     from safetensors.torch import load_file  # optional extra: imported where a checkpoint is read
 
     path = Path(path)
@@ -66,8 +68,8 @@ def load_student(path: str | Path, map_location: str | torch.device = "cpu") -> 
     state = load_file(str(weights))  # on the CPU; moved with the model below
     model = StudentStereo(config)
     expected = model.state_dict()
-    missing = sorted(set(expected) - set(state))
-    unexpected = sorted(set(state) - set(expected))
+    missing = sorted(f"{k} {tuple(expected[k].shape)}" for k in set(expected) - set(state))
+    unexpected = sorted(f"{k} {tuple(state[k].shape)}" for k in set(state) - set(expected))
     wrong = sorted(f"{k}: file {tuple(state[k].shape)} vs config {tuple(v.shape)}"
                    for k, v in expected.items() if k in state and state[k].shape != v.shape)
     if missing or unexpected or wrong:

@@ -1,0 +1,144 @@
+"""``distill --init``: strict start from a checkpoint's weights, frozen parts, the pruning retrain through the trainer."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import torch
+from safetensors.torch import load_file, save_file
+from typer.testing import CliRunner
+
+from cli.train_cmd import train_app
+from stereo_data_engine.student.checkpoint import WEIGHTS_FILE, load_student
+from train.distill import PARTS, DistillConfig, init_student, train
+from train_shards import plane_samples, write_shards
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+@pytest.fixture(scope="module")
+def shards(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("shards")
+    write_shards(out, plane_samples(4, 48, 64, 6), per_shard=2)
+    return out
+
+
+@pytest.fixture(scope="module")
+def trained(shards, tmp_path_factory) -> Path:
+    """A tiny student after a few steps (its BatchNorm statistics moved too)."""
+    run = tmp_path_factory.mktemp("a")
+    train(_cfg(shards, run, steps=3))
+    return run / "student"
+
+
+def _cfg(shards: Path, out: Path, **kw) -> DistillConfig:
+    base = dict(shards=str(shards), out=str(out), student="tiny", steps=2, batch_size=2, crop=(48, 64), num_workers=0,
+                shuffle_buffer=0, warmup_steps=0, lr=1e-3, log_every=1, ckpt_every=100, device="cpu")
+    base.update(kw)
+    return DistillConfig(**base)
+
+
+def _part(name: str) -> str:
+    top = name.split(".")[0]
+    return next(p for p, modules in PARTS.items() if top in modules)
+
+
+def test_init_loads_config_and_weights_bit_for_bit(trained):
+    reference = load_student(trained)
+    model = init_student(trained)
+    assert model.config == reference.config
+    a, b = reference.state_dict(), model.state_dict()
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    # Not a fresh initialisation that happens to share the config.
+    fresh = type(reference)(reference.config).state_dict()
+    assert any(not torch.equal(a[k], fresh[k]) for k in a if a[k].is_floating_point())
+
+
+def test_train_only_refiner_keeps_every_other_tensor_bit_for_bit(shards, trained, tmp_path):
+    summary = train(_cfg(shards, tmp_path / "b", student="default", init=str(trained), train_only=("refiner",),
+                         steps=3, augment=True))
+    before, after = load_student(trained).state_dict(), load_student(summary["student"]).state_dict()
+    assert before.keys() == after.keys()
+    changed = {k for k in before if not torch.equal(before[k], after[k])}
+    # Frozen parts: weights and BatchNorm buffers identical; the refiner learned.
+    assert changed and {_part(k) for k in changed} == {"refiner"}, sorted(changed)[:5]
+    assert any(k.startswith("update.gru") for k in changed)
+    run = json.loads((tmp_path / "b" / "run.json").read_text())
+    assert run["init"] == str(trained) and run["train_only"] == ["refiner"]
+
+
+def test_init_mismatch_lists_the_offending_tensors(trained, tmp_path):
+    broken = tmp_path / "broken"
+    broken.mkdir()
+    (broken / "config.json").write_text((trained / "config.json").read_text())
+    state = load_file(str(trained / WEIGHTS_FILE))
+    del state["update.gru.convz.weight"]
+    state["classifier.weight"] = torch.zeros(1, 2, 3, 3, 3)
+    state["extra.weight"] = torch.zeros(4)
+    save_file(state, str(broken / WEIGHTS_FILE))
+    with pytest.raises(ValueError) as err:
+        init_student(broken)
+    message = str(err.value)
+    assert "--init" in message and "update.gru.convz.weight (16, 32, 3, 3)" in message
+    assert "classifier.weight: file (1, 2, 3, 3, 3) vs config (1, 8, 3, 3, 3)" in message
+    assert "extra.weight (4,)" in message
+
+
+def test_init_options_are_validated(shards, trained, tmp_path):
+    with pytest.raises(ValueError, match="give init or student, not both"):
+        _cfg(shards, tmp_path / "r", init=str(trained))  # student="tiny" from _cfg
+    with pytest.raises(ValueError, match="unknown part"):
+        _cfg(shards, tmp_path / "r", student="default", init=str(trained), train_only=("gru",))
+    with pytest.raises(ValueError, match="hidden_teacher needs init"):
+        _cfg(shards, tmp_path / "r", hidden_teacher=str(trained))
+    with pytest.raises(FileNotFoundError, match="not a checkpoint folder"):
+        train(_cfg(shards, tmp_path / "r", student="default", init=str(tmp_path / "missing")))
+    assert not (tmp_path / "r").exists()  # nothing written before the inputs are checked
+
+
+def test_pruning_retrain_through_the_trainer(shards, trained, tmp_path):
+    """prune -> distill --init PRUNED --train-only refiner --hidden-teacher REF --no-init-loss:
+    the method's retrain loss (iterations + 0.1 x hidden states), with checkpoints and resume."""
+    pytest.importorskip("torch_pruning")
+    from train.prune import prune_refiner, save_pruned
+    from train.search import take_batches
+    from train.loader import AugmentConfig, CuratedShards, make_loader
+
+    reference = load_student(trained)
+    stream = CuratedShards(str(shards), augment=AugmentConfig.off(crop=(48, 64)), shuffle_buffer=0)
+    result = prune_refiner(reference, take_batches(make_loader(stream, 2), 2), ratio=0.5, round_to=4)
+    pruned = save_pruned(result, tmp_path / "pruned")
+    assert result.widths_after["hidden"] < result.widths_before["hidden"]
+
+    kw = dict(student="default", init=str(pruned), train_only=("refiner",), hidden_teacher=str(trained),
+              init_loss=False, steps=4, ckpt_every=2)
+    summary = train(_cfg(shards, tmp_path / "ft", **kw))
+    records = [json.loads(line) for line in (tmp_path / "ft" / "metrics.jsonl").read_text().splitlines()]
+    assert all(r["loss_hidden"] > 0 for r in records)
+    assert all(r["loss"] == pytest.approx(r["loss_disp"] + 0.1 * r["loss_hidden"], rel=1e-5) for r in records)
+    tuned = load_student(summary["student"])
+    assert tuned.config == result.model.config  # the pruned widths stay
+    before, after = load_student(pruned).state_dict(), tuned.state_dict()
+    assert {_part(k) for k in before if not torch.equal(before[k], after[k])} == {"refiner"}
+    # Resuming the finished run is a no-op with the same options.
+    assert train(_cfg(shards, tmp_path / "ft", **kw))["step"] == 4
+
+
+def test_cli_init_and_train_only(shards, trained, tmp_path):
+    args = ["distill", "--shards", str(shards), "--out", str(tmp_path / "run"), "--init", str(trained),
+            "--train-only", "refiner", "--train-only", "cost_filter", "--steps", "1", "--batch-size", "1",
+            "--crop", "48", "64", "--device", "cpu", "--num-workers", "0", "--warmup-steps", "0", "--gamma", "0.8"]
+    result = CliRunner().invoke(train_app, args)
+    assert result.exit_code == 0, result.output
+    run = json.loads((tmp_path / "run" / "run.json").read_text())
+    assert run["train_only"] == ["refiner", "cost_filter"] and run["gamma"] == 0.8 and run["feature_weight"] == 0.1
+    bad = CliRunner().invoke(train_app, args[:-2] + ["--train-only", "head", "--out", str(tmp_path / "r2")])
+    assert bad.exit_code == 2 and "unknown part" in bad.output
