@@ -89,12 +89,12 @@ def encode_disparity(disparity: np.ndarray, disp_scale: float = DEFAULT_DISP_SCA
     """
     if disparity.ndim != 2:
         raise ValueError(f"disparity must be (H, W), got shape {disparity.shape}")
-    d = np.asarray(disparity, dtype=np.float64)
-    code = np.rint(d * disp_scale)
-    ok = np.isfinite(code) & (code >= 1) & (code <= 65535)
-    out = np.zeros(d.shape, dtype=np.uint16)
-    out[ok] = code[ok].astype(np.uint16)
-    return out
+    code = np.multiply(disparity, disp_scale, dtype=np.float64)  # float64: the rounding of any scale is exact
+    np.rint(code, out=code)
+    with np.errstate(invalid="ignore"):  # NaN compares False: no label
+        ok = (code >= 1) & (code <= 65535)
+    code[~ok] = 0  # NaN, <= 0 and beyond 16 bits (inf included)
+    return code.astype(np.uint16)
 
 
 def decode_disparity(code: np.ndarray, disp_scale: float = DEFAULT_DISP_SCALE) -> np.ndarray:

@@ -62,6 +62,31 @@ def worker_device(device: str, worker_index: int, gpus: int) -> str:
     return device
 
 
+# glibc malloc: arrays above the mmap threshold (128 KiB .. 32 MiB, adaptive)
+# are mapped and unmapped per allocation, and freed heap tops are trimmed, so
+# each frame's full-size temporaries page-fault afresh: ~12-16 ms of system
+# CPU per 540x960 frame. Keeping them in the heap removes that; the memory
+# kept is bounded by the trim threshold per arena (measured in bench_curate).
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
+MALLOC_MMAP_THRESHOLD = 64 << 20
+MALLOC_TRIM_THRESHOLD = 256 << 20
+
+
+def tune_malloc() -> bool:
+    """Keep per-frame arrays in the heap (glibc only; a no-op elsewhere).
+    Returns whether the allocator took the settings."""
+    if not sys.platform.startswith("linux"):
+        return False
+    import ctypes
+
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+        return bool(libc.mallopt(_M_MMAP_THRESHOLD, MALLOC_MMAP_THRESHOLD)) and bool(
+            libc.mallopt(_M_TRIM_THRESHOLD, MALLOC_TRIM_THRESHOLD))
+    except (OSError, AttributeError):  # not glibc (musl has no mallopt)
+        return False
+
+
 def _set_threads(threads: int) -> None:
     import cv2
 
@@ -118,6 +143,7 @@ class UnitRunner:
     def __init__(self, cfg: CurateConfig, out: str, threads: int, worker_index: int = 0,
                  gpus: int = 0, staging_root: str | None = None):
         _set_threads(threads)
+        tune_malloc()
         self.cfg = cfg
         self.store = OutputStore(out)
         self.device = worker_device(cfg.device, worker_index, gpus)
