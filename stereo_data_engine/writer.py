@@ -93,13 +93,26 @@ def encode_image(image_rgb: np.ndarray, fmt: str, jpeg_quality: int = 95) -> byt
     return buf.tobytes()
 
 
+# zlib level 1, run-length strategy and ONE fixed row filter: libpng's
+# default tries all five filters on every row, which costs more than the
+# compression itself. Measured at 540x960 (benchmarks/bench_curate.py,
+# README "Engine CPU per frame"): SGBM disp.png 12.3 -> 7.8 ms for +15%
+# bytes with Sub (the left neighbour predicts a disparity well; None doubles
+# the size), mask.png 3.5 -> 1.4 ms for +5% bytes with None (flags are runs
+# of equal bytes already). The pixels stored are the same.
+_PNG_PARAMS = {
+    2: [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE,
+        cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_SUB],
+    1: [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE,
+        cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_NONE],
+}
+
+
 def encode_png(array: np.ndarray) -> bytes:
     """uint8 or uint16 (H, W) → single-channel PNG bytes."""
     if array.ndim != 2 or array.dtype not in (np.uint8, np.uint16):
         raise ValueError(f"expected uint8/uint16 (H, W), got {array.dtype} {array.shape}")
-    # Level 1 + run-length strategy: half the time of the default level 3 on
-    # 16-bit disparity for 3% more bytes (measured at 540x960).
-    ok, buf = cv2.imencode(".png", array, [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE])
+    ok, buf = cv2.imencode(".png", array, _PNG_PARAMS[array.dtype.itemsize])
     if not ok:
         raise RuntimeError("OpenCV failed to encode a PNG")
     return buf.tobytes()
