@@ -74,19 +74,26 @@ def _tiny_depth_anything(path: Path, levels: int = 4) -> Path:
 
 
 # --- learning ---------------------------------------------------------------------------
-def test_tiny_student_overfits_a_handful_of_curated_samples(shards, tmp_path):
-    """Two dozen steps: the train-batch EPE and the eval-mode EPE on the same samples
-    both fall to at most half the EPE of the initial model."""
-    cfg = _cfg(shards / "shard-{000000..000001}.tar", tmp_path / "run", steps=24, lr=2e-3, warmup_steps=0,
-               augment=False, ckpt_every=24, val_shards=str(shards / "shard-{000000..000001}.tar"), val_every=24)
+def test_tiny_student_overfits_a_handful_of_curated_samples(tmp_path):
+    """Planes at 2, 10, 4 and 8 px: no constant map fits them, so a network that
+    ignores its images cannot pass. After a few dozen steps the EPE on
+    the training batches is under half that of the best constant prediction and
+    under half the initial model's; in eval mode, under half the initial model's."""
+    write_shards(tmp_path / "varied", plane_samples(4, 48, 64, [2, 10, 4, 8], image_format="jpg"), per_shard=2)
+    data = str(tmp_path / "varied")
+    cfg = _cfg(data, tmp_path / "run", steps=40, lr=2e-3, warmup_steps=0, augment=False, spatial=False,
+               ckpt_every=40, val_shards=data, val_every=40)
     summary = train(cfg)
     records = _metrics(tmp_path / "run")
-    assert [r["step"] for r in records] == list(range(1, 25))
+    assert [r["step"] for r in records] == list(range(1, 41))
     first = records[0]["epe"]  # measured on the forward pass before the first update
-    final_train = sum(r["epe"] for r in records[-5:]) / 5
-    assert final_train <= 0.5 * first, (first, final_train)
-    assert records[-1]["val_epe"] <= 0.5 * first and records[-1]["val_pixels"] > 0
-    assert summary["step"] == 24 and (tmp_path / "run" / "student" / "model.safetensors").is_file()
+    # Best constant: the median of the labels' pixels (equal counts per plane -> between 4 and 8: EPE 3 px).
+    constant = 3.0
+    final_train = sum(r["epe"] for r in records[-5:]) / 5  # pooled over both samples of each batch
+    assert final_train <= 0.5 * constant and final_train <= 0.5 * first, (first, final_train)
+    assert records[-1]["val_epe"] <= 0.5 * first, (first, records[-1])  # eval mode (BatchNorm running statistics)
+    assert records[-1]["val_pixels"] > 0
+    assert summary["step"] == 40 and (tmp_path / "run" / "student" / "model.safetensors").is_file()
     assert load_student(summary["student"]).config == load_student(summary["checkpoint"]).config
 
 

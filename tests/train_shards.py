@@ -116,12 +116,13 @@ def shifted_pair(h: int, w: int, disparity: np.ndarray | int, seed: int = 0) -> 
     return left, right, label
 
 
-def plane_samples(n: int, h: int, w: int, disparity: int, source: str = "plane", **kw) -> list[Sample]:
-    """``n`` textured fronto-parallel planes at ``disparity`` px, every labelled pixel
-    teacher-valid, normal- and LR-consistent."""
+def plane_samples(n: int, h: int, w: int, disparity, source: str = "plane", **kw) -> list[Sample]:
+    """``n`` textured fronto-parallel planes at ``disparity`` px (an int, or one int per
+    sample, cycled), every labelled pixel teacher-valid, normal- and LR-consistent."""
     out = []
+    per_sample = list(disparity) if isinstance(disparity, (list, tuple)) else [disparity]
     for i in range(n):
-        left, right, label = shifted_pair(h, w, disparity, seed=100 + i)
+        left, right, label = shifted_pair(h, w, per_sample[i % len(per_sample)], seed=100 + i)
         flags = np.where(np.isfinite(label), ALL_GOOD, 0).astype(np.uint8)
         out.append(curated_sample(source, i, left, right, label, flags, **kw))
     return out

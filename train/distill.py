@@ -140,7 +140,9 @@ class DistillConfig:
     """Everything a distillation run depends on (``sde train distill`` maps its options here).
 
     Data: ``shards`` (brace pattern, glob, directory or URLs), ``crop`` (H, W),
-    ``augment`` (photometric on/off), ``asymmetric_prob``, ``vflip_prob``,
+    ``augment`` (photometric on/off), ``spatial`` (the method's scale, stretch,
+    right-view vertical jitter and occlusion erasing; ``scale_log2`` the scale
+    range, see :class:`train.augment.AugmentConfig`), ``asymmetric_prob``, ``vflip_prob``,
     ``supervision``, ``shuffle_buffer``, ``num_workers`` (DataLoader workers per rank).
     Model: ``student`` (``tiny``, ``default``, a config JSON or a checkpoint folder
     whose config is used), ``backbone_weights`` (local timm weights),
@@ -182,6 +184,8 @@ class DistillConfig:
     batch_size: int = 8
     crop: tuple[int, int] = DEFAULT_CROP
     augment: bool = True
+    spatial: bool = True
+    scale_log2: tuple[float, float] = (-0.2, 0.4)
     asymmetric_prob: float = 0.2
     vflip_prob: float = 0.0
     supervision: SupervisionConfig = field(default_factory=SupervisionConfig)
@@ -212,6 +216,7 @@ class DistillConfig:
 
     def __post_init__(self) -> None:
         self.crop = tuple(int(c) for c in self.crop)
+        self.scale_log2 = tuple(float(v) for v in self.scale_log2)
         self.train_only = tuple(self.train_only)
         if isinstance(self.supervision, dict):
             self.supervision = SupervisionConfig(**self.supervision)
@@ -257,7 +262,7 @@ class DistillConfig:
 
     def augment_config(self) -> AugmentConfig:
         return AugmentConfig(crop=self.crop, photometric=self.augment, asymmetric_prob=self.asymmetric_prob,
-                             vflip_prob=self.vflip_prob)
+                             vflip_prob=self.vflip_prob, spatial=self.spatial, scale_log2=tuple(self.scale_log2))
 
     def to_dict(self) -> dict:
         """JSON-ready (tuples as lists)."""
@@ -274,11 +279,12 @@ class DistillConfig:
 
 # --- model ------------------------------------------------------------------------------
 def student_config(spec: str) -> StudentConfig:
-    """``tiny`` | ``default`` | path to a config JSON | checkpoint folder (its config.json)."""
-    if spec == "tiny":
-        return StudentConfig.tiny()
-    if spec == "default":
-        return StudentConfig.default()
+    """``tiny`` | ``default`` | ``heavy`` | ``tiny-heavy`` | path to a config JSON |
+    checkpoint folder (its config.json)."""
+    named = {"tiny": StudentConfig.tiny, "default": StudentConfig.default, "heavy": StudentConfig.heavy,
+             "tiny-heavy": StudentConfig.tiny_heavy}
+    if spec in named:
+        return named[spec]()
     path = Path(spec).expanduser()
     if path.is_dir():
         return load_config(path)
@@ -287,7 +293,9 @@ def student_config(spec: str) -> StudentConfig:
             return StudentConfig.from_json(path.read_text())
         except ValueError as err:
             raise ValueError(f"{path}: {err}") from None
-    raise FileNotFoundError(f"student config {spec!r}: expected tiny, default, a config JSON or a checkpoint folder")
+    raise FileNotFoundError(
+        f"student config {spec!r}: expected tiny, default, heavy, tiny-heavy, a config JSON or a checkpoint folder"
+    )
 
 
 def init_student(path: str | Path) -> StudentStereo:

@@ -135,6 +135,25 @@ def _default_filter() -> tuple[BlockSpec, ...]:
     )
 
 
+def _heavy_filter(volume: int, widths: tuple[int, int, int], disp_kernel: int, layers: int, heads: int,
+                  ffn_ratio: int) -> tuple[BlockSpec, ...]:
+    """The teacher-like heavy cost filter of the method (§2, §3.2): axial-planar
+    convolutions with a long disparity kernel, residual 3D blocks and a disparity
+    transformer at 1/16, as an hourglass 1/4 -> 1/16 -> 1/4 of 8 blocks + the transformer."""
+    a, b, c = widths
+    return (
+        BlockSpec("apc", volume, a, disp_kernel=disp_kernel),  # stem at 1/4
+        BlockSpec("apc", a, b, "down", disp_kernel=disp_kernel),  # 1/8
+        BlockSpec("res3d", b, b),
+        BlockSpec("apc", b, c, "down", disp_kernel=disp_kernel),  # 1/16
+        BlockSpec("disp_transformer", c, c, layers=layers, heads=heads, ffn_ratio=ffn_ratio),
+        BlockSpec("apc", c, b, "up", disp_kernel=disp_kernel),  # 1/8, + skip
+        BlockSpec("res3d", b, b),
+        BlockSpec("apc", b, a, "up", disp_kernel=disp_kernel),  # 1/4, + skip
+        BlockSpec("res3d", a, a),
+    )
+
+
 @dataclass(frozen=True)
 class StudentConfig:
     """The whole student. Images enter as 0–255 RGB; ``mean``/``std`` (0–255 units)
@@ -192,6 +211,18 @@ class StudentConfig:
         Its searched cost-filter blocks are not published; this hourglass is ours
         (10.7M parameters in all, against the release's 14.6M)."""
         return StudentConfig()
+
+    @staticmethod
+    def heavy() -> "StudentConfig":
+        """The search reference: the default student with a heavy, teacher-like cost
+        filter (APC with Kd = 17, residual 3D blocks, a 4-layer disparity transformer;
+        widths 32/64/128) that the blockwise search cuts down to a time budget."""
+        return dataclasses.replace(StudentConfig(), cost_filter=_heavy_filter(32, (32, 64, 128), 17, 4, 4, 4))
+
+    @staticmethod
+    def tiny_heavy() -> "StudentConfig":
+        """:meth:`tiny` with a heavy filter of the same structure as :meth:`heavy` (CPU tests)."""
+        return dataclasses.replace(StudentConfig.tiny(), cost_filter=_heavy_filter(12, (16, 24, 32), 9, 2, 2, 4))
 
     @staticmethod
     def tiny() -> "StudentConfig":
