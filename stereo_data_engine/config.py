@@ -62,6 +62,9 @@ class CurateConfig:
     jpeg_quality: int = 95
     disp_scale: float = DEFAULT_DISP_SCALE
     samples_per_shard: int = 1000
+    # Frames rejected after the models go to rejected-XXXXXX.tar (same members
+    # as kept samples) so that `sde refilter` can re-decide them.
+    keep_rejected: bool = False
     # execution (not part of the fingerprint)
     workers: int = 1
     batch_size: int = 4

@@ -1,4 +1,4 @@
-"""``OUT/index.json``: every shard with its samples, bytes and sha256, plus the run's options and backends."""
+"""``OUT/index.json``: every shard with its samples, bytes and sha256 (and its rejected tar), plus the run's options and backends."""
 
 from __future__ import annotations
 
@@ -25,6 +25,8 @@ def _index_entry(unit_id: int, stats: dict) -> dict:
         "bytes": stats["bytes"],
         "sha256": stats["sha256"],
     }
+    if "rejected_tar" in stats:  # --keep-rejected: the frames rejected after the models
+        entry.update({k: stats[k] for k in ("rejected_tar", "rejected_samples", "rejected_bytes", "rejected_sha256")})
     if stats.get("failed"):
         entry["failed"] = True
     return entry
@@ -46,6 +48,8 @@ def build_index(plan: WorkPlan, cfg: CurateConfig, results: dict[int, dict]) -> 
         "num_frames": sum(s["frames_total"] for s in shards),
         "shards": shards,
     }
+    if any("rejected_tar" in s for s in shards):
+        index["num_rejected_samples"] = sum(s.get("rejected_samples", 0) for s in shards)
     failed = [s["shard_id"] for s in shards if s.get("failed")]
     if failed:
         index["failed_shards"] = failed

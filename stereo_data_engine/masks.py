@@ -43,6 +43,10 @@ __all__ = [
     "decide_keep",
     "reason_token",
     "label_disparity",
+    "normal_agreement",
+    "PlaneCodes",
+    "PLANE_MEMBERS",
+    "masks_from_stored",
     "REASON_ALL_SKY",
     "REASON_TOO_MUCH_SKY",
     "REASON_LOW_VALID",
@@ -465,21 +469,17 @@ def compute_masks(
         else:
             known = _check_mask("mono_known", mono_known, shape).copy()
         skipped = False
-        agree = angle < threshold_deg  # NaN < x is False
+        deviation = residual = None
         if plane_deviation_px is not None:
-            if not (np.isfinite(tolerance_px) and tolerance_px >= 0):
-                raise ValueError(f"tolerance_px must be a finite number >= 0, got {tolerance_px}")
             deviation = _check_float_map("plane_deviation_px", plane_deviation_px)
             if deviation.shape != shape:
                 raise ValueError(f"plane_deviation_px must have shape {shape}, got {deviation.shape}")
-            agree |= deviation < tolerance_px
         if plane_residual_px is not None:
-            if not max_residual_px > 0:
-                raise ValueError(f"max_residual_px must be > 0, got {max_residual_px}")
             residual = _check_float_map("plane_residual_px", plane_residual_px)
             if residual.shape != shape:
                 raise ValueError(f"plane_residual_px must have shape {shape}, got {residual.shape}")
-            agree &= residual < max_residual_px
+        agree = normal_agreement(angle, deviation, residual, threshold_deg=threshold_deg,
+                                 tolerance_px=tolerance_px, max_residual_px=max_residual_px)
         consistent = agree & ~sky & teacher_valid
     return FrameMasks(
         teacher_valid=teacher_valid,
@@ -490,6 +490,153 @@ def compute_masks(
         normal_check_skipped=skipped,
         lr_checked=lr_checked,
         sky_undecided=undecided,
+    )
+
+
+def normal_agreement(
+    angle_deg: np.ndarray,
+    deviation_px: np.ndarray | None,
+    residual_px: np.ndarray | None,
+    *,
+    threshold_deg: float,
+    tolerance_px: float = 0.0,
+    max_residual_px: float = float("inf"),
+) -> np.ndarray:
+    """The per-pixel rule of the normal check, ``bool (H, W)``:
+    ``(angle < threshold_deg | deviation < tolerance_px) & residual < max_residual_px``
+    (a ``NaN`` anywhere is "not agreeing"; a ``None`` map drops its term).
+
+    The one place the rule lives: :func:`compute_masks` (curation) and
+    :func:`masks_from_stored` (``sde refilter``) both call it, on the same
+    dequantised maps (:class:`PlaneCodes`), so a re-decision is exact."""
+    if not 0.0 < threshold_deg < 180.0:
+        raise ValueError(f"threshold_deg must be in (0, 180), got {threshold_deg}")
+    agree = angle_deg < threshold_deg  # NaN < x is False
+    if deviation_px is not None:
+        if not (np.isfinite(tolerance_px) and tolerance_px >= 0):
+            raise ValueError(f"tolerance_px must be a finite number >= 0, got {tolerance_px}")
+        agree |= deviation_px < tolerance_px
+    if residual_px is not None:
+        if not max_residual_px > 0:
+            raise ValueError(f"max_residual_px must be > 0, got {max_residual_px}")
+        agree &= residual_px < max_residual_px
+    return agree
+
+
+# ---------------------------------------------------------------- stored plane maps
+
+PLANE_CODE_UNKNOWN = 65535  # "no value" (a NaN: the cell's planes are unknown)
+PLANE_CODE_MAX = 65534  # larger values are stored as this (beyond every threshold's range)
+# Member name -> units per code step. angle: 0.01 deg (0-180 deg); plane
+# deviation and residual: 0.001 px, saturating at 65.534 px, above the
+# largest --normal-tolerance (16) and --normal-residual (64) accepted, so a
+# saturated value fails those tests exactly as the true value would.
+PLANE_MEMBERS = {"angle.png": 100.0, "planedev.png": 1000.0, "planeres.png": 1000.0}
+
+
+def _quantise(x: np.ndarray, steps_per_unit: float) -> np.ndarray:
+    x = _check_float_map("plane map", x)
+    code = np.full(x.shape, PLANE_CODE_UNKNOWN, np.uint16)
+    finite = np.isfinite(x)
+    code[finite] = np.clip(np.rint(x[finite].astype(np.float64) * steps_per_unit), 0, PLANE_CODE_MAX).astype(np.uint16)
+    return code
+
+
+def _dequantise(code: np.ndarray, steps_per_unit: float) -> np.ndarray:
+    out = code.astype(np.float32) / np.float32(steps_per_unit)
+    out[code == PLANE_CODE_UNKNOWN] = np.nan
+    return out
+
+
+@dataclass(frozen=True, eq=False)  # arrays
+class PlaneCodes:
+    """The quantities the normal check's thresholds read, as stored:
+    ``uint16 (H, W)`` codes of the members ``angle.png`` (angle between the
+    teacher's and the mono's local-plane normals, 0.01 deg per step),
+    ``planedev.png`` (the planes' tilt apart across the window, 0.001 px per
+    step) and ``planeres.png`` (the cell's residual against its plane, teacher
+    minus mono, 0.001 px per step); 65535 = unknown, 65534 = at least
+    65.534 px (deviation/residual). Curation decides from :meth:`maps` (the
+    dequantised values), so re-deciding from the stored PNGs is exact.
+    """
+
+    angle: np.ndarray
+    deviation: np.ndarray
+    residual: np.ndarray
+
+    @classmethod
+    def quantise(cls, angle_deg: np.ndarray, deviation_px: np.ndarray, residual_px: np.ndarray) -> "PlaneCodes":
+        """Float maps (``NaN`` unknown, :class:`~stereo_data_engine.normals.PlaneComparison`) -> codes."""
+        scales = list(PLANE_MEMBERS.values())
+        return cls(_quantise(angle_deg, scales[0]), _quantise(deviation_px, scales[1]), _quantise(residual_px, scales[2]))
+
+    def maps(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``float32 (H, W)`` angle (deg), deviation (px), residual (px); ``NaN`` unknown."""
+        scales = list(PLANE_MEMBERS.values())
+        return (_dequantise(self.angle, scales[0]), _dequantise(self.deviation, scales[1]),
+                _dequantise(self.residual, scales[2]))
+
+    def members(self) -> dict[str, np.ndarray]:
+        """Member name -> ``uint16 (H, W)`` code (what the sample stores as 16-bit PNGs)."""
+        return dict(zip(PLANE_MEMBERS, (self.angle, self.deviation, self.residual)))
+
+    @classmethod
+    def from_members(cls, codes: dict[str, np.ndarray]) -> "PlaneCodes":
+        """Inverse of :meth:`members`; raises ``ValueError`` on a missing or non-uint16 map."""
+        arrays = []
+        for name in PLANE_MEMBERS:
+            a = codes.get(name)
+            if not isinstance(a, np.ndarray) or a.dtype != np.uint16 or a.ndim != 2:
+                raise ValueError(f"{name} must be a uint16 (H, W) map, got "
+                                 f"{getattr(a, 'dtype', type(a).__name__)} {getattr(a, 'shape', '')}")
+            arrays.append(a)
+        if len({a.shape for a in arrays}) != 1:
+            raise ValueError(f"plane maps differ in shape: {[a.shape for a in arrays]}")
+        return cls(*arrays)
+
+
+def masks_from_stored(
+    flags: np.ndarray,
+    planes: PlaneCodes | None,
+    *,
+    lr_checked: bool,
+    threshold_deg: float,
+    tolerance_px: float,
+    max_residual_px: float,
+) -> FrameMasks:
+    """A stored frame's :class:`FrameMasks` under (new) normal thresholds.
+
+    ``flags`` is ``mask.png`` (:func:`encode_mask_flags`): teacher-valid,
+    sky, sky-undecided and left-right bits do not depend on the thresholds
+    and are taken as stored; normal-consistent is recomputed with
+    :func:`normal_agreement` from ``planes`` (``None``: the check was
+    skipped). ``mono_known`` is not stored: it is all False here, and the
+    caller passes the stored count to :func:`frame_fractions`
+    (``num_checked``). Returns masks whose :func:`encode_mask_flags` and
+    :func:`frame_fractions` equal those the curation computes with the
+    same thresholds.
+    """
+    bits = decode_mask_flags(flags)
+    shape = flags.shape
+    sky, valid = bits["sky"], bits["teacher_valid"]
+    if planes is None:
+        consistent, skipped = np.zeros(shape, bool), True
+    else:
+        if planes.angle.shape != shape:
+            raise ValueError(f"plane maps {planes.angle.shape} and mask {shape} differ in shape")
+        angle, deviation, residual = planes.maps()
+        consistent = normal_agreement(angle, deviation, residual, threshold_deg=threshold_deg,
+                                      tolerance_px=tolerance_px, max_residual_px=max_residual_px) & ~sky & valid
+        skipped = False
+    return FrameMasks(
+        teacher_valid=valid,
+        lr_consistent=bits["lr_consistent"] if lr_checked else valid.copy(),
+        sky=sky,
+        normal_consistent=consistent,
+        mono_known=np.zeros(shape, bool),
+        normal_check_skipped=skipped,
+        lr_checked=lr_checked,
+        sky_undecided=bits["sky_undecided"],
     )
 
 
@@ -538,9 +685,11 @@ def _ratio(num: int, den: int) -> float:
     return num / den if den > 0 else 0.0
 
 
-def frame_fractions(masks: FrameMasks) -> FrameFractions:
+def frame_fractions(masks: FrameMasks, num_checked: int | None = None) -> FrameFractions:
     """Fractions of a frame's masks; see :class:`FrameFractions` for the
-    definitions. Empty denominators give 0.0 (never a division by zero)."""
+    definitions. Empty denominators give 0.0 (never a division by zero).
+    ``num_checked`` overrides the count taken from ``masks.mono_known``
+    (stored frames keep the count, not the mask: :func:`masks_from_stored`)."""
     if not isinstance(masks, FrameMasks):
         raise TypeError(f"masks must be FrameMasks, got {type(masks).__name__}")
     non_sky = ~masks.sky
@@ -551,7 +700,8 @@ def frame_fractions(masks: FrameMasks) -> FrameFractions:
     if masks.normal_check_skipped:
         consistent, num_checked = None, 0
     else:
-        num_checked = int(np.count_nonzero(non_sky & masks.mono_known))
+        if num_checked is None:
+            num_checked = int(np.count_nonzero(non_sky & masks.mono_known))
         consistent = _ratio(int(np.count_nonzero(masks.normal_consistent & non_sky)), num_non_sky)
     return FrameFractions(
         valid_fraction=valid,

@@ -31,7 +31,10 @@ from .conventions import SCHEMA_VERSION, FrameStatus, encode_disparity, intrinsi
 from .frame_events import ABSENT, WRITTEN, FrameEvent, reason_examples
 from .frames import FrameReadError, SourceReadError, StereoFrame, frame_change, iter_frames, sharpness_score, thumbnail
 from .masks import (
+    FrameFractions,
+    FrameMasks,
     KeepThresholds,
+    PlaneCodes,
     SkyOutput,
     compute_masks,
     decide_keep,
@@ -283,12 +286,50 @@ def run_models(batch: list[PendingFrame], backends: Backends) -> None:
         )
 
 
+# Rejections that no refilterable threshold can change (decided before the keep rule).
+FIXED_REASONS = (REASON_MONO_FIT_FAILED, "mono_fit_implausible")
+
+
+def keep_decision(fractions: FrameFractions, cfg: CurateConfig) -> str | None:
+    """The keep rule with the run's thresholds: ``None`` (keep) or a reason."""
+    return decide_keep(fractions, KeepThresholds(min_consistent=cfg.min_consistent, min_valid=cfg.min_valid,
+                                                 max_sky=cfg.max_sky))
+
+
+def decision_metadata(cfg: CurateConfig, fractions: FrameFractions, reason: str | None) -> dict:
+    """The part of a sample's metadata that the refilterable options change
+    (``sde refilter`` rewrites exactly these keys): the normal thresholds,
+    ``consistent_fraction`` and, for a stored rejected frame, ``reason``."""
+    meta = {
+        "normal_threshold_deg": float(cfg.normal_threshold_deg),
+        "normal_tolerance_px": float(cfg.normal_tolerance_px),
+        "normal_residual_px": float(cfg.normal_residual_px),
+        "consistent_fraction": fractions.consistent_fraction,
+    }
+    if reason is not None:
+        meta["reason"] = reason
+    return meta
+
+
+def flag_members(masks: FrameMasks, lr_checked: bool) -> dict[str, bytes]:
+    """``mask.png``: the one member a re-decision re-encodes."""
+    return {"mask.png": encode_png(encode_mask_flags(masks, lr_checked=lr_checked))}
+
+
 def finish_frame(p: PendingFrame, cfg: CurateConfig, identities: dict) -> FrameResult:
-    """Stage 3 (CPU): normals, masks, the keep decision and encoding."""
+    """Stage 3 (CPU): normals, masks, the keep decision and encoding.
+
+    The normal check's per-pixel quantities are quantised first
+    (:class:`~stereo_data_engine.masks.PlaneCodes`) and the masks are
+    computed from the dequantised maps, the same ones every stored sample
+    carries: ``sde refilter`` re-decides from them exactly. With
+    ``cfg.keep_rejected`` a frame rejected here (keep rule or mono fit) is
+    encoded like a kept one and goes to the shard's rejected tar."""
     if p.result is not None:
         return p.result
     disparity, sky, K, row = p.disparity, p.sky, p.K, p.row
-    angle = mono_known = deviation = residual = None
+    angle = mono_known = deviation = residual = codes = None
+    fixed_reason = None  # a mono-fit rejection: decided before the keep rule
     # Normals use the disparity of the stored pair. For shifted (converged)
     # footage the parallel-rig disparity is that plus an unknown constant, so
     # shape is judged up to that offset (see README, --negative-disparity).
@@ -305,16 +346,20 @@ def finish_frame(p: PendingFrame, cfg: CurateConfig, identities: dict) -> FrameR
             try:
                 fit = fit_scale_shift(inverse, disparity, valid=np.isfinite(disparity) & ~sky)
             except ValueError as exc:
-                return p.close(FrameStatus.REJECTED, f"{REASON_MONO_FIT_FAILED}: {exc}")
-            row.update(mono_fit_scale=fit.scale, mono_fit_shift=fit.shift, mono_fit_residual_px=fit.residual_px,
-                       mono_fit_inlier_fraction=fit.inlier_fraction)
-            problem = fit_problem(fit)
-            if problem is not None:
-                return p.close(FrameStatus.REJECTED, problem)
-            aligned = apply_scale_shift(inverse, fit)  # <= 0 where the fit puts a pixel beyond infinity: unknown
-            planes = nrm.compare_local_planes(disparity, aligned, K, window_px=cfg.normal_window_px, exclude=sky)
-            angle, deviation, residual = planes.angle_deg, planes.deviation_px, planes.residual_px
-            mono_known = np.isfinite(aligned) & (aligned > 0)
+                fixed_reason = f"{REASON_MONO_FIT_FAILED}: {exc}"
+            else:
+                row.update(mono_fit_scale=fit.scale, mono_fit_shift=fit.shift, mono_fit_residual_px=fit.residual_px,
+                           mono_fit_inlier_fraction=fit.inlier_fraction)
+                fixed_reason = fit_problem(fit)
+            if fixed_reason is None:
+                aligned = apply_scale_shift(inverse, fit)  # <= 0 where the fit puts a pixel beyond infinity: unknown
+                planes = nrm.compare_local_planes(disparity, aligned, K, window_px=cfg.normal_window_px, exclude=sky)
+                # Decide from what is stored: re-deciding from the PNGs is then exact.
+                codes = PlaneCodes.quantise(planes.angle_deg, planes.deviation_px, planes.residual_px)
+                angle, deviation, residual = codes.maps()
+                mono_known = np.isfinite(aligned) & (aligned > 0)
+    if fixed_reason is not None and not cfg.keep_rejected:
+        return p.close(FrameStatus.REJECTED, fixed_reason)
 
     masks = compute_masks(disparity, p.teacher.lr_consistent, sky, angle, threshold_deg=cfg.normal_threshold_deg,
                           mono_known=mono_known, sky_undecided=p.sky_undecided,
@@ -322,17 +367,19 @@ def finish_frame(p: PendingFrame, cfg: CurateConfig, identities: dict) -> FrameR
                           plane_residual_px=residual, max_residual_px=cfg.normal_residual_px)
     fr = frame_fractions(masks)
     label = label_disparity(disparity, masks, sky_disparity_px=p.sky_disparity_px)
-    labelled = label[np.isfinite(label) & (label > 0) & ~masks.sky]
-    p5, p50, p95 = (np.percentile(labelled, [5, 50, 95]).tolist() if labelled.size else (None, None, None))
-    normal_check = "skipped" if masks.normal_check_skipped else "done"
-    row.update(
-        valid_fraction=fr.valid_fraction, lr_consistent_fraction=fr.lr_consistent_fraction,
-        sky_fraction=fr.sky_fraction, consistent_fraction=fr.consistent_fraction,
-        sky_undecided_fraction=float(np.count_nonzero(masks.sky_undecided)) / masks.sky_undecided.size,
-        normal_check=normal_check, disp_p5=p5, disp_p50=p50, disp_p95=p95,
-    )
-    reason = decide_keep(fr, KeepThresholds(min_consistent=cfg.min_consistent, min_valid=cfg.min_valid, max_sky=cfg.max_sky))
-    if reason is not None:
+    if fixed_reason is None:  # the row of a mono-fit rejection is the same with or without --keep-rejected
+        labelled = label[np.isfinite(label) & (label > 0) & ~masks.sky]
+        p5, p50, p95 = (np.percentile(labelled, [5, 50, 95]).tolist() if labelled.size else (None, None, None))
+        row.update(
+            valid_fraction=fr.valid_fraction, lr_consistent_fraction=fr.lr_consistent_fraction,
+            sky_fraction=fr.sky_fraction, consistent_fraction=fr.consistent_fraction,
+            sky_undecided_fraction=float(np.count_nonzero(masks.sky_undecided)) / masks.sky_undecided.size,
+            normal_check="skipped" if masks.normal_check_skipped else "done", disp_p5=p5, disp_p50=p50, disp_p95=p95,
+            # A property of the label, not of the decision: set for every frame that reached the masks.
+            disp_clipped_px=int(np.count_nonzero((label * cfg.disp_scale > 65535) & np.isfinite(label) & ~masks.sky)),
+        )
+    reason = fixed_reason if fixed_reason is not None else keep_decision(fr, cfg)
+    if reason is not None and not cfg.keep_rejected:
         return p.close(FrameStatus.REJECTED, reason)
 
     with _Timer(p.timings, "encode"):
@@ -342,10 +389,15 @@ def finish_frame(p: PendingFrame, cfg: CurateConfig, identities: dict) -> FrameR
             f"right.{ext}": encode_image(p.right, ext, cfg.jpeg_quality),
             # Sky is stored as 0 ("no label or sky"); its value is the metadata's sky_disparity_px.
             "disp.png": encode_png(encode_disparity(np.where(masks.sky, np.float32(np.nan), label), cfg.disp_scale)),
-            "mask.png": encode_png(encode_mask_flags(masks, lr_checked=p.teacher.lr_consistent is not None)),
+            **flag_members(masks, p.teacher.lr_consistent is not None),
         }
-    row["disp_clipped_px"] = int(np.count_nonzero((label * cfg.disp_scale > 65535) & np.isfinite(label) & ~masks.sky))
+        if codes is not None:
+            members.update({name: encode_png(code) for name, code in codes.members().items()})
     ctx, h, w = p.ctx, row["height"], row["width"]
+    if fixed_reason is not None:
+        normal_check = "mono_fit_rejected"
+    else:
+        normal_check = "skipped" if masks.normal_check_skipped else "done"
     meta = {
         "key": p.ref.key,
         "source": display_path(ctx.spec.path),
@@ -362,18 +414,19 @@ def finish_frame(p: PendingFrame, cfg: CurateConfig, identities: dict) -> FrameR
         "sky_disparity_px": p.sky_disparity_px,
         **identities,
         "normal_check": normal_check,
-        "normal_threshold_deg": cfg.normal_threshold_deg,
         "normal_window_px": cfg.normal_window_px,
-        "normal_tolerance_px": cfg.normal_tolerance_px,
-        "normal_residual_px": cfg.normal_residual_px,
+        "num_checked_px": fr.num_checked,
         "vertical_error_px": p.vertical_error_px,
         "valid_fraction": fr.valid_fraction,
         "sky_fraction": fr.sky_fraction,
-        "consistent_fraction": fr.consistent_fraction,
         "lr_consistent_fraction": fr.lr_consistent_fraction,
         "schema_version": SCHEMA_VERSION,
+        **decision_metadata(cfg, fr, reason),
     }
-    return p.close(FrameStatus.KEPT, None, Sample(p.ref.key, members, meta))
+    sample = Sample(p.ref.key, members, meta)
+    if reason is not None:
+        return p.close(FrameStatus.REJECTED, reason, sample)
+    return p.close(FrameStatus.KEPT, None, sample)
 
 
 def label_frame(
@@ -579,7 +632,7 @@ def process_shard(unit: ShardUnit, plan: WorkPlan, backends: Backends, cfg: Cura
         run_models(frames, backends)
         return batch
 
-    with ShardWriter(out_dir, unit.shard_id) as writer:
+    with ShardWriter(out_dir, unit.shard_id, keep_rejected=cfg.keep_rejected) as writer:
 
         def finish_items():
             for batch in _queue_items(modelled, failed):
@@ -593,8 +646,8 @@ def process_shard(unit: ShardUnit, plan: WorkPlan, backends: Backends, cfg: Cura
             emit(item.ref.key, item.row["frame_index"], "finish")
             result = finish_frame(item, cfg, identities)
             writer.add_row(result.row)
-            if result.sample is not None:
-                writer.add_sample(result.sample)
+            if result.sample is not None:  # a rejected frame has one only with --keep-rejected
+                writer.add_sample(result.sample, rejected=result.row["status"] != FrameStatus.KEPT.value)
             emit(item.ref.key, result.row["frame_index"], WRITTEN, result.row)
 
         if serial:

@@ -220,13 +220,14 @@ def check_stored_plan(stored: WorkPlan, sources: list[SourceSpec], cfg: CurateCo
         )
 
 
-def plan_file_bytes(plan: WorkPlan, cfg: CurateConfig) -> bytes:
+def plan_file_bytes(plan: WorkPlan, cfg: CurateConfig, extra: dict | None = None) -> bytes:
     """The contents of ``plan.json``: one JSON object, written a source or
     a shard per line (readable, and encoded item by item: no giant
     intermediate even for 100k sources). The options are stored for people
-    reading the plan; resume compares the fingerprint."""
+    reading the plan; resume compares the fingerprint. ``extra``: more
+    top-level keys (``sde refilter`` records its source run)."""
     head = {"plan_version": PLAN_VERSION, "fingerprint": plan.fingerprint, "sources_digest": plan.sources_digest,
-            "options": cfg.output_options()}
+            "options": cfg.output_options(), **(extra or {})}
     dump = lambda o: json.dumps(o, sort_keys=True)  # noqa: E731
     parts = ["{" + ", ".join(f"{dump(k)}: {dump(v)}" for k, v in head.items()) + ",\n", '"sources": [\n']
     parts.append(",\n".join(dump(s.to_json()) for s in plan.sources))

@@ -51,7 +51,7 @@ from .writer import TMP_SUFFIX, ShardWriter, shard_paths, shard_stem
 log = logging.getLogger(__name__)
 
 # Every file this tool writes in OUT: --overwrite and resume remove these and nothing else.
-OWN_FILES = re.compile(r"^(shard-\d{6}\.(tar|frames\.parquet|stats\.json)|plan\.json|index\.json)(\.tmp)?$")
+OWN_FILES = re.compile(r"^(shard-\d{6}\.(tar|frames\.parquet|stats\.json)|rejected-\d{6}\.tar|plan\.json|index\.json)(\.tmp)?$")
 
 
 class CurationError(RuntimeError):
@@ -68,10 +68,12 @@ def clear_output(store: OutputStore | Path) -> None:
     store.remove(sorted(n for n in store.list_names() if OWN_FILES.match(n)))
 
 
-def shard_file_names(shard_id: int) -> list[str]:
-    """A shard's files in upload order: the stats file (done marker) last."""
+def shard_file_names(shard_id: int, rejected: bool = True) -> list[str]:
+    """A shard's files in upload order: the stats file (done marker) last;
+    ``rejected``: with its ``rejected-XXXXXX.tar`` (``--keep-rejected``)."""
     paths = shard_paths(Path("."), shard_id)
-    return [paths["tar"].name, paths["frames"].name, paths["stats"].name]
+    tars = [paths["tar"].name] + ([paths["rejected"].name] if rejected else [])
+    return tars + [paths["frames"].name, paths["stats"].name]
 
 
 def all_shard_names(shard_id: int) -> list[str]:
@@ -160,7 +162,7 @@ def write_failed_shard(store: OutputStore, plan: WorkPlan, shard_index: int, why
                 writer.add_row(r)
             stats = writer.finish(stats)
         if store.remote:
-            store.publish(staging, shard_file_names(unit.shard_id))
+            store.publish(staging, shard_file_names(unit.shard_id, rejected=False))
     finally:
         if store.remote:
             shutil.rmtree(staging, ignore_errors=True)

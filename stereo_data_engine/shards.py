@@ -1,15 +1,27 @@
-"""Reading curated shards back: the exact decode of each member.
+"""Reading curated shards back: the exact decode of each member, and the stored samples of an output.
 
 webdataset's built-in image decoders turn a 16-bit PNG into 8 bits, which
 would destroy ``disp.png``; :func:`decode_sample` decodes every member itself
 with OpenCV (``IMREAD_UNCHANGED``) and is what both the demo and the trainer's
 loader use. Nothing here unpickles: members are images and JSON only.
+
+Stored samples (kept in ``shard-XXXXXX.tar``, rejected after the models in
+``rejected-XXXXXX.tar`` with ``--keep-rejected``) are read without
+webdataset: :func:`iter_tar_samples` streams one tar's samples in order,
+:func:`iter_stored_samples` every tar of one kind in an output, and
+:func:`find_frame` + :func:`read_tar_sample` seek one sample by key (member
+offsets from the tar headers, no data read but that sample's). Tars are read
+as data, never extracted; member names are checked first. File access goes
+through :func:`open_binary` (one place for other storage).
 """
 
 from __future__ import annotations
 
 import json
-from typing import Iterable, Iterator
+import re
+import tarfile
+from pathlib import Path
+from typing import BinaryIO, Iterable, Iterator
 
 import cv2
 import numpy as np
@@ -80,3 +92,124 @@ def iter_samples(urls: str | Iterable[str]) -> Iterator[dict]:
     dataset = wds.WebDataset(urls, shardshuffle=False, empty_check=False)
     for raw in dataset:
         yield decode_sample(raw)
+
+
+# ---------------------------------------------------------------- stored samples
+
+KEY_RE = re.compile(r"^[A-Za-z0-9-]+_[0-9]{6,}$")
+MEMBER_RE = re.compile(r"^(?P<key>[A-Za-z0-9-]+_[0-9]{6,})\.(?P<ext>[a-z0-9_]+(\.[a-z0-9]+)?)$")
+TAR_KINDS = {"kept": "shard-{:06d}.tar", "rejected": "rejected-{:06d}.tar"}
+
+
+class StoredSampleError(ValueError):
+    """A stored sample that cannot be found or read (one-line message)."""
+
+
+def open_binary(path: Path | str) -> BinaryIO:
+    """Open a file of an output for reading (the one I/O entry point here)."""
+    return open(path, "rb")
+
+
+def stored_tar_name(shard_id: int, kind: str = "kept") -> str:
+    """``shard-XXXXXX.tar`` (``kind="kept"``) or ``rejected-XXXXXX.tar`` (``"rejected"``)."""
+    if kind not in TAR_KINDS:
+        raise ValueError(f"kind must be one of {', '.join(TAR_KINDS)}, got {kind!r}")
+    return TAR_KINDS[kind].format(shard_id)
+
+
+def _member_key(tar_name: str, member: tarfile.TarInfo) -> tuple[str, str]:
+    if not member.isfile():
+        raise StoredSampleError(f"{tar_name}: member {member.name!r} is not a regular file")
+    m = MEMBER_RE.match(member.name)
+    if m is None:
+        raise StoredSampleError(f"{tar_name}: unexpected member name {member.name!r}")
+    return m["key"], m["ext"]
+
+
+def iter_tar_samples(path: Path | str) -> Iterator[dict]:
+    """The samples of one tar in order: ``{"__key__": key, ext: bytes, ...}``
+    (the raw form :func:`decode_sample` takes). A sample's members are
+    consecutive (the writer's order)."""
+    path = Path(path)
+    current: dict | None = None
+    with open_binary(path) as fh, tarfile.open(fileobj=fh, mode="r:") as tf:
+        for member in tf:
+            key, ext = _member_key(path.name, member)
+            if current is not None and current["__key__"] != key:
+                yield current
+                current = None
+            if current is None:
+                current = {"__key__": key}
+            current[ext] = tf.extractfile(member).read()  # type: ignore[union-attr]
+    if current is not None:
+        yield current
+
+
+def iter_stored_samples(out_dir: Path | str, kind: str = "kept") -> Iterator[dict]:
+    """Every stored sample of one kind (``"kept"`` or ``"rejected"``) in an
+    output, shard by shard in id order, as raw samples (see
+    :func:`iter_tar_samples`). An output without rejected tars yields none."""
+    out_dir = Path(out_dir)
+    pattern = TAR_KINDS[kind].replace("{:06d}", "[0-9]" * 6) if kind in TAR_KINDS else None
+    if pattern is None:
+        raise ValueError(f"kind must be one of {', '.join(TAR_KINDS)}, got {kind!r}")
+    for tar_path in sorted(out_dir.glob(pattern)):
+        yield from iter_tar_samples(tar_path)
+
+
+def tar_member_index(path: Path | str) -> dict[str, dict[str, tuple[int, int]]]:
+    """``key -> {ext: (data offset, size)}`` of one tar, from its headers only."""
+    path = Path(path)
+    index: dict[str, dict[str, tuple[int, int]]] = {}
+    with open_binary(path) as fh, tarfile.open(fileobj=fh, mode="r:") as tf:
+        for member in tf:
+            key, ext = _member_key(path.name, member)
+            index.setdefault(key, {})[ext] = (member.offset_data, member.size)
+    return index
+
+
+def read_tar_sample(path: Path | str, key: str) -> dict[str, bytes]:
+    """The members (extension -> bytes) of sample ``key`` in one tar, read by
+    seeking to each member's data."""
+    path = Path(path)
+    if not KEY_RE.match(key):
+        raise StoredSampleError(f"{key!r} is not a sample key (expected <source-name>_<6-digit frame index>)")
+    try:
+        where = tar_member_index(path).get(key)
+    except (tarfile.TarError, OSError) as exc:
+        raise StoredSampleError(f"{path.name}: unreadable tar ({exc})") from None
+    if not where:
+        raise StoredSampleError(f"{path.name}: no sample {key}")
+    out: dict[str, bytes] = {}
+    with open_binary(path) as fh:
+        for ext, (offset, size) in sorted(where.items()):
+            fh.seek(offset)
+            out[ext] = fh.read(size)
+    return out
+
+
+def find_frame(out_dir: Path | str, key: str) -> dict:
+    """The parquet row of frame ``key`` in an output, with ``"stored"``: the
+    tar name holding its sample (``shard-XXXXXX.tar`` for kept frames,
+    ``rejected-XXXXXX.tar`` for frames rejected after the models when the
+    run kept them), else ``None``."""
+    import pyarrow.dataset as ds
+
+    out_dir = Path(out_dir)
+    if not KEY_RE.match(key):
+        raise StoredSampleError(f"{key!r} is not a sample key (expected <source-name>_<6-digit frame index>)")
+    files = sorted(str(p) for p in out_dir.glob("shard-*.frames.parquet"))
+    if not files:
+        raise StoredSampleError(f"{out_dir}: no shard-*.frames.parquet files")
+    table = ds.dataset(files, format="parquet").to_table(filter=ds.field("key") == key)
+    if table.num_rows == 0:
+        raise StoredSampleError(f"{out_dir}: no frame with key {key}")
+    row = table.to_pylist()[0]
+    row["stored"] = None
+    if row["status"] == "kept":
+        row["stored"] = stored_tar_name(row["shard_id"], "kept")
+    elif row["status"] == "rejected":
+        name = stored_tar_name(row["shard_id"], "rejected")
+        if (out_dir / name).exists() and key in tar_member_index(out_dir / name):
+            row["stored"] = name
+    return row

@@ -161,7 +161,7 @@ class UnitRunner:
         staging.mkdir(parents=True)
         try:
             stats = process_shard(unit, task, self.backends, self.cfg, staging, **opts)
-            self.store.publish(staging, shard_file_names(unit.shard_id))
+            self.store.publish(staging, shard_file_names(unit.shard_id, rejected=self.cfg.keep_rejected))
         finally:
             shutil.rmtree(staging, ignore_errors=True)
         return stats

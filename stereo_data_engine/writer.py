@@ -7,6 +7,9 @@ Per shard ``shard-{id:06d}``:
   ``webdataset.TarWriter``: importing webdataset imports torch, which would
   cost every curation worker about a second and several hundred MB for a
   writer that is a dozen lines;
+- ``rejected-{id:06d}.tar`` (only with ``--keep-rejected``): the frames
+  rejected after the models, as samples with the same members, written the
+  same way (named apart so that ``shard-*.tar`` globs stay "training data");
 - ``.frames.parquet``: one row per frame considered (kept, rejected, error);
 - ``.stats.json``: written **last**; its presence marks the shard done.
 
@@ -50,10 +53,16 @@ def shard_stem(shard_id: int) -> str:
     return f"shard-{shard_id:06d}"
 
 
+def rejected_tar_name(shard_id: int) -> str:
+    """``rejected-{id:06d}.tar``: the shard's stored rejected frames."""
+    return f"rejected-{shard_id:06d}.tar"
+
+
 def shard_paths(out_dir: Path, shard_id: int) -> dict[str, Path]:
     stem = shard_stem(shard_id)
     return {
         "tar": out_dir / f"{stem}.tar",
+        "rejected": out_dir / rejected_tar_name(shard_id),
         "frames": out_dir / f"{stem}.frames.parquet",
         "stats": out_dir / f"{stem}.stats.json",
     }
@@ -120,59 +129,24 @@ def encode_png(array: np.ndarray) -> bytes:
 
 @dataclass
 class Sample:
-    """The members of one kept frame, already encoded."""
+    """The members of one stored frame (kept, or rejected with ``--keep-rejected``), already encoded."""
 
     key: str
     members: dict[str, bytes]  # extension (e.g. "left.jpg") -> bytes
     metadata: dict
 
 
-@dataclass
-class ShardWriter:
-    """Streams samples into ``shard-XXXXXX.tar.tmp``; ``finish`` renames the
-    tar and writes the parquet and stats. Nothing is final until ``finish``.
+class _TarStream:
+    """One tar written as a stream under ``<name>.tmp``, with fixed member metadata."""
 
-    Use as a context manager: leaving the block with an exception removes the
-    temporary files (a retry starts clean)."""
-
-    out_dir: Path
-    shard_id: int
-    rows: list[dict] = field(default_factory=list)
-    num_samples: int = 0
-    _tar: Any = None
-    _fh: Any = None
-
-    def __post_init__(self) -> None:
-        self.paths = shard_paths(self.out_dir, self.shard_id)
-        self._tmp_tar = self.paths["tar"].with_name(self.paths["tar"].name + TMP_SUFFIX)
-
-    def __enter__(self) -> "ShardWriter":
-        self._fh = open(self._tmp_tar, "wb")
+    def __init__(self, final: Path) -> None:
+        self.final = final
+        self.tmp = final.with_name(final.name + TMP_SUFFIX)
+        self.count = 0
+        self._fh = open(self.tmp, "wb")
         self._tar = tarfile.open(fileobj=self._fh, mode="w|", format=tarfile.USTAR_FORMAT)
-        return self
 
-    def __exit__(self, exc_type, exc, tb) -> None:
-        # Temp files go even when closing fails too (a full disk fails the
-        # close as well as the write that raised).
-        try:
-            if self._tar is not None:
-                tar, self._tar = self._tar, None
-                tar.close()
-        finally:
-            try:
-                if self._fh is not None and not self._fh.closed:
-                    self._fh.close()
-            finally:
-                if exc_type is not None:
-                    self.discard()
-
-    def add_row(self, row: dict) -> None:
-        unknown = set(row) - set(FRAMES_SCHEMA.names)
-        if unknown:
-            raise KeyError(f"frame row has columns not in the schema: {sorted(unknown)}")
-        self.rows.append(row)
-
-    def add_sample(self, sample: Sample) -> None:
+    def add(self, sample: Sample) -> None:
         if "." in sample.key:
             raise ValueError(f"sample key {sample.key!r} contains a dot")
         members = dict(sample.members)
@@ -187,24 +161,94 @@ class ShardWriter:
             info.uid = info.gid = 0
             info.uname = info.gname = "sde"
             self._tar.addfile(info, io.BytesIO(data))
-        self.num_samples += 1
+        self.count += 1
 
-    def discard(self) -> None:
-        for p in (self._tmp_tar, *(q.with_name(q.name + TMP_SUFFIX) for q in self.paths.values())):
-            p.unlink(missing_ok=True)
+    def close(self) -> None:
+        """Close the tar and its file (safe to call twice)."""
+        try:
+            if self._tar is not None:
+                tar, self._tar = self._tar, None
+                tar.close()
+        finally:
+            if not self._fh.closed:
+                self._fh.close()
 
-    def finish(self, stats: dict) -> dict:
-        """Close the tar, write parquet, then the stats file (the done marker).
-        Returns the stats as written (with bytes and sha256 of the tar)."""
-        tar, self._tar = self._tar, None
-        tar.close()
-        self._fh.close()
+    def publish(self) -> tuple[int, str]:
+        """Close, fsync and rename into place; returns (bytes, sha256)."""
+        self.close()
         digest = hashlib.sha256()
-        with open(self._tmp_tar, "rb") as fh:
+        with open(self.tmp, "rb") as fh:
             for chunk in iter(lambda: fh.read(1 << 20), b""):
                 digest.update(chunk)
-        tar_bytes = self._tmp_tar.stat().st_size
-        _fsync_rename(self._tmp_tar, self.paths["tar"])
+        size = self.tmp.stat().st_size
+        _fsync_rename(self.tmp, self.final)
+        return size, digest.hexdigest()
+
+
+@dataclass
+class ShardWriter:
+    """Streams samples into ``shard-XXXXXX.tar.tmp`` (and, with
+    ``keep_rejected``, rejected samples into ``rejected-XXXXXX.tar.tmp``);
+    ``finish`` renames the tars and writes the parquet and stats. Nothing is
+    final until ``finish``.
+
+    Use as a context manager: leaving the block with an exception removes the
+    temporary files (a retry starts clean)."""
+
+    out_dir: Path
+    shard_id: int
+    keep_rejected: bool = False
+    rows: list[dict] = field(default_factory=list)
+    _kept: Any = None
+    _rejected: Any = None
+
+    def __post_init__(self) -> None:
+        self.paths = shard_paths(self.out_dir, self.shard_id)
+
+    @property
+    def num_samples(self) -> int:
+        return 0 if self._kept is None else self._kept.count
+
+    def __enter__(self) -> "ShardWriter":
+        self._kept = _TarStream(self.paths["tar"])
+        if self.keep_rejected:
+            self._rejected = _TarStream(self.paths["rejected"])
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        # Temp files go even when closing fails too (a full disk fails the
+        # close as well as the write that raised).
+        try:
+            for stream in (self._kept, self._rejected):
+                if stream is not None:
+                    stream.close()
+        finally:
+            if exc_type is not None:
+                self.discard()
+
+    def add_row(self, row: dict) -> None:
+        unknown = set(row) - set(FRAMES_SCHEMA.names)
+        if unknown:
+            raise KeyError(f"frame row has columns not in the schema: {sorted(unknown)}")
+        self.rows.append(row)
+
+    def add_sample(self, sample: Sample, rejected: bool = False) -> None:
+        """Append a sample to the shard tar, or (``rejected``) to the rejected tar."""
+        if rejected and self._rejected is None:
+            raise ValueError(f"{sample.key}: a rejected sample, but this writer keeps no rejected frames")
+        (self._rejected if rejected else self._kept).add(sample)
+
+    def discard(self) -> None:
+        for q in self.paths.values():
+            q.with_name(q.name + TMP_SUFFIX).unlink(missing_ok=True)
+
+    def finish(self, stats: dict) -> dict:
+        """Close the tars, write parquet, then the stats file (the done marker).
+        Returns the stats as written (with bytes and sha256 of each tar)."""
+        tar_bytes, tar_sha = self._kept.publish()
+        rejected = None
+        if self._rejected is not None:
+            rejected = self._rejected.publish()
 
         table = pa.Table.from_pylist(self.rows, schema=FRAMES_SCHEMA)
         tmp_pq = self.paths["frames"].with_name(self.paths["frames"].name + TMP_SUFFIX)
@@ -220,7 +264,10 @@ class ShardWriter:
             samples=self.num_samples,
             frames_total=len(self.rows),
             bytes=tar_bytes,
-            sha256=digest.hexdigest(),
+            sha256=tar_sha,
         )
+        if rejected is not None:
+            stats.update(rejected_tar=self.paths["rejected"].name, rejected_samples=self._rejected.count,
+                         rejected_bytes=rejected[0], rejected_sha256=rejected[1])
         write_json_atomic(self.paths["stats"], stats)
         return stats

@@ -92,7 +92,9 @@ def test_shards_read_back_with_webdataset_and_tarfile(curated, clip):
     assert {s["key"] for s in samples} == kept
     names = [m.name for u in urls for m in tarfile.open(u)]
     assert all(n.split(".", 1)[0] in kept for n in names)
-    assert {n.split(".", 1)[1] for n in names} == {"left.jpg", "right.jpg", "disp.png", "mask.png", "json"}
+    # The normal check ran (a mono): every sample carries the plane maps a re-decision reads.
+    assert {n.split(".", 1)[1] for n in names} == {"left.jpg", "right.jpg", "disp.png", "mask.png", "json",
+                                                  "angle.png", "planedev.png", "planeres.png"}
     errs = []
     for s in samples:
         meta = s["meta"]
