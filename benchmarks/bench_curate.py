@@ -10,9 +10,24 @@ monocular maps through ``files:``, heuristic sky) and reports
   same run of this script;
 - peak resident memory of a single-worker run at two clip lengths (each run
   in its own process, measured with wait4), to show memory is flat in clip
-  length (frames are streamed).
+  length (frames are streamed);
+- the engine's CPU per frame (``cpu``): with precomputed teacher and mono
+  maps (``files:``, the clip's ground truth and simulated mono) every frame
+  is kept; the whole ``sde curate`` process tree's CPU seconds (wait4) at two
+  run lengths of the same clip (``--max-frames``), differenced, exclude
+  start-up; the best of ``--reps`` runs of each length (a shared machine
+  only ever adds time). The split by stage comes from one in-process shard
+  run serially (one thread) with each stage's thread CPU time; the models'
+  share (teacher and mono: here the map reads) is subtracted to give the
+  engine's CPU per frame, and the cores one GPU needs for a teacher at 50 ms
+  and at 500 ms per frame (``engine ms / teacher ms``);
+- the default SGBM teacher's whole run (``sgbm_vs_hand_loop``): CPU of the
+  ``sde curate`` process tree over the CPU of a careful hand-written loop
+  on the same frames (OpenCV decode, SGBM on the pair and on the mirrored
+  pair with the engine's matcher and search ranges, JPEG + PNG encoding),
+  with and without start-up.
 
-Usage: python benchmarks/bench_curate.py [--frames 48] [--short 16] [--out DIR]
+Usage: python benchmarks/bench_curate.py [--frames 48] [--short 16] [--out DIR] [--reps 3]
 """
 
 from __future__ import annotations
@@ -37,14 +52,19 @@ from stereo_data_engine.synthetic import write_demo_clip  # noqa: E402
 STAGES = ("decode", "rectify", "teacher", "mono", "sky", "normals", "encode")
 
 
-def _curate(clip, out: Path, workers: int, shards: int, frames: int, teacher: str = "sgbm", threads: int = 1) -> dict:
-    """Run `sde curate` in a child process; returns wall seconds and peak RSS (MiB)."""
+def _curate(clip, out: Path, workers: int, shards: int, frames: int, teacher: str = "sgbm", threads: int = 1,
+            extra: tuple[str, ...] = ()) -> dict:
+    """Run `sde curate` in a child process; returns wall seconds, peak RSS
+    (MiB) and the CPU seconds of the whole process tree (wait4 counts the
+    workers the CLI waited for)."""
     cmd = [
         sys.executable, "-m", "cli.main", "curate", str(clip.video), "--out", str(out), "--overwrite",
         "--stride", "1", "--fov-deg", str(clip.rig.fov_deg), "--mono", f"files:{clip.mono_dir}",
         "--mono-output", "inverse", "--samples-per-shard", str(max(1, -(-frames // shards))),
         "--workers", str(workers), "--threads-per-worker", str(threads), "--teacher", teacher,
-        "--min-consistent", "0",
+        # SGBM's labels of the synthetic clip miss the default 0.6 on some
+        # frames; every frame is encoded so the stages cost the same per frame.
+        *(("--min-consistent", "0") if teacher == "sgbm" else ()), *extra,
     ]
     t0 = time.perf_counter()
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
@@ -65,6 +85,171 @@ def _stage_ms(out: Path) -> tuple[dict, dict, int]:
     return medians, totals, table.num_rows
 
 
+CPU_STAGES = ("decode", "prepare", "teacher", "mono", "sky", "normals", "masks", "encode", "write")
+
+
+def _stage_cpu(clip, teacher: str, frames: int) -> dict:
+    """CPU ms per frame by stage: one shard in this process, serially (one
+    thread, so each stage's thread CPU time is its own), with the pipeline's
+    stage functions wrapped to add up ``time.thread_time``. ``normals`` is
+    the mono fit and the local-plane comparison, ``masks`` the masks and the
+    keep decision, ``encode`` the members' encoders, ``write`` the tar and
+    parquet writer."""
+    import cv2
+
+    from stereo_data_engine import normals, pipeline
+    from stereo_data_engine.config import CurateConfig
+    from stereo_data_engine.plan import make_plan
+    from stereo_data_engine.sources import resolve_sources
+    from stereo_data_engine.unit_runner import build_worker_backends, tune_malloc
+
+    cv2.setNumThreads(1)
+    tune_malloc()
+    cfg = CurateConfig(stride=1, fov_deg=clip.rig.fov_deg, teacher=teacher, mono=f"files:{clip.mono_dir}",
+                       mono_output="inverse", samples_per_shard=frames, max_frames=frames,
+                       min_consistent=0.0 if teacher == "sgbm" else 0.6)
+    specs = list(resolve_sources([str(clip.video)], layout="sbs", right=None, swap_eyes=False, calib=None))
+    plan = make_plan(specs, cfg)
+    backends = build_worker_backends(cfg, "cpu")
+    spent = dict.fromkeys(CPU_STAGES, 0.0)
+    stack: list[str] = []
+
+    def timed(stage: str, fn):
+        def wrapper(*a, **k):
+            stack.append(stage)
+            t0 = time.thread_time()
+            try:
+                return fn(*a, **k)
+            finally:
+                dt = time.thread_time() - t0
+                stack.pop()
+                spent[stage] += dt
+                if stack:  # nested: the outer stage's own time excludes it
+                    spent[stack[-1]] -= dt
+        return wrapper
+
+    class TimedBackend:
+        def __init__(self, stage, inner):
+            self.inner, self.identity, self.call = inner, inner.identity, timed(stage, inner.__call__)
+
+        def __call__(self, *a, **k):
+            return self.call(*a, **k)
+
+    from stereo_data_engine.backends import Backends
+
+    timed_backends = Backends(TimedBackend("teacher", backends.teacher), TimedBackend("mono", backends.mono),
+                              TimedBackend("sky", backends.sky))
+    patches = {
+        (pipeline, "iter_frames"): None, (pipeline, "prepare_frame"): "prepare",
+        (pipeline, "fit_scale_shift"): "normals", (pipeline, "apply_scale_shift"): "normals",
+        (normals, "compare_local_planes"): "normals",  # called as nrm.compare_local_planes
+        (pipeline, "compute_masks"): "masks", (pipeline, "frame_fractions"): "masks",
+        (pipeline, "label_disparity"): "masks", (pipeline, "decide_keep"): "masks",
+        (pipeline, "encode_image"): "encode", (pipeline, "encode_png"): "encode",
+        (pipeline, "encode_disparity"): "encode", (pipeline, "encode_mask_flags"): "encode",
+        (pipeline, "ShardWriter"): None,
+    }
+    saved = {}
+    original_iter = pipeline.iter_frames
+
+    def iter_timed(*a, **k):  # the decoder's time: each next() of the frame iterator
+        it = original_iter(*a, **k)
+        while True:
+            t0 = time.thread_time()
+            item = next(it, None)
+            spent["decode"] += time.thread_time() - t0
+            if item is None:
+                return
+            yield item
+
+    writer_cls = pipeline.ShardWriter
+
+    class TimedWriter(writer_cls):
+        add_row = timed("write", writer_cls.add_row)
+        add_sample = timed("write", writer_cls.add_sample)
+        finish = timed("write", writer_cls.finish)
+
+    try:
+        for (mod, name), stage in patches.items():
+            if not hasattr(mod, name):
+                continue
+            saved[(mod, name)] = getattr(mod, name)
+            if name == "iter_frames":
+                setattr(mod, name, iter_timed)
+            elif name == "ShardWriter":
+                setattr(mod, name, TimedWriter)
+            else:
+                setattr(mod, name, timed(stage, saved[(mod, name)]))
+        out = Path(tempfile.mkdtemp(prefix="sde-bench-stages-"))
+        t0 = time.thread_time()
+        stats = pipeline.process_shard(plan.shards[0], plan, timed_backends, cfg, out, serial=True)
+        total = time.thread_time() - t0
+    finally:
+        for (mod, name), fn in saved.items():
+            setattr(mod, name, fn)
+    n = stats["frames_kept"] + stats["frames_rejected"] + stats["frames_error"]
+    per = {k: 1000.0 * v / n for k, v in spent.items()}
+    per["other"] = 1000.0 * total / n - sum(per.values())
+    return {"frames": n, "kept": stats["frames_kept"], "ms_per_frame": {k: round(v, 2) for k, v in per.items()},
+            "total_ms_per_frame": round(1000.0 * total / n, 2)}
+
+
+def _cpu_per_frame(clip, work: Path, frames: int, short: int, reps: int, teacher: str) -> dict:
+    """Process-tree CPU seconds of `sde curate` at two run lengths (best of
+    ``reps`` each), differenced: start-up excluded."""
+    runs = {}
+    for n in (short, frames):
+        best = None
+        for r in range(reps):
+            got = _curate(clip, work / f"cpu-{n}", workers=1, shards=1, frames=frames, teacher=teacher,
+                          extra=("--max-frames", str(n)))
+            best = got if best is None or got["cpu_s"] < best["cpu_s"] else best
+        runs[n] = best
+    per = (runs[frames]["cpu_s"] - runs[short]["cpu_s"]) / (frames - short)
+    return {"cpu_ms_per_frame": 1000.0 * per, "cpu_s": {f"{n}_frames": runs[n]["cpu_s"] for n in runs},
+            "startup_cpu_s": runs[short]["cpu_s"] - short * per}
+
+
+def _hand_loop(clip, out: Path, frames: int) -> float:
+    """CPU seconds of a careful hand-written loop over the frames the engine
+    kept: decode (OpenCV, sequential), SGBM on the pair and on the mirrored
+    pair (the engine's matcher and each frame's search range from its
+    parquet row), JPEG x2 and 16-bit + 8-bit PNG. Run in this process after
+    its imports; only the loop is timed."""
+    import cv2
+
+    from stereo_data_engine.backends.sgbm import SGBMTeacher
+    from stereo_data_engine.writer import encode_png
+
+    table = ds.dataset(sorted(str(p) for p in out.glob("shard-*.frames.parquet")), format="parquet").to_table()
+    rows = {r["frame_index"]: r for r in table.to_pylist() if r["search_num_disparities"]}
+    m = SGBMTeacher()._sgbm
+    cv2.setNumThreads(1)
+    t0 = time.process_time()
+    cap = cv2.VideoCapture(str(clip.video))
+    for i in range(frames):
+        ok, frame = cap.read()
+        if not ok:
+            break
+        r = rows.get(i)
+        if r is None:
+            continue
+        w = frame.shape[1] // 2
+        left, right = np.ascontiguousarray(frame[:, :w]), np.ascontiguousarray(frame[:, w:])
+        m.setMinDisparity(int(r["search_min_disparity"]))
+        m.setNumDisparities(int(r["search_num_disparities"]))
+        d_left = m.compute(left, right)
+        d_right = m.compute(np.ascontiguousarray(right[:, ::-1]), np.ascontiguousarray(left[:, ::-1]))
+        code = np.clip(d_left.astype(np.int32) * 4, 0, 65535).astype(np.uint16)  # 1/16 px -> 1/64 px
+        flags = ((d_left > 0) & (d_right[:, ::-1] > 0)).astype(np.uint8)
+        cv2.imencode(".jpg", left, [cv2.IMWRITE_JPEG_QUALITY, 95])
+        cv2.imencode(".jpg", right, [cv2.IMWRITE_JPEG_QUALITY, 95])
+        encode_png(code)
+        encode_png(flags)
+    cap.release()
+    return time.process_time() - t0
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=48, help="frames of the long clip")
@@ -74,6 +259,8 @@ def main() -> None:
                     help="also curate with a student checkpoint as the teacher (torch: backend, random weights) "
                          "and report the share of wall time inside model calls")
     ap.add_argument("--model-frames", type=int, default=4, help="frames of the model-teacher clip")
+    ap.add_argument("--reps", type=int, default=3, help="runs of each length for the CPU figures (best is kept)")
+    ap.add_argument("--cpu-only", action="store_true", help="only the CPU-per-frame and SGBM-vs-hand-loop figures")
     args = ap.parse_args()
     work = args.out or Path(tempfile.mkdtemp(prefix="sde-bench-"))
     work.mkdir(parents=True, exist_ok=True)
@@ -82,6 +269,10 @@ def main() -> None:
     long_clip = write_demo_clip(work / "long", width=960, height=540, num_frames=args.frames, seed=1, **no_gates)
     short_clip = write_demo_clip(work / "short", width=960, height=540, num_frames=args.short, seed=1, **no_gates)
 
+    cpu = _cpu_section(long_clip, work, args)
+    if args.cpu_only:
+        print(json.dumps(cpu, indent=1))
+        return
     one = _curate(long_clip, work / "out1", workers=1, shards=4, frames=args.frames)
     two = _curate(long_clip, work / "out2", workers=2, shards=4, frames=args.frames)
     short = _curate(short_clip, work / "out-short", workers=1, shards=1, frames=args.short)
@@ -103,6 +294,7 @@ def main() -> None:
         # so it uses more than one core: its CPU seconds over wall seconds say how much.
         "cores_used": {"1_worker": one["cpu_s"] / one["wall_s"], "2_workers": two["cpu_s"] / two["wall_s"]},
         "peak_rss_mib": {f"{args.short}_frames": short["peak_rss_mib"], f"{args.frames}_frames": one["peak_rss_mib"]},
+        **cpu,
     }
     if args.model_teacher != "none":
         from stereo_data_engine.student.checkpoint import save_student
@@ -124,6 +316,41 @@ def main() -> None:
             "wall_s": run["wall_s"],
         }
     print(json.dumps(result, indent=1))
+
+
+def _cpu_section(clip, work: Path, args) -> dict:
+    """The ``cpu`` and ``sgbm_vs_hand_loop`` figures (see the module doc)."""
+    files_teacher = f"files:{clip.gt_dir}"
+    whole = _cpu_per_frame(clip, work, args.frames, args.short, args.reps, files_teacher)
+    stages = _stage_cpu(clip, files_teacher, args.frames)
+    models = stages["ms_per_frame"]["teacher"] + stages["ms_per_frame"]["mono"]
+    engine = whole["cpu_ms_per_frame"] - models
+    cpu = {
+        "what": "files: teacher and mono (every frame kept), 1 worker x 1 thread; CPU ms per frame",
+        "whole_run_ms_per_frame": round(whole["cpu_ms_per_frame"], 1),
+        "models_ms_per_frame": round(models, 1),
+        "engine_ms_per_frame": round(engine, 1),
+        "engine_ms_per_frame_without_sky": round(engine - stages["ms_per_frame"]["sky"], 1),
+        "startup_cpu_s": round(whole["startup_cpu_s"], 2),
+        "stages_in_process": stages,
+        "cores_per_gpu": {f"teacher_{t}ms": round(engine / t, 2) for t in (50, 500)},
+    }
+    sg = _cpu_per_frame(clip, work, args.frames, args.short, args.reps, "sgbm")
+    full = _curate(clip, work / "sgbm-full", workers=1, shards=1, frames=args.frames)
+    hand_s = _hand_loop(clip, work / "sgbm-full", args.frames)
+    kept = ds.dataset(sorted(str(p) for p in (work / "sgbm-full").glob("shard-*.frames.parquet")),
+                      format="parquet").to_table().num_rows
+    return {
+        "cpu": cpu,
+        "sgbm_vs_hand_loop": {
+            "frames": kept,
+            "engine_cpu_s": round(full["cpu_s"], 2),
+            "hand_loop_cpu_s": round(hand_s, 2),
+            "ratio_incl_startup": round(full["cpu_s"] / hand_s, 3),
+            "ratio_excl_startup": round((full["cpu_s"] - sg["startup_cpu_s"]) / hand_s, 3),
+            "engine_ms_per_frame": round(sg["cpu_ms_per_frame"], 1),
+        },
+    }
 
 
 if __name__ == "__main__":
