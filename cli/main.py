@@ -64,6 +64,7 @@ def curate(
     jpeg_quality: int = typer.Option(95, "--jpeg-quality", help="JPEG quality of left/right members."),
     disp_scale: float = typer.Option(64.0, "--disp-scale", help="disp.png stores round(disparity * scale) in 16 bits."),
     samples_per_shard: int = typer.Option(1000, "--samples-per-shard", help="Frames planned per shard (a shard holds at most this many samples)."),
+    keep_rejected: bool = typer.Option(False, "--keep-rejected", help="Also store the frames rejected after the models (low consistency, low valid fraction, too much sky, mono fit) in rejected-XXXXXX.tar, with the same members as kept samples, so that sde refilter can re-decide them both ways."),
     workers: int = typer.Option(1, "--workers", "-j", help="Local worker processes; each loads its backends once."),
     batch_size: int = typer.Option(4, "--batch-size", help="Frames per model call; decoding and encoding overlap the models in their own threads."),
     device: str = typer.Option("auto", "--device", help="Device of model backends: auto, cpu, cuda or cuda:N (workers share out the GPUs)."),
@@ -97,7 +98,8 @@ def curate(
             max_disparity=max_disparity, teacher=teacher, mono=mono, mono_output=mono_output, sky=sky, sky_label=sky_label,
             normal_threshold_deg=normal_threshold, normal_window_px=normal_window, normal_tolerance_px=normal_tolerance, normal_residual_px=normal_residual, min_consistent=min_consistent,
             min_valid=min_valid, max_sky=max_sky, image_format=image_format, jpeg_quality=jpeg_quality,
-            disp_scale=disp_scale, samples_per_shard=samples_per_shard, workers=workers, batch_size=batch_size,
+            disp_scale=disp_scale, samples_per_shard=samples_per_shard, keep_rejected=keep_rejected,
+            workers=workers, batch_size=batch_size,
             device=device, executor=executor, ray_address=ray_address, max_retries=max_retries,
             unit_timeout_s=unit_timeout, overwrite=overwrite,
         )
@@ -160,31 +162,46 @@ def curate(
 
 
 def _print_stats(s: dict) -> None:
-    t = Table(title="frames", show_header=False)
+    """The tables of `sde stats`, laid out to fit 80 columns: short metric
+    names with the unit in them (stats.LABELS), compact numbers, no side
+    borders; long source paths fold instead of being cut."""
+    from rich import box
+
+    from stereo_data_engine.stats import format_number, label
+
+    def table(title: str, **kw) -> Table:
+        return Table(title=title, box=box.SIMPLE_HEAD, pad_edge=False, title_justify="left", **kw)
+
+    t = table("frames", show_header=False)
+    t.add_column(no_wrap=True)
+    t.add_column(justify="right")
     for k in ("frames_total", "frames_kept", "frames_rejected", "frames_error", "shards"):
-        t.add_row(k, str(s[k]))
+        t.add_row(k.replace("_", " "), str(s[k]))
     if s["keep_rate"] is not None:
-        t.add_row("keep_rate", f"{s['keep_rate']:.1%}")
+        t.add_row("keep rate", f"{s['keep_rate']:.1%}")
     out_console.print(t)
     for title, key in (("rejected by reason", "rejected_by_reason"), ("errors by reason", "errors_by_reason")):
         if s[key]:
-            t = Table(title=title)
-            t.add_column("reason")
-            t.add_column("frames", justify="right")
+            t = table(title)
+            t.add_column("reason", overflow="fold")
+            t.add_column("frames", justify="right", no_wrap=True)
             for r, n in s[key].items():
-                t.add_row(str(r), str(n))
+                t.add_row(escape(str(r)), str(n))
             out_console.print(t)
-    t = Table(title="distributions (frames that reached the masks)")
-    for col in ("metric", "unit", "n", "mean", "p05", "p25", "p50", "p75", "p95"):
-        t.add_column(col, justify="right" if col not in ("metric", "unit") else "left")
+    t = table("distributions (frames that reached the masks)",
+              caption="fractions: of non-sky pixels (sky: of all pixels)", caption_justify="left")
+    t.add_column("metric", no_wrap=True)
+    for col in ("n", "mean", "p05", "p25", "p50", "p75", "p95"):
+        t.add_column(col, justify="right", no_wrap=True)
     for name, d in s["distributions"].items():
-        t.add_row(name, d["unit"], str(d["count"]), *(f"{d[k]:.3g}" for k in ("mean", "p05", "p25", "p50", "p75", "p95")))
+        t.add_row(label(name), str(d["count"]), *(format_number(d[k]) for k in ("mean", "p05", "p25", "p50", "p75", "p95")))
     out_console.print(t)
-    t = Table(title="per source")
-    for col in ("source", "frames", "kept", "rejected", "error"):
-        t.add_column(col, justify="left" if col == "source" else "right")
+    t = table("per source")
+    t.add_column("source", overflow="fold", ratio=1)
+    for col in ("frames", "kept", "rejected", "error"):
+        t.add_column(col, justify="right", no_wrap=True)
     for src, d in s["sources"].items():
-        t.add_row(src, str(d["frames"]), str(d["kept"]), str(d["rejected"]), str(d["error"]))
+        t.add_row(escape(str(src)), str(d["frames"]), str(d["kept"]), str(d["rejected"]), str(d["error"]))
     out_console.print(t)
 
 
@@ -242,6 +259,29 @@ def inspect_sample(
     except PanelError as exc:
         _fail(str(exc), 1)
     console.print(f"wrote {output}")
+
+
+@app.command()
+def report(
+    out: Path = typer.Argument(..., help="A curation output folder."),
+    output: Optional[Path] = typer.Option(None, "-o", "--output", help="HTML file to write [default: OUT/report.html]."),
+    seed: int = typer.Option(0, "--seed", help="Seed of the random sample of kept frames shown."),
+    as_json: bool = typer.Option(False, "--json", help="Print what was written as JSON on stdout."),
+) -> None:
+    """Write one self-contained HTML page of a curation: summary cards, reasons,
+    distributions with the run's thresholds, keep rate per source, a what-if
+    curve of --min-consistent and thumbnail galleries (nothing fetched online)."""
+    from stereo_data_engine.report import ReportError, write_report
+
+    try:
+        info = write_report(out, output, seed=seed)
+    except ReportError as exc:
+        _fail(str(exc), 1)
+    if as_json:
+        out_console.print_json(json.dumps(info))
+    else:
+        console.print(f"wrote {escape(info['path'])} ({format_bytes(info['bytes'])}, {info['frames_total']} frames, "
+                      f"{info['thumbnails']} thumbnails)", highlight=False)
 
 
 @app.command()

@@ -29,6 +29,34 @@ DISTRIBUTIONS = (
     ("teacher_ms", "ms"),
 )
 QUANTILES = (0.05, 0.25, 0.5, 0.75, 0.95)
+# What a person reads (`sde stats` tables, `sde report`): short enough that the
+# distributions table fits 80 columns with its unit in the name; --json keeps
+# the column names.
+LABELS = {
+    "consistent_fraction": "consistent",
+    "valid_fraction": "valid",
+    "sky_fraction": "sky",
+    "sky_undecided_fraction": "sky undecided",
+    "vertical_error_px": "vert. error px",
+    "disp_p5": "disp p5 px",
+    "disp_p50": "disp p50 px",
+    "disp_p95": "disp p95 px",
+    "teacher_ms": "teacher ms",
+}
+
+
+def label(column: str) -> str:
+    """The display name of a statistics column (the column itself when it has none)."""
+    return LABELS.get(column, column)
+
+
+def format_number(value: float) -> str:
+    """At most 6 characters for the tables: 3 significant digits, integers from 1000."""
+    if value != value:
+        return "nan"
+    if abs(value) >= 999.5:
+        return f"{value:.0f}" if abs(value) < 1e6 else f"{value:.1e}"
+    return f"{value:.3g}"
 
 
 def _sidecars(out_dir: Path) -> list[str]:

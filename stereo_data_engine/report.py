@@ -1,0 +1,411 @@
+"""``sde report``: one self-contained HTML page of a curation output (cards, charts, what-if curve, thumbnail galleries).
+
+Everything is inline: charts are SVG (:mod:`~stereo_data_engine.svgplot`),
+thumbnails are JPEG data URIs, styles sit in one ``<style>``; the only
+script is inline and only marks, for a test or a curious reader, whether
+every image decoded. Nothing is fetched, so the file opens offline and can
+be mailed.
+
+Scale: the frames sidecars are read for the columns the page needs only
+(:data:`COLUMNS`, via :func:`~stereo_data_engine.stats.read_frames`); a
+thumbnail is read by indexing its tar's member headers and seeking to the
+member's bytes, never by extracting or reading the tar through.
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import json
+import tarfile
+from datetime import datetime, timezone
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
+
+from . import svgplot
+from .conventions import MaskFlag, decode_disparity
+from .panel import colorize_disparity
+from .stats import label, read_frames
+
+COLUMNS = ["key", "source", "shard_id", "frame_index", "timestamp_s", "status", "reason_code", "reason",
+           "consistent_fraction", "valid_fraction", "sky_fraction", "vertical_error_px",
+           "disp_p5", "disp_p50", "disp_p95"]
+GALLERY = 8  # thumbnails per gallery
+THUMB_W = 180  # px of each of the three tiles of a thumbnail
+LOW_CONSISTENCY = "low_consistency"
+# Histograms: column, plan option holding its threshold, the side that is kept.
+HISTOGRAMS = (
+    ("consistent_fraction", "min_consistent", "above"),
+    ("valid_fraction", "min_valid", "above"),
+    ("sky_fraction", "max_sky", "below"),
+    ("vertical_error_px", "max_vertical_error", "below"),
+    ("disp_p5", None, "above"),
+    ("disp_p50", None, "above"),
+    ("disp_p95", "max_disparity", "below"),
+)
+
+
+class ReportError(RuntimeError):
+    pass
+
+
+# -- reading ------------------------------------------------------------------
+
+def read_options(out_dir: Path) -> dict:
+    """The run's options (thresholds) from ``plan.json``, else ``index.json``; ``{}`` when neither is readable."""
+    for name in ("plan.json", "index.json"):
+        path = Path(out_dir) / name
+        try:
+            return dict(json.loads(path.read_text())["options"])
+        except (OSError, ValueError, KeyError, TypeError):
+            continue
+    return {}
+
+
+def tar_offsets(path: Path) -> dict[str, tuple[int, int]]:
+    """Member name -> (byte offset of its data, size), from the headers only
+    (tarfile seeks over each member's data; nothing is extracted)."""
+    out = {}
+    with tarfile.open(path, "r:") as tf:
+        for m in tf:
+            if m.isfile():
+                out[m.name] = (m.offset_data, m.size)
+    return out
+
+
+class TarReader:
+    """Reads members of a folder's tars by seeking; one header index per tar, built on first use."""
+
+    def __init__(self, out_dir: Path):
+        self.out_dir = Path(out_dir)
+        self.offsets: dict[str, dict[str, tuple[int, int]]] = {}
+
+    def has(self, tar_name: str) -> bool:
+        return (self.out_dir / tar_name).is_file()
+
+    def sample(self, tar_name: str, key: str) -> dict[str, bytes] | None:
+        """Members of sample ``key`` in ``tar_name`` (extension -> bytes), or None when absent."""
+        path = self.out_dir / tar_name
+        if tar_name not in self.offsets:
+            try:
+                self.offsets[tar_name] = tar_offsets(path)
+            except (OSError, tarfile.TarError):
+                self.offsets[tar_name] = {}
+        found = {n[len(key) + 1:]: at for n, at in self.offsets[tar_name].items() if n.startswith(key + ".")}
+        if "json" not in found:
+            return None
+        members = {}
+        with open(path, "rb") as fh:
+            for ext, (offset, size) in found.items():
+                fh.seek(offset)
+                members[ext] = fh.read(size)
+        return members
+
+
+def thumbnail(members: dict[str, bytes], width: int = THUMB_W) -> bytes | None:
+    """left | disparity | mask, each ``width`` px wide, as JPEG bytes (None
+    when a member does not decode). Mask colours as in ``sde inspect``:
+    green consistent, red labelled but inconsistent, blue sky, yellow
+    sky-undecided, grey no label."""
+    try:
+        meta = json.loads(members["json"])
+        ext = "png" if "left.png" in members else "jpg"
+        left = cv2.imdecode(np.frombuffer(members[f"left.{ext}"], np.uint8), cv2.IMREAD_COLOR)
+        code = cv2.imdecode(np.frombuffer(members["disp.png"], np.uint8), cv2.IMREAD_UNCHANGED)
+        flags = cv2.imdecode(np.frombuffer(members["mask.png"], np.uint8), cv2.IMREAD_UNCHANGED)
+    except (KeyError, ValueError, cv2.error):
+        return None
+    if left is None or code is None or flags is None:
+        return None
+    h = max(1, round(left.shape[0] * width / left.shape[1]))
+
+    def small(img, interp):
+        return cv2.resize(img, (width, h), interpolation=interp)
+
+    left_s = small(left, cv2.INTER_AREA)
+    disp = decode_disparity(code, float(meta.get("disp_scale", 64.0)))
+    disp[(flags & MaskFlag.SKY) > 0] = np.nan
+    finite = np.isfinite(disp)
+    hi = float(np.percentile(disp[finite], 99)) if finite.any() else 1.0
+    disp_bgr = colorize_disparity(small(disp, cv2.INTER_NEAREST), hi)[:, :, ::-1]
+    f = small(flags, cv2.INTER_NEAREST)
+    colour = np.full_like(left_s, 128)
+    colour[(f & MaskFlag.TEACHER_VALID) > 0] = (40, 40, 220)
+    colour[(f & MaskFlag.NORMAL_CONSISTENT) > 0] = (60, 200, 40)
+    colour[(f & MaskFlag.SKY) > 0] = (240, 110, 60)
+    colour[(f & MaskFlag.SKY_UNDECIDED) > 0] = (40, 200, 230)
+    mask = cv2.addWeighted(left_s, 0.45, colour, 0.55, 0)
+    gap = np.full((h, 2, 3), 255, np.uint8)
+    ok, buf = cv2.imencode(".jpg", np.hstack([left_s, gap, np.ascontiguousarray(disp_bgr), gap, mask]),
+                           [cv2.IMWRITE_JPEG_QUALITY, 82])
+    return buf.tobytes() if ok else None
+
+
+# -- numbers ------------------------------------------------------------------
+
+def _np(table: pa.Table, name: str) -> np.ndarray:
+    return pc.fill_null(pc.cast(table.column(name), pa.float64()), float("nan")).to_numpy()
+
+
+def _strings(table: pa.Table, name: str) -> np.ndarray:
+    return np.asarray(table.column(name).to_pylist(), dtype=object)
+
+
+def what_if(consistent: np.ndarray, eligible: np.ndarray, steps: int = 101) -> tuple[np.ndarray, np.ndarray]:
+    """Frames that would be kept against ``--min-consistent`` t in [0, 1]:
+    the frames that passed every other gate (``eligible``, bool (N,)) whose
+    ``consistent`` (float (N,)) is >= t. ``(thresholds (steps,), kept (steps,))``."""
+    c = np.sort(consistent[eligible & np.isfinite(consistent)])
+    ts = np.linspace(0.0, 1.0, steps)
+    return ts, (c.size - np.searchsorted(c, ts, side="left")).astype(np.float64)
+
+
+def footage_hours(table: pa.Table) -> float | None:
+    """Hours of video the sampled frames span: per source, the time from
+    its first to its last sampled frame plus one sampling step; None when no
+    source has timestamps (image folders)."""
+    ts = _np(table, "timestamp_s")
+    ok = np.isfinite(ts) & (_np(table, "frame_index") >= 0)
+    if not ok.any():
+        return None
+    src = _strings(table, "source")[ok]
+    ts = ts[ok]
+    order = np.lexsort((ts, src))
+    src, ts = src[order], ts[order]
+    total = 0.0
+    starts = np.flatnonzero(np.r_[True, src[1:] != src[:-1]])
+    ends = np.r_[starts[1:], src.size]
+    for a, b in zip(starts, ends):
+        t = ts[a:b]
+        step = float(np.median(np.diff(t))) if t.size > 1 else 0.0
+        total += float(t[-1] - t[0]) + step
+    return total / 3600.0
+
+
+def footage_text(hours: float | None) -> str:
+    """``4.20 h``, ``12.5 min``, ``0.5 s``; ``–`` when unknown."""
+    if hours is None:
+        return "–"
+    if hours >= 1:
+        return f"{hours:.2f} h"
+    return f"{hours * 60:.1f} min" if hours * 60 >= 1 else f"{hours * 3600:.1f} s"
+
+
+def _counts(values: np.ndarray) -> list[tuple[str, int]]:
+    if values.size == 0:
+        return []
+    names, n = np.unique(values.astype(str), return_counts=True)
+    return sorted(zip(names.tolist(), n.tolist()), key=lambda kv: (-kv[1], kv[0]))
+
+
+# -- the page -----------------------------------------------------------------
+
+CSS = """
+body{font:14px/1.4 system-ui,-apple-system,"Segoe UI",Roboto,sans-serif;margin:0;background:#f5f6f8;color:#222}
+main{max-width:1240px;margin:0 auto;padding:18px}
+h1{font-size:22px;margin:4px 0 2px}h2{font-size:17px;margin:26px 0 8px;border-bottom:1px solid #ccd;padding-bottom:4px}
+.sub{color:#666;margin:0 0 14px;word-break:break-all}
+.cards{display:flex;flex-wrap:wrap;gap:10px}.card{background:#fff;border-radius:8px;padding:10px 14px;min-width:120px;
+box-shadow:0 1px 3px #0002}.card b{display:block;font-size:22px}.card span{color:#666;font-size:12px}
+.charts{display:flex;flex-wrap:wrap;gap:12px}.chart{background:#fff;border-radius:8px;padding:8px;box-shadow:0 1px 3px #0002}
+svg text{font:11px system-ui,sans-serif;fill:#333}svg .ttl{font-weight:600;font-size:12px}svg .thr{fill:#c0392b;font-weight:600}
+svg .ax{fill:#666}.none{color:#888;font-style:italic}
+.gallery{display:flex;flex-wrap:wrap;gap:10px}.thumb{margin:0;background:#fff;border-radius:6px;padding:6px;box-shadow:0 1px 3px #0002;
+width:544px}.thumb img{display:block;width:544px;height:auto}.thumb code{font-size:12px}.thumb div{font-size:12px;color:#444}
+table.rows{border-collapse:collapse;background:#fff}table.rows td,table.rows th{padding:3px 8px;border-bottom:1px solid #eee;
+font-size:12px;text-align:left}.legend{font-size:12px;color:#555}
+"""
+
+SCRIPT = """
+(function(){var root=document.documentElement,errors=0;
+window.addEventListener('error',function(){errors++;root.setAttribute('data-errors',errors)},true);
+function mark(){var imgs=document.images,ok=0;for(var i=0;i<imgs.length;i++){
+if(imgs[i].complete&&imgs[i].naturalWidth>0){ok++}}root.setAttribute('data-images',imgs.length);
+root.setAttribute('data-images-decoded',ok);root.setAttribute('data-errors',errors);root.setAttribute('data-report-ready','1')}
+window.addEventListener('load',mark)})();
+"""
+
+
+def _fmt(v: float | None, digits: str = ".3f") -> str:
+    return "–" if v is None or v != v else format(v, digits)
+
+
+def _card(value: str, caption: str) -> str:
+    return f'<div class="card"><b>{html.escape(value)}</b><span>{html.escape(caption)}</span></div>'
+
+
+def _thumb_html(jpeg: bytes | None, row: dict, why: str) -> str:
+    nums = ", ".join(f"{label(c)} {_fmt(row.get(c))}" for c in ("consistent_fraction", "valid_fraction", "sky_fraction"))
+    nums += f", vert. error {_fmt(row.get('vertical_error_px'), '.2f')} px, disp p50 {_fmt(row.get('disp_p50'), '.1f')} px"
+    img = (f'<img alt="{html.escape(row["key"])}" src="data:image/jpeg;base64,{base64.b64encode(jpeg).decode()}">'
+           if jpeg else '<div class="none">thumbnail unavailable (sample not stored)</div>')
+    reason = row.get("reason") or "kept"
+    return (f'<figure class="thumb">{img}<figcaption><code>{html.escape(row["key"])}</code> · '
+            f'{html.escape(str(row["status"]))} · {html.escape(str(reason))}<div>{html.escape(nums)}</div>'
+            f'<div>{html.escape(why)}</div></figcaption></figure>')
+
+
+def _gallery(title: str, note: str, rows: list[dict], reader: TarReader, tar_of) -> tuple[str, int]:
+    """A gallery section and the number of thumbnails it holds."""
+    if not rows:
+        return f'<h2>{html.escape(title)}</h2><p class="none">{html.escape(note or "no frames")}</p>', 0
+    parts, n = [], 0
+    for row, why in rows:
+        tar = tar_of(row)
+        members = reader.sample(tar, row["key"]) if tar and reader.has(tar) else None
+        jpeg = thumbnail(members) if members else None
+        n += jpeg is not None
+        parts.append(_thumb_html(jpeg, row, why))
+    return (f'<h2>{html.escape(title)}</h2><p class="legend">{html.escape(note)}</p>'
+            f'<div class="gallery">{"".join(parts)}</div>'), n
+
+
+def build_report(out_dir: Path, *, seed: int = 0, per_gallery: int = GALLERY) -> tuple[str, dict]:
+    """The page's HTML and a summary of what it holds (counts, thumbnails).
+
+    Raises:
+        ReportError: ``out_dir`` holds no frames sidecars (not a curation output).
+    """
+    out_dir = Path(out_dir)
+    try:
+        table = read_frames(out_dir, COLUMNS)
+    except (FileNotFoundError, ValueError) as exc:
+        raise ReportError(str(exc)) from None
+    opts = read_options(out_dir)
+    status = _strings(table, "status")
+    code = _strings(table, "reason_code")
+    is_frame = _np(table, "frame_index") >= 0
+    kept, rejected, error = status == "kept", status == "rejected", status == "error"
+    total = int(is_frame.sum())
+    sources = _strings(table, "source")
+    hours = footage_hours(table)
+    reader = TarReader(out_dir)
+    shard_ids = table.column("shard_id").to_numpy()
+    rejected_tars = sorted(p.name for p in out_dir.glob("rejected-*.tar"))
+
+    def tar_of(row: dict) -> str:
+        stem = f"{int(row['shard_id']):06d}.tar"
+        return f"shard-{stem}" if row["status"] == "kept" else f"rejected-{stem}"
+
+    def row_at(i: int) -> dict:
+        return {c: table.column(c)[i].as_py() for c in COLUMNS}
+
+    # Cards
+    n_sources = len(np.unique(sources.astype(str))) if sources.size else 0
+    keep_rate = kept.sum() / total if total else None
+    cards = "".join([
+        _card(f"{total:,}", "frames seen"), _card(f"{int(kept.sum()):,}", "kept"),
+        _card(f"{int(rejected.sum()):,}", "rejected"), _card(f"{int(error.sum()):,}", "errors"),
+        _card("–" if keep_rate is None else f"{keep_rate:.1%}", "keep rate"),
+        _card(footage_text(hours), "of footage spanned"),
+        _card(f"{n_sources:,}", "sources"), _card(f"{len(np.unique(shard_ids)):,}", "shards"),
+    ])
+
+    # Reasons
+    rej_counts, err_counts = _counts(code[rejected]), _counts(code[error])
+    reasons = (f'<div class="charts"><div class="chart"><b>rejected by reason</b>'
+               f'{svgplot.hbars(rej_counts, colour=svgplot.ORANGE, title="rejected by reason")}</div>'
+               f'<div class="chart"><b>errors by reason</b>'
+               f'{svgplot.hbars(err_counts, colour=svgplot.RED, title="errors by reason")}</div></div>')
+
+    # Histograms over frames that reached the masks
+    measured = kept | rejected
+    hists = []
+    for col, opt, keep in HISTOGRAMS:
+        thr = opts.get(opt) if opt else None
+        thr = float(thr) if isinstance(thr, (int, float)) and not isinstance(thr, bool) else None
+        lo_hi = {"lo": 0.0, "hi": 1.0} if col.endswith("_fraction") else {}
+        unit = "px" if col.endswith("_px") or col.startswith("disp_") else "fraction"
+        title = f"{label(col)} ({opt} {thr:g})" if thr is not None else label(col)
+        hists.append(f'<div class="chart">{svgplot.histogram(_np(table, col)[measured], threshold=thr, keep=keep, title=title, unit=unit, **lo_hi)}</div>')
+
+    # Keep rate per source, worst first
+    per_source = []
+    if total:
+        src_f = sources[is_frame].astype(str)
+        names, inverse, n = np.unique(src_f, return_inverse=True, return_counts=True)
+        k = np.bincount(inverse, weights=kept[is_frame].astype(float), minlength=names.size)
+        rate = k / n
+        order = np.lexsort((names, rate))[:30]
+        per_source = [(f"{Path(names[i]).name} ({int(n[i])})", float(rate[i])) for i in order]
+    source_note = f"{len(per_source)} worst of {n_sources} sources" if n_sources > len(per_source) else f"{n_sources} source(s)"
+    source_chart = svgplot.hbars(per_source, colour=svgplot.GREEN, fmt=lambda v: f"{v:.0%}", max_value=1.0,
+                                 width=640, title="keep rate per source")
+
+    # What-if curve
+    consistent = _np(table, "consistent_fraction")
+    eligible = kept | (rejected & (code == LOW_CONSISTENCY))
+    min_c = opts.get("min_consistent")
+    if np.isfinite(consistent[eligible]).any():
+        ts, n_kept = what_if(consistent, eligible)
+        whatif = svgplot.curve(ts, n_kept, marker_x=float(min_c) if min_c is not None else None,
+                               title="frames kept against --min-consistent", x_label="--min-consistent",
+                               y_label="frames kept")
+    else:
+        whatif = '<p class="none">no consistency measured (run without a monocular model): the threshold does nothing</p>'
+
+    # Galleries
+    rng = np.random.default_rng(seed)
+    kept_idx = np.flatnonzero(kept)
+    low = kept_idx[np.argsort(np.nan_to_num(consistent[kept_idx], nan=np.inf), kind="stable")][:per_gallery]
+    g1 = [(row_at(i), "lowest consistency among kept frames") for i in low]
+    rand = np.sort(rng.choice(kept_idx, size=min(per_gallery, kept_idx.size), replace=False)) if kept_idx.size else []
+    g3 = [(row_at(i), f"random kept frame (seed {seed})") for i in rand]
+    near_idx = np.flatnonzero(rejected & (code == LOW_CONSISTENCY))
+    near = near_idx[np.argsort(-np.nan_to_num(consistent[near_idx], nan=-np.inf), kind="stable")][:per_gallery]
+    g2 = [(row_at(i), "closest below the threshold") for i in near]
+    g4 = []
+    for reason, _ in rej_counts:
+        idx = np.flatnonzero(rejected & (code == reason))
+        stored = [i for i in idx[:200] if reader.has(tar_of({"shard_id": shard_ids[i], "status": "rejected"}))]
+        g4.append((row_at(int((stored or idx)[0])), f"example of {reason}"))
+    kept_note = "left | disparity (turbo, 0 to p99) | mask (green consistent, red inconsistent, blue sky, yellow sky-undecided, grey no label)"
+    rej_note = ("from rejected-*.tar" if rejected_tars else
+                "this run did not keep rejected frames (curate with --keep-rejected to see them): numbers only")
+    galleries, n_thumbs = [], 0
+    for title, note, rows in (
+        ("kept frames with the lowest consistency", kept_note, g1),
+        ("rejected frames closest to the threshold", rej_note, g2),
+        ("a random sample of kept frames", kept_note, g3),
+        ("one example per rejection reason", rej_note, g4),
+    ):
+        section, n = _gallery(title, note, rows, reader, tar_of)
+        galleries.append(section)
+        n_thumbs += n
+
+    made = datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
+    threshold_list = ", ".join(f"{k} {opts[k]}" for k in ("min_consistent", "min_valid", "max_sky", "max_vertical_error",
+                                                          "max_disparity") if k in opts)
+    page = f"""<!DOCTYPE html>
+<html lang="en"><head><meta charset="utf-8"><meta name="viewport" content="width=device-width, initial-scale=1">
+<title>curation report: {html.escape(out_dir.name)}</title><style>{CSS}</style><script>{SCRIPT}</script></head>
+<body><main>
+<h1>curation report</h1><p class="sub">{html.escape(str(out_dir.resolve()))} · made {made} · thresholds: {html.escape(threshold_list or "unknown (no plan.json)")}</p>
+<div class="cards">{cards}</div>
+<h2>rejections and errors</h2>{reasons}
+<h2>distributions (frames that reached the masks), with the run's thresholds</h2><div class="charts">{"".join(hists)}</div>
+<h2>keep rate per source, worst first</h2><p class="legend">{html.escape(source_note)}; in brackets: frames</p><div class="chart">{source_chart}</div>
+<h2>what if: frames kept against --min-consistent</h2><p class="legend">Frames that passed every other gate, kept at each threshold (sde refilter applies one without re-running the models).</p><div class="chart">{whatif}</div>
+{"".join(galleries)}
+</main></body></html>
+"""
+    info = {"frames_total": total, "frames_kept": int(kept.sum()), "frames_rejected": int(rejected.sum()),
+            "frames_error": int(error.sum()), "thumbnails": n_thumbs, "rejected_tars": len(rejected_tars),
+            "bytes": len(page.encode())}
+    return page, info
+
+
+def write_report(out_dir: Path, output: Path | None = None, *, seed: int = 0) -> dict:
+    """Write the page to ``output`` (default ``OUT/report.html``) under a
+    temporary name first; returns :func:`build_report`'s summary plus ``path``."""
+    page, info = build_report(out_dir, seed=seed)
+    output = Path(output) if output is not None else Path(out_dir) / "report.html"
+    output.parent.mkdir(parents=True, exist_ok=True)
+    tmp = output.with_name(output.name + ".tmp")
+    tmp.write_text(page, encoding="utf-8")
+    tmp.replace(output)
+    return {**info, "path": str(output)}
