@@ -29,6 +29,7 @@ import pyarrow.compute as pc
 from . import svgplot
 from .conventions import MaskFlag, decode_disparity
 from .panel import colorize_disparity
+from .shards import StoredSampleError, open_binary, stored_tar_name, tar_member_index
 from .stats import label, read_frames
 
 COLUMNS = ["key", "source", "shard_id", "frame_index", "timestamp_s", "status", "reason_code", "reason",
@@ -66,41 +67,33 @@ def read_options(out_dir: Path) -> dict:
     return {}
 
 
-def tar_offsets(path: Path) -> dict[str, tuple[int, int]]:
-    """Member name -> (byte offset of its data, size), from the headers only
-    (tarfile seeks over each member's data; nothing is extracted)."""
-    out = {}
-    with tarfile.open(path, "r:") as tf:
-        for m in tf:
-            if m.isfile():
-                out[m.name] = (m.offset_data, m.size)
-    return out
-
-
 class TarReader:
-    """Reads members of a folder's tars by seeking; one header index per tar, built on first use."""
+    """Reads samples of an output's tars by seeking to their members; each
+    tar's header index (:func:`~stereo_data_engine.shards.tar_member_index`)
+    is built once, on first use."""
 
     def __init__(self, out_dir: Path):
         self.out_dir = Path(out_dir)
-        self.offsets: dict[str, dict[str, tuple[int, int]]] = {}
+        self.index: dict[str, dict[str, dict[str, tuple[int, int]]]] = {}
 
     def has(self, tar_name: str) -> bool:
         return (self.out_dir / tar_name).is_file()
 
     def sample(self, tar_name: str, key: str) -> dict[str, bytes] | None:
-        """Members of sample ``key`` in ``tar_name`` (extension -> bytes), or None when absent."""
+        """Members of sample ``key`` in ``tar_name`` (extension -> bytes), or
+        None when the tar or the sample is not there or cannot be read."""
         path = self.out_dir / tar_name
-        if tar_name not in self.offsets:
+        if tar_name not in self.index:
             try:
-                self.offsets[tar_name] = tar_offsets(path)
-            except (OSError, tarfile.TarError):
-                self.offsets[tar_name] = {}
-        found = {n[len(key) + 1:]: at for n, at in self.offsets[tar_name].items() if n.startswith(key + ".")}
-        if "json" not in found:
+                self.index[tar_name] = tar_member_index(path)
+            except (OSError, tarfile.TarError, StoredSampleError):
+                self.index[tar_name] = {}
+        where = self.index[tar_name].get(key)
+        if not where or "json" not in where:
             return None
         members = {}
-        with open(path, "rb") as fh:
-            for ext, (offset, size) in found.items():
+        with open_binary(path) as fh:
+            for ext, (offset, size) in sorted(where.items()):
                 fh.seek(offset)
                 members[ext] = fh.read(size)
         return members
@@ -288,8 +281,7 @@ def build_report(out_dir: Path, *, seed: int = 0, per_gallery: int = GALLERY) ->
     rejected_tars = sorted(p.name for p in out_dir.glob("rejected-*.tar"))
 
     def tar_of(row: dict) -> str:
-        stem = f"{int(row['shard_id']):06d}.tar"
-        return f"shard-{stem}" if row["status"] == "kept" else f"rejected-{stem}"
+        return stored_tar_name(int(row["shard_id"]), "kept" if row["status"] == "kept" else "rejected")
 
     def row_at(i: int) -> dict:
         return {c: table.column(c)[i].as_py() for c in COLUMNS}
