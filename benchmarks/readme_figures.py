@@ -1,0 +1,137 @@
+"""Regenerate the README's measured numbers: rewrites the blocks between ``<!-- figures:NAME -->`` and ``<!-- /figures:NAME -->``.
+
+Blocks:
+
+- ``demo``: the label-accuracy table and kept/rejected counts of the default
+  demo (``sde demo``: 48 frames, 640x360), from the run's ``demo_report.json``;
+- ``summary``: the end-of-run summary ``sde curate`` prints for that same
+  demo output (re-run on it: nothing is redone, the summary is the real one);
+- ``report``: ``benchmarks/bench_report.py`` (time and peak memory of
+  ``sde report`` over S shards' sidecars; S = ``--report-shards``, 10,000).
+
+Usage: python benchmarks/readme_figures.py [--only demo,summary,report] [--report-json FILE] [--report-shards N]
+
+``--report-json`` uses a bench_report output already measured instead of
+re-running it (minutes on 2 cores). Prints which blocks changed; exits 1 if
+a marker pair is missing.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+README = ROOT / "README.md"
+sys.path.insert(0, str(ROOT))
+
+LABEL_ROWS = (("all_teacher_valid", "all teacher-valid"), ("lr_consistent", "left-right consistent"),
+              ("normal_consistent", "normal-consistent"))
+REASON_WORDS = {"duplicate": "duplicate (a paused camera)", "low_consistency": "low consistency"}
+
+
+def demo_block(work: Path) -> tuple[str, Path]:
+    from stereo_data_engine.demo import run_demo
+
+    out = work / "demo"
+    report = run_demo(out)
+    if not report["ok"]:
+        raise SystemExit(f"the demo failed: {json.dumps(report)[:2000]}")
+    labels = report["label_accuracy_vs_ground_truth"]
+    lines = ["| pixels supervised | EPE px | bad-1 % | bad-3 % |", "|---|---|---|---|"]
+    for key, name in LABEL_ROWS:
+        e = labels[key]
+        cells = [f"{e['epe_px']:.2f}", f"{e['bad1_pct']:.1f}", f"{e['bad3_pct']:.2f}" if e["bad3_pct"] < 1 else f"{e['bad3_pct']:.1f}"]
+        if key == "normal_consistent":
+            cells = [f"**{c}**" for c in cells]
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    rejected = ", ".join(f"{n} {REASON_WORDS.get(code, code.replace('_', ' '))}"
+                         for code, n in report["rejected_by_reason"].items())
+    sky = f" (sky mask IoU against the truth: {report['sky_iou']:.2f}.)" if report.get("sky_iou") is not None else ""
+    lines += ["", f"{report['frames_kept']} of {report['frames_total']} frames kept; rejected: {rejected or 'none'}.{sky}"]
+    return "\n".join(lines), out
+
+
+def summary_block(demo_out: Path) -> str:
+    """What ``sde curate`` prints at the end for the demo's output (a resume: the same options as the demo)."""
+    scene = json.loads((demo_out / "input" / "scene.json").read_text())
+    clip = next(p for p in (demo_out / "input").iterdir() if p.stem == "clip" and p.suffix in (".mp4", ".avi"))
+    cmd = [sys.executable, "-m", "cli.main", "curate", str(clip), "--out", str(demo_out / "shards"), "--stride", "1",
+           "--fov-deg", repr(float(scene["rig"]["fov_deg"])), "--rig", "parallel", "--mono",
+           f"files:{demo_out / 'input' / 'mono'}", "--mono-output", "inverse", "--samples-per-shard", "16"]
+    env = dict(os.environ, COLUMNS="100", TERM="dumb")
+    env.pop("FORCE_COLOR", None)
+    res = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
+    text = res.stderr
+    if "already done (resuming)" not in text:
+        raise SystemExit(f"re-running the demo's curation did not resume (options drifted from the demo?):\n{text}")
+    start = text.index("done: ")
+    shown = text[start:].replace(str(demo_out / "shards"), "demo-out/shards")
+    shown = " ".join(shown.splitlines()[0].split()) + "\n" + "\n".join(shown.splitlines()[1:])
+    return "```text\n$ sde curate demo-out/input/clip.mp4 --out demo-out/shards ...   # the demo's run\n" + shown.rstrip() + "\n```"
+
+
+def report_block(args, work: Path) -> str:
+    if args.report_json:
+        r = json.loads(Path(args.report_json).read_text())
+    else:
+        res = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "bench_report.py"), "--shards",
+                              str(args.report_shards), "--work", str(work / "bench-report")],
+                             cwd=ROOT, capture_output=True, text=True, timeout=3600)
+        if res.returncode:
+            raise SystemExit(res.stderr)
+        r = json.loads(res.stdout)
+    return (f"`python benchmarks/bench_report.py` ({r['shards']:,} shards' sidecars × {r['rows_per_shard']} rows = "
+            f"{r['frames']:,} frames, plus three real shards with their rejected tars; {r['machine']['cpus']} shared "
+            f"CPU cores): `sde report` takes **{r['report_s_median']:.1f} s** (the whole command with imports "
+            f"{r['command_wall_s_median']:.1f} s), peak RSS **{r['peak_rss_mib_median']:.0f} MiB** (imports "
+            f"included); the page is {r['html_mb']:.2f} MB with {r['thumbnails']} thumbnails. Median of "
+            f"{len(r['runs'])} runs.")
+
+
+def rewrite(text: str, name: str, body: str) -> tuple[str, bool]:
+    pattern = re.compile(rf"(<!-- figures:{name} -->\n)(.*?)(<!-- /figures:{name} -->)", re.S)
+    m = pattern.search(text)
+    if m is None:
+        raise SystemExit(f"README.md: no <!-- figures:{name} --> ... <!-- /figures:{name} --> block")
+    new = text[: m.start()] + m.group(1) + body.rstrip() + "\n" + m.group(3) + text[m.end():]
+    return new, new != text
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--only", default="demo,summary,report", help="comma-separated blocks to regenerate")
+    ap.add_argument("--report-json", default=None, help="a bench_report.py output to use instead of re-running it")
+    ap.add_argument("--report-shards", type=int, default=10_000)
+    ap.add_argument("--work", type=Path, default=None)
+    args = ap.parse_args()
+    only = [b.strip() for b in args.only.split(",") if b.strip()]
+    unknown = set(only) - {"demo", "summary", "report"}
+    if unknown:
+        raise SystemExit(f"--only: unknown block(s) {sorted(unknown)}")
+    work = args.work or Path(tempfile.mkdtemp(prefix="sde-readme-"))
+    text = README.read_text(encoding="utf-8")
+    blocks = {}
+    demo_out = None
+    if "demo" in only or "summary" in only:
+        body, demo_out = demo_block(work)
+        if "demo" in only:
+            blocks["demo"] = body
+    if "summary" in only:
+        blocks["summary"] = summary_block(demo_out)
+    if "report" in only:
+        blocks["report"] = report_block(args, work)
+    for name, body in blocks.items():
+        text, changed = rewrite(text, name, body)
+        print(f"{name}: {'updated' if changed else 'unchanged'}")
+    README.write_text(text, encoding="utf-8")
+
+
+if __name__ == "__main__":
+    main()
