@@ -79,17 +79,24 @@ class TarReader:
     def has(self, tar_name: str) -> bool:
         return (self.out_dir / tar_name).is_file()
 
+    def _where(self, tar_name: str, key: str) -> dict[str, tuple[int, int]] | None:
+        if tar_name not in self.index:
+            try:
+                self.index[tar_name] = tar_member_index(self.out_dir / tar_name)
+            except (OSError, tarfile.TarError, StoredSampleError):
+                self.index[tar_name] = {}
+        where = self.index[tar_name].get(key)
+        return where if where and "json" in where else None
+
+    def contains(self, tar_name: str, key: str) -> bool:
+        return self._where(tar_name, key) is not None
+
     def sample(self, tar_name: str, key: str) -> dict[str, bytes] | None:
         """Members of sample ``key`` in ``tar_name`` (extension -> bytes), or
         None when the tar or the sample is not there or cannot be read."""
         path = self.out_dir / tar_name
-        if tar_name not in self.index:
-            try:
-                self.index[tar_name] = tar_member_index(path)
-            except (OSError, tarfile.TarError, StoredSampleError):
-                self.index[tar_name] = {}
-        where = self.index[tar_name].get(key)
-        if not where or "json" not in where:
+        where = self._where(tar_name, key)
+        if where is None:
             return None
         members = {}
         with open_binary(path) as fh:
@@ -235,7 +242,8 @@ def _thumb_html(jpeg: bytes | None, row: dict, why: str) -> str:
     nums = ", ".join(f"{label(c)} {_fmt(row.get(c))}" for c in ("consistent_fraction", "valid_fraction", "sky_fraction"))
     nums += f", vert. error {_fmt(row.get('vertical_error_px'), '.2f')} px, disp p50 {_fmt(row.get('disp_p50'), '.1f')} px"
     img = (f'<img alt="{html.escape(row["key"])}" src="data:image/jpeg;base64,{base64.b64encode(jpeg).decode()}">'
-           if jpeg else '<div class="none">thumbnail unavailable (sample not stored)</div>')
+           if jpeg else '<div class="none">no stored sample (rejected tars hold the frames rejected after the models, '
+           'with --keep-rejected)</div>')
     reason = row.get("reason") or "kept"
     return (f'<figure class="thumb">{img}<figcaption><code>{html.escape(row["key"])}</code> · '
             f'{html.escape(str(row["status"]))} · {html.escape(str(reason))}<div>{html.escape(nums)}</div>'
@@ -353,8 +361,10 @@ def build_report(out_dir: Path, *, seed: int = 0, per_gallery: int = GALLERY) ->
     g4 = []
     for reason, _ in rej_counts:
         idx = np.flatnonzero(rejected & (code == reason))
-        stored = [i for i in idx[:200] if reader.has(tar_of({"shard_id": shard_ids[i], "status": "rejected"}))]
-        g4.append((row_at(int((stored or idx)[0])), f"example of {reason}"))
+        keys = table.column("key")
+        stored = next((int(i) for i in idx[:200] if reader.contains(
+            stored_tar_name(int(shard_ids[i]), "rejected"), keys[int(i)].as_py())), int(idx[0]))
+        g4.append((row_at(stored), f"example of {reason}"))
     kept_note = "left | disparity (turbo, 0 to p99) | mask (green consistent, red inconsistent, blue sky, yellow sky-undecided, grey no label)"
     rej_note = ("from rejected-*.tar" if rejected_tars else
                 "this run did not keep rejected frames (curate with --keep-rejected to see them): numbers only")
