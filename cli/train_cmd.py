@@ -19,7 +19,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from cli.console import console, fail
 
 train_app = typer.Typer(
-    help="Train the real-time stereo student on curated shards (distillation stage).",
+    help="Train the real-time stereo student on curated shards: distill, search, prune, recipe (the whole chain).",
     no_args_is_help=True,
     add_completion=False,
     pretty_exceptions_enable=False,
@@ -137,6 +137,56 @@ def distill(
         sys.stdout.write(json.dumps(summary, indent=1) + "\n")
     else:
         console.print(f"done: {summary['step']} steps; student → {summary['student']}", highlight=False)
+
+
+@train_app.command()
+def recipe(
+    shards: str = typer.Option(..., "--shards", help="Curated shards (same syntax as distill). The last tenth is held out unless --val-shards is given."),
+    out: Path = typer.Option(..., "--out", "-o", help="Run folder: recipe.json, distill/, search/, prune/, finetune/, export/student.onnx, summary.json. Re-running resumes at the first unfinished stage."),
+    val_shards: Optional[str] = typer.Option(None, "--val-shards", help="Held-out shards for the search's delta-error and every stage's EPE; must not overlap --shards."),
+    preset: str = typer.Option("full", "--preset", help="full (the GPU recipe, defaults below) or tiny (the whole chain in about a minute on a CPU; for trying it out)."),
+    reference: Optional[str] = typer.Option(None, "--reference", help="Config of the heavy reference trained first (default: heavy; tiny preset: tiny-heavy)."),
+    feature_teacher: Optional[str] = typer.Option(None, "--feature-teacher", help="Feature teacher of the distill stage: torch:CKPT or hf:DIR (see distill)."),
+    distill_steps: Optional[int] = typer.Option(None, "--distill-steps", help="Steps of the reference's distillation (full: 100000)."),
+    finetune_steps: Optional[int] = typer.Option(None, "--finetune-steps", help="Steps of the pruning retrain (full: 20000)."),
+    search_steps: Optional[int] = typer.Option(None, "--search-steps", help="Training steps per search candidate (full: 300)."),
+    search_workers: int = typer.Option(1, "--search-workers", help="Search candidates trained in parallel (local processes)."),
+    budget_fraction: Optional[float] = typer.Option(None, "--budget-fraction", help="Search budget: cut this fraction of the searched blocks' reference time, in (0, 1) (full: 0.4; tiny: 0.15)."),
+    budget_ms: Optional[float] = typer.Option(None, "--budget-ms", help="Search budget in ms instead (e.g. -40, the paper's on an RTX 3090)."),
+    prune_ratio: Optional[float] = typer.Option(None, "--prune-ratio", help="Fraction of the refiner's channels removed (full: 0.6, the method's)."),
+    batch_size: Optional[int] = typer.Option(None, "--batch-size", "-b", help="Samples per step and GPU of the distill and fine-tune stages (full: 8)."),
+    num_workers: Optional[int] = typer.Option(None, "--num-workers", "-j", help="DataLoader workers per GPU (full: 4)."),
+    device: Optional[str] = typer.Option(None, "--device", help="auto, cpu, cuda or cuda:N (full: auto; tiny: cpu)."),
+    seed: int = typer.Option(0, "--seed", help="Seed of every stage."),
+    as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON on stdout."),
+) -> None:
+    """The whole student chain: distill the heavy reference -> blockwise search down to the
+    time budget -> prune the refiner -> retrain it (distill --init --train-only refiner)
+    -> export to ONNX. Every stage's output is in OUT; a re-run resumes."""
+    from train.recipe import RecipeConfig, run_recipe
+    from train.search import InfeasibleBudget
+
+    if preset not in ("full", "tiny"):
+        fail(f"--preset must be full or tiny, got {preset!r}")
+    given = {"reference": reference, "feature_teacher": feature_teacher, "distill_steps": distill_steps,
+             "finetune_steps": finetune_steps, "search_steps": search_steps, "budget_fraction": budget_fraction,
+             "budget_ms": budget_ms, "prune_ratio": prune_ratio, "batch_size": batch_size, "num_workers": num_workers,
+             "device": device}
+    kw = {k: v for k, v in given.items() if v is not None}
+    if budget_ms is not None and budget_fraction is None:
+        kw["budget_fraction"] = None
+    kw.update(val_shards=val_shards, search_workers=search_workers, seed=seed)
+    try:
+        cfg = (RecipeConfig.tiny(shards, str(out), **kw) if preset == "tiny"
+               else RecipeConfig(shards=shards, out=str(out), **kw))
+        summary = run_recipe(cfg, log=lambda m: console.print(m, highlight=False))
+    except (ValueError, FileNotFoundError, FileExistsError, ImportError, InfeasibleBudget) as exc:
+        fail(str(exc))
+    if as_json:
+        sys.stdout.write(json.dumps(summary, indent=1) + "\n")
+    else:
+        epe = "  ".join(f"{k} {v:.3f}" for k, v in summary["held_out_epe_px"].items())
+        console.print(f"held-out EPE (px): {epe}; ONNX → {summary['stages']['export']['onnx']}", highlight=False)
 
 
 # Blockwise search and refiner pruning (Fast-FoundationStereo's 2nd and 3rd acceleration steps).

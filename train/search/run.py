@@ -52,6 +52,9 @@ class SearchSettings:
     workers: int = 1  # parallel training processes
     device: str = "cpu"
     budget_ms: float | None = None  # None: table and Pareto family only, no assembly
+    # Alternative budget: Δτ = −fraction × the reference blocks' own time (what a device-independent
+    # recipe can ask for: "half as slow"); used when budget_ms is None.
+    budget_fraction: float | None = None
     time_size: tuple[int, int] = (480, 640)  # (H, W) at which blocks are timed
     warmup: int = 3
     repeats: int = 10
@@ -96,15 +99,16 @@ def write_table(rows: Sequence[Mapping], path: str | Path) -> Path:
 
 
 def plot_pareto(points: Sequence[Selection], rows: Sequence[Mapping], path: str | Path,
-                chosen: Selection | None = None) -> Path | None:
-    """A plot of the Pareto front, only if matplotlib is installed (returns None otherwise)."""
+                chosen: Selection | None = None) -> Path:
+    """A PNG of the Pareto front (Δerror against Δtime): matplotlib when installed,
+    else drawn with OpenCV (always written)."""
     try:
         import matplotlib
 
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
     except ImportError:
-        return None
+        return _plot_pareto_cv2(points, rows, path, chosen)
     fig, ax = plt.subplots(figsize=(6, 4))
     single = [r for r in rows if r.get("status") == "trained"]
     ax.scatter([r["delta_time_ms"] for r in single], [r["delta_error"] for r in single], s=10, c="0.7",
@@ -119,6 +123,56 @@ def plot_pareto(points: Sequence[Selection], rows: Sequence[Mapping], path: str 
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
+    return Path(path)
+
+
+def _plot_pareto_cv2(points: Sequence[Selection], rows: Sequence[Mapping], path: str | Path,
+                    chosen: Selection | None) -> Path:
+    """:func:`plot_pareto` without matplotlib: axes, single-block swaps (grey), the front
+    (blue steps), the chosen point (red), tick labels at the ends of both axes."""
+    import cv2
+    import numpy as np
+
+    w, h, m = 720, 480, 70
+    img = np.full((h, w, 3), 255, np.uint8)
+    single = [(r["delta_time_ms"], r["delta_error"]) for r in rows
+              if r.get("status") == "trained" and r.get("delta_error") is not None]
+    front = [(p.delta_time_ms, p.delta_error) for p in points]
+    every = single + front + ([(chosen.delta_time_ms, chosen.delta_error)] if chosen else []) + [(0.0, 0.0)]
+    xs, ys = [p[0] for p in every], [p[1] for p in every]
+    x0, x1 = min(xs), max(xs)
+    y0, y1 = min(ys), max(ys)
+    x1, y1 = (x1 if x1 > x0 else x0 + 1.0), (y1 if y1 > y0 else y0 + 1.0)
+
+    def px(t: float, e: float) -> tuple[int, int]:
+        return (int(m + (t - x0) / (x1 - x0) * (w - 2 * m)), int(h - m - (e - y0) / (y1 - y0) * (h - 2 * m)))
+
+    black, font = (0, 0, 0), cv2.FONT_HERSHEY_SIMPLEX
+    cv2.line(img, (m, h - m), (w - m, h - m), black, 1)
+    cv2.line(img, (m, m), (m, h - m), black, 1)
+    for t, e in single:
+        cv2.circle(img, px(t, e), 3, (180, 180, 180), -1)
+    steps = []
+    for (t, e), nxt in zip(front, front[1:] + [None]):
+        steps.append(px(t, e))
+        if nxt is not None:
+            steps.append(px(nxt[0], e))
+    if len(steps) > 1:
+        cv2.polylines(img, [np.array(steps, np.int32)], False, (200, 90, 20), 2)
+    for t, e in front:
+        cv2.circle(img, px(t, e), 5, (200, 90, 20), -1)
+    if chosen is not None:
+        cv2.circle(img, px(chosen.delta_time_ms, chosen.delta_error), 8, (0, 0, 230), 2)
+    cv2.putText(img, "dtime (ms)", (w // 2 - 40, h - 20), font, 0.5, black, 1, cv2.LINE_AA)
+    cv2.putText(img, "derror (EPE px)", (5, m - 20), font, 0.5, black, 1, cv2.LINE_AA)
+    cv2.putText(img, f"{x0:+.3g}", (m - 20, h - m + 20), font, 0.4, black, 1, cv2.LINE_AA)
+    cv2.putText(img, f"{x1:+.3g}", (w - m - 30, h - m + 20), font, 0.4, black, 1, cv2.LINE_AA)
+    cv2.putText(img, f"{y0:+.3g}", (5, h - m), font, 0.4, black, 1, cv2.LINE_AA)
+    cv2.putText(img, f"{y1:+.3g}", (5, m + 5), font, 0.4, black, 1, cv2.LINE_AA)
+    cv2.putText(img, "grey: single-block swaps  blue: Pareto front  red: chosen", (m, 30), font, 0.45, black, 1,
+                cv2.LINE_AA)
+    if not cv2.imwrite(str(path), img):
+        raise OSError(f"cannot write {path}")
     return Path(path)
 
 
@@ -172,6 +226,17 @@ def run_search(
     def delta_t(c: Candidate) -> float:
         return times[c.key]["block_ms"] - times[c.key]["reference_block_ms"]
 
+    # Each block's own time in the reference (median over its paired measurements).
+    reference_ms = {}
+    for cand in candidates:
+        reference_ms.setdefault(cand.block, []).append(times[cand.key]["reference_block_ms"])
+    reference_filter_ms = float(sum(sorted(v)[len(v) // 2] for v in reference_ms.values()))
+    budget_ms = settings.budget_ms
+    if budget_ms is None and settings.budget_fraction is not None:
+        budget_ms = -settings.budget_fraction * reference_filter_ms
+        log(f"budget: {settings.budget_fraction:.0%} of the searched blocks' {reference_filter_ms:.3f} ms "
+            f"-> Δτ = {budget_ms:+.3f} ms")
+
     eligible = [c for c in candidates if not settings.require_faster or delta_t(c) < 0]
     tasks = [
         {
@@ -218,6 +283,8 @@ def run_search(
         "reference": str(ref_path),
         "reference_epe": ref_epe,
         "device": _device_name(device),
+        "timing_device": device.type,  # timings are only valid for the device they were measured on
+        "reference_blocks_ms": reference_filter_ms,
         "time_size": list(settings.time_size),
         "candidates": len(candidates),
         "trained": len(tasks),
@@ -230,8 +297,8 @@ def run_search(
         r["chosen"] = None
     write_table(rows, run / "candidates.parquet")  # before selecting: an infeasible budget keeps the table
     chosen = None
-    if settings.budget_ms is not None:
-        chosen = select_architecture(selectable, settings.budget_ms, solver=settings.solver,
+    if budget_ms is not None:
+        chosen = select_architecture(selectable, budget_ms, solver=settings.solver,
                                      num_blocks=len(model.config.cost_filter))
         picked = set(zip(chosen.blocks, chosen.choice))
         for r in rows:
@@ -243,8 +310,6 @@ def run_search(
         summary.update(chosen=chosen.as_dict(), checkpoint=str(run / "searched"),
                        architecture=str(run / "architecture.json"))
         write_table(rows, run / "candidates.parquet")
-    plot = plot_pareto(front, rows, run / "pareto.png", chosen)
-    if plot is not None:
-        summary["plot"] = str(plot)
+    summary["plot"] = str(plot_pareto(front, rows, run / "pareto.png", chosen))
     summary["rows"] = rows
     return summary

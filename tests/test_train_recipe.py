@@ -1,0 +1,110 @@
+"""``sde train recipe``: the whole chain on CPU with the tiny heavy reference, every stage's output, resume at the first unfinished stage."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import torch
+from safetensors.torch import load_file
+from typer.testing import CliRunner
+
+from cli.train_cmd import train_app
+from stereo_data_engine.student.checkpoint import load_student
+from stereo_data_engine.student.config import StudentConfig
+from train.recipe import STAGE_FILE, STAGES, RecipeConfig, run_recipe
+from train.search import REFERENCE
+from train_shards import plane_samples, write_shards
+
+pytest.importorskip("torch_pruning")
+pytest.importorskip("onnxruntime")
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+@pytest.fixture(scope="module")
+def shards(tmp_path_factory) -> Path:
+    """3 training shards + 1 held out: planes at varying disparity (2..9 px)."""
+    out = tmp_path_factory.mktemp("shards")
+    write_shards(out, plane_samples(8, 48, 64, [2, 9, 4, 7, 3, 8, 5, 6], image_format="jpg"), per_shard=2)
+    return out
+
+
+@pytest.fixture(scope="module")
+def recipe_run(shards, tmp_path_factory):
+    run = tmp_path_factory.mktemp("recipe") / "run"
+    cfg = RecipeConfig.tiny(str(shards / "shard-{000000..000002}.tar"), str(run),
+                            val_shards=str(shards / "shard-000003.tar"))
+    logs: list[str] = []
+    summary = run_recipe(cfg, log=logs.append)
+    return cfg, run, summary, logs
+
+
+def test_the_recipe_writes_every_stage_and_chains_them(recipe_run):
+    cfg, run, summary, _ = recipe_run
+    for stage in STAGES:
+        assert (run / stage / STAGE_FILE).is_file(), stage
+    stages = summary["stages"]
+    reference = load_student(stages["distill"]["student"])
+    assert reference.config == StudentConfig.tiny_heavy()
+    assert (run / "search" / "pareto.png").stat().st_size > 1000
+    searched = load_student(stages["search"]["student"])
+    # The budget (30% less time than the reference's searched blocks) cannot be met by the
+    # reference: some block was replaced, and its weights are the trained candidate's own.
+    arch = json.loads((run / "search" / "architecture.json").read_text())
+    replaced = {int(b): name for b, name in arch["choice"].items() if name != REFERENCE}
+    assert replaced and stages["search"]["chosen"]["delta_time_ms"] < 0
+    for block, name in replaced.items():
+        trained = load_file(str(run / "search" / "candidates" / f"{block:02d}_{name}" / "block.safetensors"))
+        mine = searched.cost_filter.blocks[block].state_dict()
+        assert trained.keys() == mine.keys() and all(torch.equal(trained[k], mine[k]) for k in trained)
+    pruned = load_student(stages["prune"]["student"])
+    assert pruned.config.refiner.hidden < searched.config.refiner.hidden
+    assert pruned.config.cost_filter == searched.config.cost_filter
+    tuned = load_student(stages["finetune"]["student"])
+    assert tuned.config == pruned.config
+    # Fine-tuning trained the refiner only, starting from the pruned weights.
+    before, after = pruned.state_dict(), tuned.state_dict()
+    changed = {k.split(".")[0] for k in before if not torch.equal(before[k], after[k])}
+    assert changed == {"context", "update"}
+    finetune = json.loads((run / "finetune" / "run.json").read_text())
+    assert finetune["init"] == stages["prune"]["student"] and finetune["init_loss"] is False
+    assert finetune["hidden_teacher"] == stages["search"]["student"] and finetune["train_only"] == ["refiner"]
+    assert (run / "export" / "student.onnx").is_file() and stages["export"]["parity_max_abs_diff_px"] < 0.05
+    assert set(summary["held_out_epe_px"]) == {"distill", "search", "prune", "finetune"}
+    assert json.loads((run / "summary.json").read_text())["held_out_epe_px"] == summary["held_out_epe_px"]
+
+
+def test_a_rerun_resumes_at_the_first_unfinished_stage(recipe_run):
+    cfg, run, summary, _ = recipe_run
+    marker = run / "finetune" / STAGE_FILE
+    marker.unlink()
+    (run / "export" / STAGE_FILE).unlink()
+    onnx_mtime = (run / "export" / "student.onnx").stat().st_mtime_ns
+    search_mtime = (run / "search" / "searched" / "model.safetensors").stat().st_mtime_ns
+    logs: list[str] = []
+    again = run_recipe(cfg, log=logs.append)
+    assert [m for m in logs if m.endswith("running")] == ["finetune: running", "export: running"]
+    assert (run / "search" / "searched" / "model.safetensors").stat().st_mtime_ns == search_mtime
+    assert (run / "export" / "student.onnx").stat().st_mtime_ns != onnx_mtime
+    # The fine-tune run found its finished checkpoint: same weights as the first time.
+    assert again["held_out_epe_px"] == summary["held_out_epe_px"]
+    with pytest.raises(ValueError, match=r"different \['prune_ratio'\]"):
+        run_recipe(RecipeConfig(**{**cfg.to_dict(), "prune_ratio": 0.5, "crop": tuple(cfg.crop),
+                                   "search_crop": tuple(cfg.search_crop), "time_size": tuple(cfg.time_size)}))
+
+
+def test_cli_recipe_validates_before_writing(shards, tmp_path):
+    result = CliRunner().invoke(train_app, ["recipe", "--shards", str(shards / "shard-000000.tar"),
+                                            "--out", str(tmp_path / "r"), "--preset", "tiny"])
+    assert result.exit_code == 2 and "held out" in result.output and not (tmp_path / "r").exists()
+    result = CliRunner().invoke(train_app, ["recipe", "--shards", str(shards), "--out", str(tmp_path / "r"),
+                                            "--budget-fraction", "1.5"])
+    assert result.exit_code == 2 and "budget_fraction" in result.output

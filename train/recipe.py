@@ -1,0 +1,298 @@
+"""``sde train recipe``: the whole student chain, distill -> search -> prune -> fine-tune -> export, resumable stage by stage.
+
+Stages and their outputs, all under ``RUN``::
+
+    RUN/recipe.json              the RecipeConfig (a re-run must keep it, bookkeeping aside)
+    RUN/distill/                 the heavy reference (``reference`` config, default ``heavy``:
+                                 APC Kd=17, residual 3D, disparity transformer), distilled
+                                 from the curated pseudo-labels (a distill run dir; student/)
+    RUN/search/                  blockwise search of its cost filter down to the time budget
+                                 (candidates.parquet, pareto.json, pareto.png, searched/)
+    RUN/prune/pruned/            the searched student's refiner pruned (ratio 0.6 by default)
+    RUN/finetune/                the pruning retrain through the real trainer: ``distill
+                                 --init pruned --train-only refiner --hidden-teacher searched
+                                 --no-init-loss`` (a distill run dir; student/)
+    RUN/export/student.onnx      the fine-tuned student, exported and parity-checked
+    RUN/summary.json             held-out EPE of every stage's model, paths, seconds per stage
+
+Each stage writes ``RUN/<stage>/stage.json`` last: a re-run skips stages that have
+it and resumes the first that does not (distill and fine-tune from their newest
+checkpoint, search from its stored candidates and timings, prune and export from
+scratch: they are short). Held-out data (``val_shards``, else the last tenth of
+``shards``) is never trained on; it gives the search its Δerror and every stage its EPE.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import torch
+
+from stereo_data_engine.student.checkpoint import load_student
+
+from .distill import DistillConfig, train
+from .distributed import resolve_device
+from .loader import AugmentConfig, CuratedShards, expand_shards, make_loader
+
+STAGES = ("distill", "search", "prune", "finetune", "export")
+STAGE_FILE = "stage.json"
+# May change between a run and its resumption (they do not change what is computed).
+BOOKKEEPING = frozenset({"out", "device", "num_workers", "search_workers", "log_every", "ckpt_every"})
+
+Log = Callable[[str], None]
+
+
+def _quiet(_: str) -> None:
+    pass
+
+
+@dataclass
+class RecipeConfig:
+    """Every knob of the chain; defaults are the full-size GPU recipe (README: training).
+
+    Data: ``shards``, ``val_shards`` (held out; default the last tenth of ``shards``).
+    Stage 1: ``reference`` (student config spec of the heavy reference),
+    ``feature_teacher`` (``torch:CKPT`` or ``hf:DIR``), ``distill_steps``.
+    Shared by both trainer stages: ``crop``, ``batch_size``, ``lr``, ``warmup_steps``.
+    Search: ``search_steps`` per candidate, ``budget_fraction`` (Δτ = −fraction × the
+    searched blocks' reference time) or ``budget_ms``, ``search_restriction`` (as a
+    ``--candidates`` file), fixed batches ``search_train_batches``/``search_val_batches``
+    of ``search_crop``, timing at ``time_size``.
+    Prune: ``prune_ratio``, ``round_to``, ``importance_batches``.
+    Fine-tune: ``finetune_steps``. Export: ``export_iters`` (None: the config's).
+    """
+
+    shards: str
+    out: str
+    val_shards: str | None = None
+    reference: str = "heavy"
+    feature_teacher: str | None = None
+    distill_steps: int = 100_000
+    crop: tuple[int, int] = (320, 736)
+    batch_size: int = 8
+    lr: float = 1e-4
+    warmup_steps: int = 500
+    num_workers: int = 4
+    search_steps: int = 300
+    search_workers: int = 1
+    search_lr: float = 1e-3
+    budget_fraction: float | None = 0.4
+    budget_ms: float | None = None
+    search_restriction: dict | None = None
+    search_train_batches: int = 32
+    search_val_batches: int = 8
+    search_batch_size: int = 4
+    search_crop: tuple[int, int] = (256, 512)
+    time_size: tuple[int, int] = (480, 640)
+    time_warmup: int = 3
+    time_repeats: int = 10
+    prune_ratio: float = 0.6
+    round_to: int = 8
+    importance_batches: int = 16
+    finetune_steps: int = 20_000
+    export_iters: int | None = None
+    log_every: int = 50
+    ckpt_every: int = 5000
+    device: str = "auto"
+    seed: int = 0
+    extra: dict = field(default_factory=dict)  # free-form notes kept in recipe.json
+
+    def __post_init__(self) -> None:
+        for name in ("crop", "search_crop", "time_size"):
+            setattr(self, name, tuple(int(v) for v in getattr(self, name)))
+        problems = []
+        for name in ("distill_steps", "batch_size", "search_steps", "search_workers", "search_train_batches",
+                     "search_val_batches", "search_batch_size", "time_repeats", "round_to", "importance_batches",
+                     "finetune_steps", "log_every", "ckpt_every"):
+            if getattr(self, name) < 1:
+                problems.append(f"{name} must be >= 1")
+        if self.budget_ms is None and self.budget_fraction is None:
+            problems.append("give budget_fraction or budget_ms")
+        if self.budget_fraction is not None and not 0 < self.budget_fraction < 1:
+            problems.append(f"budget_fraction must be in (0, 1), got {self.budget_fraction}")
+        if not 0 <= self.prune_ratio < 1:
+            problems.append(f"prune_ratio must be in [0, 1), got {self.prune_ratio}")
+        if self.export_iters is not None and self.export_iters < 0:
+            problems.append("export_iters must be >= 0")
+        if problems:
+            raise ValueError("invalid RecipeConfig: " + "; ".join(problems))
+
+    @staticmethod
+    def tiny(shards: str, out: str, **kw) -> "RecipeConfig":
+        """The whole chain in about a minute on a CPU: the tiny heavy reference, a few
+        steps per stage, one candidate in seven of the nine blocks, small timing inputs."""
+        base = dict(
+            shards=shards, out=out, reference="tiny-heavy", distill_steps=30, crop=(48, 64), batch_size=2, lr=2e-3,
+            warmup_steps=0, num_workers=0, search_steps=10, search_train_batches=2, search_val_batches=1,
+            search_batch_size=2, search_crop=(48, 64), time_size=(64, 96), time_warmup=1, time_repeats=3,
+            search_restriction={"blocks": {"0": ["apc-d3"], "1": ["apc-d3-m12"], "2": ["excite"], "3": [],
+                                           "4": ["dt-l1-h2-f2"], "5": [], "6": ["excite"], "7": ["apc-d3-m8"],
+                                           "8": ["excite"]}},
+            budget_fraction=0.15, round_to=4, importance_batches=2, finetune_steps=6, log_every=5, ckpt_every=10,
+            device="cpu",
+        )
+        base.update(kw)
+        return RecipeConfig(**base)
+
+    def to_dict(self) -> dict:
+        return json.loads(json.dumps(dataclasses.asdict(self)))
+
+    @staticmethod
+    def from_dict(data: typing.Mapping) -> "RecipeConfig":
+        known = {f.name for f in dataclasses.fields(RecipeConfig)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise ValueError(f"unknown RecipeConfig key(s) {unknown}")
+        return RecipeConfig(**data)
+
+
+def split_shards(shards: str, val_shards: str | None) -> tuple[list[str], list[str]]:
+    """Training and held-out shard lists: ``val_shards`` (must not overlap), or the
+    last tenth (at least one) of ``shards``."""
+    train_urls = expand_shards(shards)
+    if val_shards is not None:
+        val = expand_shards(val_shards)
+        overlap = sorted(set(train_urls) & set(val))
+        if overlap:
+            raise ValueError(f"val_shards overlaps shards ({overlap[:3]}...): held-out data must be unseen")
+        return train_urls, val
+    if len(train_urls) < 2:
+        raise ValueError("one shard only: give val_shards, or curate at least two shards so one can be held out")
+    n_val = max(1, len(train_urls) // 10)
+    return train_urls[:-n_val], train_urls[-n_val:]
+
+
+def fixed_batches(urls: list[str], count: int, batch_size: int, crop: tuple[int, int], seed: int) -> list[dict]:
+    """``count`` batches of seeded crops without augmentation (the same on every run)."""
+    from .search import take_batches
+
+    stream = CuratedShards(urls, augment=AugmentConfig.off(crop=crop), shuffle_buffer=0, seed=seed)
+    return take_batches(make_loader(stream, batch_size), count)
+
+
+def _done(run: Path, stage: str) -> dict | None:
+    marker = run / stage / STAGE_FILE
+    return json.loads(marker.read_text()) if marker.is_file() else None
+
+
+def _mark(run: Path, stage: str, record: dict) -> dict:
+    marker = run / stage / STAGE_FILE
+    tmp = marker.with_name(STAGE_FILE + ".tmp")
+    tmp.write_text(json.dumps(record, indent=1) + "\n")
+    tmp.replace(marker)  # written last: a stage with stage.json is complete
+    return record
+
+
+def _check_config(run: Path, cfg: RecipeConfig) -> None:
+    path = run / "recipe.json"
+    if path.is_file():
+        saved = json.loads(path.read_text())
+        current = cfg.to_dict()
+        changed = sorted(k for k in set(saved) | set(current) if k not in BOOKKEEPING and saved.get(k) != current.get(k))
+        if changed:
+            raise ValueError(f"{run} was started with different {changed}; use the same options or a new --out")
+    run.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(cfg.to_dict(), indent=1) + "\n")
+
+
+def run_recipe(cfg: RecipeConfig, log: Log = _quiet) -> dict:
+    """Run (or resume) the chain; returns the summary also written to ``RUN/summary.json``."""
+    from .search import SearchSettings, evaluate_epe, run_search
+
+    run = Path(cfg.out)
+    train_urls, val_urls = split_shards(cfg.shards, cfg.val_shards)  # bad inputs fail before anything is written
+    device = str(resolve_device(cfg.device))
+    _check_config(run, cfg)
+    records: dict[str, dict] = {}
+    shards = "::".join(train_urls)
+
+    def trainer(stage: str, **kw) -> dict:
+        dcfg = DistillConfig(shards=shards, out=str(run / stage), crop=cfg.crop, batch_size=cfg.batch_size,
+                             lr=cfg.lr, warmup_steps=cfg.warmup_steps, num_workers=cfg.num_workers,
+                             log_every=cfg.log_every, ckpt_every=cfg.ckpt_every, device=device, seed=cfg.seed, **kw)
+        summary = train(dcfg)
+        return {"student": summary["student"], "steps": summary["step"], "metrics": summary["metrics"]}
+
+    def stage_distill() -> dict:
+        return trainer("distill", student=cfg.reference, feature_teacher=cfg.feature_teacher, steps=cfg.distill_steps)
+
+    def stage_search() -> dict:
+        settings = SearchSettings(
+            steps=cfg.search_steps, lr=cfg.search_lr, workers=cfg.search_workers, device=device,
+            budget_ms=cfg.budget_ms, budget_fraction=cfg.budget_fraction if cfg.budget_ms is None else None,
+            time_size=cfg.time_size, warmup=cfg.time_warmup, repeats=cfg.time_repeats, seed=cfg.seed,
+        )
+        train_b = fixed_batches(train_urls, cfg.search_train_batches, cfg.search_batch_size, cfg.search_crop, cfg.seed)
+        val_b = fixed_batches(val_urls, cfg.search_val_batches, cfg.search_batch_size, cfg.search_crop, cfg.seed)
+        restriction = None
+        if cfg.search_restriction is not None:  # the --candidates file format, block keys as strings
+            restriction = {**cfg.search_restriction}
+            if "blocks" in restriction:
+                restriction["blocks"] = {int(k): v for k, v in restriction["blocks"].items()}
+        summary = run_search(records["distill"]["student"], run / "search", train_b, val_b, settings, restriction, log)
+        summary.pop("rows")
+        return {"student": summary["checkpoint"], "chosen": summary["chosen"], "plot": summary.get("plot"),
+                "table": summary["table"], "timing_device": summary["timing_device"]}
+
+    def stage_prune() -> dict:
+        from .prune import prune_refiner, save_pruned
+
+        model = load_student(records["search"]["student"], map_location=device).eval()
+        batches = fixed_batches(train_urls, cfg.importance_batches, cfg.search_batch_size, cfg.search_crop,
+                                cfg.seed + 1)
+        result = prune_refiner(model, batches, ratio=cfg.prune_ratio, round_to=cfg.round_to)
+        path = save_pruned(result, run / "prune" / "pruned")
+        return {"student": str(path), "widths_before": result.widths_before, "widths_after": result.widths_after,
+                "refiner_params_before": result.params_before, "refiner_params_after": result.params_after}
+
+    def stage_finetune() -> dict:
+        return trainer("finetune", init=records["prune"]["student"], train_only=("refiner",),
+                       hidden_teacher=records["search"]["student"], init_loss=False, steps=cfg.finetune_steps)
+
+    def stage_export() -> dict:
+        from .export import DEFAULT_ITERS, export_onnx
+
+        path = run / "export" / "student.onnx"
+        iters = cfg.export_iters if cfg.export_iters is not None else load_student(
+            records["finetune"]["student"]).config.refiner.iterations
+        report = export_onnx(records["finetune"]["student"], path, iters=iters if iters is not None else DEFAULT_ITERS)
+        return {"onnx": str(path), "parity_max_abs_diff_px": report.max_abs_diff_px, "iters": iters}
+
+    steps = {"distill": stage_distill, "search": stage_search, "prune": stage_prune, "finetune": stage_finetune,
+             "export": stage_export}
+    for stage in STAGES:
+        done = _done(run, stage)
+        if done is not None:
+            log(f"{stage}: done ({run / stage / STAGE_FILE})")
+            records[stage] = done
+            continue
+        log(f"{stage}: running")
+        (run / stage).mkdir(parents=True, exist_ok=True)
+        start = time.perf_counter()
+        record = steps[stage]()
+        record["seconds"] = round(time.perf_counter() - start, 2)
+        records[stage] = _mark(run, stage, record)
+        log(f"{stage}: finished in {record['seconds']:.1f} s")
+
+    held_out = fixed_batches(val_urls, cfg.search_val_batches, cfg.search_batch_size, cfg.search_crop, cfg.seed)
+    models = {stage: records[stage]["student"] for stage in ("distill", "search", "prune", "finetune")}
+    epe = {}
+    for stage, path in models.items():
+        model = load_student(path, map_location=device)
+        epe[stage] = evaluate_epe(model, held_out)
+        del model
+    summary = {"run": str(run), "stages": records, "held_out_epe_px": epe,
+               "parameters": {s: sum(p.numel() for p in load_student(p).parameters()) for s, p in models.items()}}
+    (run / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
+    if torch.cuda.is_available():
+        torch.cuda.empty_cache()
+    return summary
+
+
+__all__ = ["BOOKKEEPING", "STAGES", "STAGE_FILE", "RecipeConfig", "fixed_batches", "run_recipe", "split_shards"]
