@@ -52,8 +52,8 @@ def eval_cmd(
     out: Optional[Path] = typer.Option(None, "--out", "-o", help="Folder for per_image.parquet (one row per image per model), summary.json and panels/."),
     worst: int = typer.Option(0, "--worst", help="Write panels (left | ground truth | prediction | error) of the N worst images per model to OUT/panels/ (needs --out)."),
     rank_by: str = typer.Option("epe_px", "--rank-by", help="Per-image metric that orders the worst images: epe_px, bp0_5_pct, bp1_pct, bp2_pct, bp3_pct, bp4_pct, d1_pct."),
-    region: Optional[str] = typer.Option(None, "--region", help="Region of the table and of --rank-by: nonocc (non-occluded pixels; default when the benchmark has masks) or all (every pixel with ground truth)."),
-    average: str = typer.Option("pixel", "--average", help="Averaging over images in the table: pixel (pixel-weighted, KITTI's) or image (image-averaged, Middlebury/ETH3D tables). The JSON has both."),
+    region: Optional[str] = typer.Option(None, "--region", help="Region of the table and of --rank-by: nonocc (non-occluded pixels) or all (every pixel with ground truth). Default: the benchmark's published protocol (Middlebury, ETH3D: nonocc; KITTI: all)."),
+    average: Optional[str] = typer.Option(None, "--average", help="Averaging over images in the table: pixel (pixel-weighted) or image (each image's rate averaged). Default: the protocol's (Middlebury BP-2 and ETH3D BP-1: image; KITTI D1: pixel). The JSON has both."),
     device: str = typer.Option("auto", "--device", help=_DEVICE_HELP),
     iters: Optional[int] = typer.Option(None, "--iters", help="Refinement iterations of student checkpoints (default: the checkpoint's config); ONNX exports have theirs fixed."),
     amp: bool = typer.Option(False, "--amp/--no-amp", help="Autocast (bf16/fp16) for student checkpoints on CUDA; off: float32 numbers."),
@@ -63,8 +63,12 @@ def eval_cmd(
 ) -> None:
     """Zero-shot evaluation of one or several models on a stereo benchmark:
     EPE (px), BP-0.5/1/2/3/4 (%), D1 (%) on non-occluded and on all pixels,
-    pixel-weighted and image-averaged. Exits 1 when a model failed on some pairs."""
+    pixel-weighted and image-averaged. The table follows the benchmark's published
+    protocol by default and names it. Exits 1 when a model failed on some pairs."""
     from train.evaluate import evaluate, summary_table
+
+    if average is not None and average not in ("pixel", "image"):
+        fail(f"--average must be pixel or image, got {average!r}")
 
     progress = Progress(TextColumn("[bold]eval"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[name]}"),
                         TimeElapsedColumn(), console=console, transient=True, disable=not console.is_terminal)

@@ -174,3 +174,54 @@ def test_cli_eval(bench_dir, tmp_path):
     partial.mkdir()
     res = runner.invoke(app, ["eval", f"files:{partial}", "--dataset", f"folder:{bench_dir}", "--limit", "1"])
     assert res.exit_code == 1  # ran, but the model failed on a pair
+
+
+@pytest.mark.parametrize("kind, metric, region, average", [
+    ("middlebury-H", "BP-2 % *", "nonocc", "image"),
+    ("eth3d", "BP-1 % *", "nonocc", "image"),
+    ("kitti2015", "D1 % *", "all", "pixel"),
+])
+def test_table_defaults_follow_the_published_protocol(bench_dir, tmp_path, kind, metric, region, average):
+    """Middlebury BP-2 / ETH3D BP-1 on non-occluded pixels averaged per image, KITTI D1 over
+    all labelled pixels: the default table shows exactly those numbers and names the protocol."""
+    import dataclasses
+
+    from rich.console import Console
+
+    from train.evaluate import protocol_for
+
+    # Answers with a 4 px error on the last 20*(i+1) columns of image i: error rates differ
+    # per image and so do the (non-occluded) pixel counts, so the two averagings differ.
+    answers = tmp_path / "answers"
+    answers.mkdir()
+    for i, (name, d) in enumerate(PAIRS.items()):
+        pred = np.full((H, W), float(d), np.float32)
+        pred[:, -20 * (i + 1):] += 4.0
+        write_pfm(answers / f"{name}.pfm", pred)
+    write_pfm(answers / "zz_nogt.pfm", np.zeros((H, W), np.float32))
+    folder = evaluate([f"files:{answers}"], f"folder:{bench_dir}", device="cpu")
+    result = dataclasses.replace(folder, dataset={**folder.dataset, "kind": kind})
+    protocol = protocol_for(kind)
+    assert (protocol.region, protocol.average) == (region, average)
+    console = Console(record=True, width=250)
+    console.print(summary_table(result))
+    text = console.export_text()
+    assert f"{protocol.name} protocol: {protocol.label}" in text and metric in text and "NOT" not in text
+    agg = next(iter(result.summary.values()))[region]
+    expected = agg[f"{protocol.metric}_{average}_mean"]
+    # The departure that changes the number: the averaging (Middlebury, ETH3D), or the
+    # region (KITTI; over all pixels the images here are equal in size).
+    if average == "image":
+        depart = {"average": "pixel"}
+        other = agg[f"{protocol.metric}_pixel_mean"]
+    else:
+        depart = {"region": "nonocc"}
+        other = next(iter(result.summary.values()))["nonocc"][f"{protocol.metric}_pixel_mean"]
+    assert f"{expected:.2f}" in text
+    assert result.to_json()["protocol"]["metric"] == protocol.metric
+    # Departing from the protocol is said in the title, and no column is the headline.
+    console = Console(record=True, width=250)
+    console.print(summary_table(result, **depart))
+    departed = console.export_text()
+    assert "NOT the" in departed and " *" not in departed.replace("(* = headline)", "")
+    assert abs(other - expected) > 0.05 and f"{other:.2f}" in departed and f"{expected:.2f}" not in departed

@@ -195,6 +195,41 @@ def unique_labels(specs: Sequence[str]) -> list[str]:
 # Evaluation
 
 
+@dataclass(frozen=True)
+class Protocol:
+    """How a benchmark's published table is computed: region, averaging over images,
+    headline metric (a key of :func:`train.metrics.metric_names`)."""
+
+    name: str
+    region: str
+    average: str
+    metric: str
+    label: str
+
+    def describe(self) -> str:
+        where = {"nonocc": "non-occluded pixels", "all": "all labelled pixels"}[self.region]
+        how = {"pixel": "pixel-weighted over images", "image": "averaged per image"}[self.average]
+        return f"{self.name} protocol: {self.label} on {where}, {how}"
+
+
+# The published protocols (the method's tables, §6): Middlebury BP-2 and ETH3D BP-1 on
+# non-occluded pixels, each image's rate averaged; KITTI D1 over all labelled pixels.
+PROTOCOLS = {
+    "middlebury": Protocol("Middlebury", "nonocc", "image", bp_name(2), "BP-2"),
+    "eth3d": Protocol("ETH3D", "nonocc", "image", bp_name(1), "BP-1"),
+    "kitti": Protocol("KITTI", "all", "pixel", "d1_pct", "D1"),
+}
+
+
+def protocol_for(kind: str, has_nonocc: bool = True) -> Protocol:
+    """The protocol of a dataset kind (``middlebury-H``, ``eth3d``, ``kitti2015``, ...);
+    a ``folder`` set: EPE, pixel-weighted, non-occluded pixels when it has masks."""
+    for prefix, protocol in PROTOCOLS.items():
+        if kind.lower().startswith(prefix):
+            return protocol
+    return Protocol("folder", "nonocc" if has_nonocc else "all", "pixel", "epe_px", "EPE")
+
+
 @dataclass
 class EvalResult:
     """rows: one dict per image per model (see :func:`row_columns`).
@@ -208,9 +243,16 @@ class EvalResult:
     thresholds_px: tuple[float, ...] = BAD_PIXEL_THRESHOLDS_PX
     panels: dict[str, list[str]] = field(default_factory=dict)
 
+    @property
+    def protocol(self) -> Protocol:
+        return protocol_for(self.dataset["kind"], bool(self.dataset.get("nonocc_masks", True)))
+
     def to_json(self) -> dict:
+        p = self.protocol
         return {
             "dataset": self.dataset,
+            "protocol": {"name": p.name, "region": p.region, "average": p.average, "metric": p.metric,
+                         "label": p.label, "description": p.describe()},
             "thresholds_px": list(self.thresholds_px),
             "definitions": METRIC_DEFINITIONS,
             "models": [{**m, "summary": self.summary[m["label"]]} for m in self.models],
@@ -413,28 +455,41 @@ def _json_default(obj):
 # Reporting
 
 
-def summary_table(result: EvalResult, *, region: str | None = None, average: str = "pixel"):
+def summary_table(result: EvalResult, *, region: str | None = None, average: str | None = None):
     """A rich Table: one row per model; EPE (px), BP-X (%), D1 (%), density (%),
     images scored / empty / failed, median ms per pair.
 
-    region: ``nonocc`` (default when the dataset has masks) or ``all``.
-    average: ``pixel`` (pixel-weighted) or ``image`` (image-averaged).
+    Defaults reproduce the benchmark's published protocol (:data:`PROTOCOLS`); the
+    title names it, the headline column is marked ``*``, and a region or averaging
+    that departs from it is said to in the title.
+    region: ``nonocc`` or ``all``. average: ``pixel`` (pixel-weighted) or ``image`` (image-averaged).
     """
     from rich.table import Table
 
+    protocol = result.protocol
+    average = average or protocol.average
     if average not in ("pixel", "image"):
         raise ValueError(f"average must be 'pixel' or 'image', got {average!r}")
-    region = region or ("nonocc" if result.dataset.get("nonocc_masks") else "all")
+    region = region or protocol.region
+    if region == "nonocc" and not result.dataset.get("nonocc_masks", True):
+        region = "all"  # a folder set without masks: every labelled pixel
     if region not in REGIONS:
         raise ValueError(f"region {region!r}: choose one of {', '.join(REGIONS)}")
     where = {"nonocc": "non-occluded pixels", "all": "all pixels with ground truth"}[region]
     how = {"pixel": "pixel-weighted", "image": "image-averaged"}[average]
-    table = Table(title=f"{result.dataset['kind']} ({result.dataset['n_pairs']} pairs): {where}, {how}")
+    follows = (region, average) == (protocol.region, protocol.average)
+    note = protocol.describe() if follows else f"NOT the {protocol.describe()}"
+    table = Table(title=f"{result.dataset['kind']} ({result.dataset['n_pairs']} pairs): {where}, {how}\n"
+                        f"{note} (* = headline)")
+
+    def star(name: str) -> str:
+        return " *" if follows and name == protocol.metric else ""
+
     table.add_column("model", overflow="fold")
-    table.add_column("EPE px", justify="right")
+    table.add_column("EPE px" + star("epe_px"), justify="right")
     for t in result.thresholds_px:
-        table.add_column(f"BP-{t:g} %", justify="right")
-    table.add_column("D1 %", justify="right")
+        table.add_column(f"BP-{t:g} %" + star(bp_name(t)), justify="right")
+    table.add_column("D1 %" + star("d1_pct"), justify="right")
     table.add_column("density %", justify="right")
     table.add_column("images", justify="right")
     table.add_column("ms/pair", justify="right")
