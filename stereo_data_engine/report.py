@@ -7,8 +7,9 @@ every image decoded. Nothing is fetched, so the file opens offline and can
 be mailed.
 
 Scale: the frames sidecars are read for the columns the page needs only
-(:data:`COLUMNS`, via :func:`~stereo_data_engine.stats.read_frames`); a
-thumbnail is read by indexing its tar's member headers and seeking to the
+(:data:`COLUMNS`), each turned into compact arrays as it is read
+(:class:`FrameSet`: numbers, string codes; keys and reasons only for the
+rows shown); a thumbnail is read by indexing its tar's member headers and seeking to the
 member's bytes, never by extracting or reading the tar through.
 """
 
@@ -25,16 +26,14 @@ import cv2
 import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
+import pyarrow.parquet as pq
 
 from . import svgplot
 from .conventions import MaskFlag, decode_disparity
 from .panel import colorize_disparity
 from .shards import StoredSampleError, open_binary, stored_tar_name, tar_member_index
-from .stats import label, read_frames
+from .stats import label
 
-COLUMNS = ["key", "source", "shard_id", "frame_index", "timestamp_s", "status", "reason_code", "reason",
-           "consistent_fraction", "valid_fraction", "sky_fraction", "vertical_error_px",
-           "disp_p5", "disp_p50", "disp_p95"]
 GALLERY = 8  # thumbnails per gallery
 THUMB_W = 180  # px of each of the three tiles of a thumbnail
 LOW_CONSISTENCY = "low_consistency"
@@ -147,12 +146,102 @@ def thumbnail(members: dict[str, bytes], width: int = THUMB_W) -> bytes | None:
 
 # -- numbers ------------------------------------------------------------------
 
-def _np(table: pa.Table, name: str) -> np.ndarray:
-    return pc.fill_null(pc.cast(table.column(name), pa.float64()), float("nan")).to_numpy()
+class FrameSet:
+    """The frames of an output, compact: numeric columns as numpy arrays,
+    string columns as integer codes into their distinct values; ``key`` and
+    ``reason`` are read back only for the few rows a gallery shows.
+
+    ``values[c]``: float (N,) (NaN for null) for :data:`NUMERIC`;
+    ``codes[c]``: int32 (N,) into ``names[c]`` (-1 null) for :data:`CODED`;
+    ``file_index``, ``row_in_file``: int32 (N,), where each row came from."""
+
+    def __init__(self, files: list[str], values: dict, codes: dict, names: dict, file_index, row_in_file):
+        self.files, self.values, self.codes, self.names = files, values, codes, names
+        self.file_index, self.row_in_file = file_index, row_in_file
+        self._rows: dict[int, dict[str, list]] = {}
+
+    def __len__(self) -> int:
+        return int(self.file_index.size)
+
+    def equals(self, column: str, value: str) -> np.ndarray:
+        """bool (N,): rows whose ``column`` is ``value``."""
+        names = self.names[column]
+        return self.codes[column] == (names.index(value) if value in names else -2)
+
+    def strings(self, column: str, rows: np.ndarray) -> list[str | None]:
+        names = self.names[column]
+        return [names[c] if c >= 0 else None for c in self.codes[column][rows]]
+
+    def row(self, i: int) -> dict:
+        """Every column the page shows for row ``i`` (reads its sidecar's key and reason)."""
+        f = int(self.file_index[i])
+        if f not in self._rows:
+            t = pq.ParquetFile(self.files[f]).read(columns=ROW_COLUMNS, use_threads=False)
+            self._rows[f] = {c: t.column(c).to_pylist() for c in ROW_COLUMNS}
+        r = int(self.row_in_file[i])
+        out = {c: self._rows[f][c][r] for c in ROW_COLUMNS}
+        out.update({c: (None if not np.isfinite(v[i]) else float(v[i])) for c, v in self.values.items()})
+        out.update({c: self.strings(c, np.array([i]))[0] for c in CODED})
+        out["shard_id"] = int(self.values["shard_id"][i])
+        return out
 
 
-def _strings(table: pa.Table, name: str) -> np.ndarray:
-    return np.asarray(table.column(name).to_pylist(), dtype=object)
+NUMERIC = ["shard_id", "frame_index", "timestamp_s", "consistent_fraction", "valid_fraction", "sky_fraction",
+           "vertical_error_px", "disp_p5", "disp_p50", "disp_p95"]
+CODED = ["source", "status", "reason_code"]
+ROW_COLUMNS = ["key", "reason"]
+COLUMNS = NUMERIC + CODED + ROW_COLUMNS  # every column the report reads; ROW_COLUMNS only for shown rows
+_WIDE = {"shard_id", "frame_index", "timestamp_s"}  # float64; the fractions and px fit float32
+
+
+def load_frames(out_dir: Path) -> FrameSet:
+    """Read the :data:`NUMERIC` and :data:`CODED` columns of every sidecar
+    (a few threads; each file turned into compact arrays as it arrives, so
+    memory stays near the arrays' size, ~60 bytes per frame).
+
+    Raises:
+        ReportError: no sidecars, or one that is unreadable or lacks a column.
+    """
+    from concurrent.futures import ThreadPoolExecutor
+    import os
+
+    files = sorted(str(p) for p in Path(out_dir).glob("shard-*.frames.parquet"))
+    if not files:
+        raise ReportError(f"{out_dir}: no shard-*.frames.parquet files (not a curation output, or nothing finished)")
+
+    def one(path: str):
+        try:
+            t = pq.ParquetFile(path, read_dictionary=CODED).read(columns=NUMERIC + CODED, use_threads=False)
+        except (pa.ArrowInvalid, OSError, KeyError) as exc:
+            raise ReportError(f"{path}: unreadable frames sidecar ({exc})") from None
+        vals = {c: pc.fill_null(pc.cast(t.column(c), pa.float64()), float("nan")).to_numpy()
+                .astype(np.float64 if c in _WIDE else np.float32) for c in NUMERIC}
+        coded = {}
+        for c in CODED:
+            col = t.column(c)
+            arr = col.combine_chunks() if col.num_chunks else pa.array([], pa.dictionary(pa.int32(), pa.string()))
+            if not pa.types.is_dictionary(arr.type):
+                arr = pc.dictionary_encode(arr)
+            coded[c] = (arr.dictionary.to_pylist(), pc.fill_null(arr.indices, -1).to_numpy().astype(np.int32))
+        return vals, coded, t.num_rows
+
+    values = {c: [] for c in NUMERIC}
+    codes = {c: [] for c in CODED}
+    ids: dict[str, dict] = {c: {} for c in CODED}
+    file_index, rows = [], []
+    with ThreadPoolExecutor(max_workers=min(8, os.cpu_count() or 1)) as pool:
+        for f, (vals, coded, n) in enumerate(pool.map(one, files)):
+            for c in NUMERIC:
+                values[c].append(vals[c])
+            for c in CODED:
+                local, idx = coded[c]
+                lut = np.array([ids[c].setdefault(v, len(ids[c])) for v in local] + [-1], dtype=np.int32)
+                codes[c].append(lut[idx])  # -1 (null) picks the trailing -1
+            file_index.append(np.full(n, f, np.int32))
+            rows.append(np.arange(n, dtype=np.int32))
+    return FrameSet(files, {c: np.concatenate(v) for c, v in values.items()},
+                    {c: np.concatenate(v) for c, v in codes.items()}, {c: list(m) for c, m in ids.items()},
+                    np.concatenate(file_index), np.concatenate(rows))
 
 
 def what_if(consistent: np.ndarray, eligible: np.ndarray, steps: int = 101) -> tuple[np.ndarray, np.ndarray]:
@@ -164,25 +253,24 @@ def what_if(consistent: np.ndarray, eligible: np.ndarray, steps: int = 101) -> t
     return ts, (c.size - np.searchsorted(c, ts, side="left")).astype(np.float64)
 
 
-def footage_hours(table: pa.Table) -> float | None:
+def footage_hours(frames: FrameSet) -> float | None:
     """Hours of video the sampled frames span: per source, the time from
     its first to its last sampled frame plus one sampling step; None when no
     source has timestamps (image folders)."""
-    ts = _np(table, "timestamp_s")
-    ok = np.isfinite(ts) & (_np(table, "frame_index") >= 0)
+    ts = frames.values["timestamp_s"]
+    ok = np.isfinite(ts) & (frames.values["frame_index"] >= 0)
     if not ok.any():
         return None
-    src = _strings(table, "source")[ok]
-    ts = ts[ok]
+    src, ts = frames.codes["source"][ok], ts[ok]
     order = np.lexsort((ts, src))
     src, ts = src[order], ts[order]
     total = 0.0
     starts = np.flatnonzero(np.r_[True, src[1:] != src[:-1]])
     ends = np.r_[starts[1:], src.size]
+    steps = np.diff(ts)
     for a, b in zip(starts, ends):
-        t = ts[a:b]
-        step = float(np.median(np.diff(t))) if t.size > 1 else 0.0
-        total += float(t[-1] - t[0]) + step
+        step = float(np.median(steps[a:b - 1])) if b - a > 1 else 0.0
+        total += float(ts[b - 1] - ts[a]) + step
     return total / 3600.0
 
 
@@ -193,13 +281,6 @@ def footage_text(hours: float | None) -> str:
     if hours >= 1:
         return f"{hours:.2f} h"
     return f"{hours * 60:.1f} min" if hours * 60 >= 1 else f"{hours * 3600:.1f} s"
-
-
-def _counts(values: np.ndarray) -> list[tuple[str, int]]:
-    if values.size == 0:
-        return []
-    names, n = np.unique(values.astype(str), return_counts=True)
-    return sorted(zip(names.tolist(), n.tolist()), key=lambda kv: (-kv[1], kv[0]))
 
 
 # -- the page -----------------------------------------------------------------
@@ -272,30 +353,30 @@ def build_report(out_dir: Path, *, seed: int = 0, per_gallery: int = GALLERY) ->
         ReportError: ``out_dir`` holds no frames sidecars (not a curation output).
     """
     out_dir = Path(out_dir)
-    try:
-        table = read_frames(out_dir, COLUMNS)
-    except (FileNotFoundError, ValueError) as exc:
-        raise ReportError(str(exc)) from None
+    frames = load_frames(out_dir)
     opts = read_options(out_dir)
-    status = _strings(table, "status")
-    code = _strings(table, "reason_code")
-    is_frame = _np(table, "frame_index") >= 0
-    kept, rejected, error = status == "kept", status == "rejected", status == "error"
+    code_of = frames.codes["reason_code"]
+    is_frame = frames.values["frame_index"] >= 0
+    kept, rejected, error = (frames.equals("status", v) for v in ("kept", "rejected", "error"))
     total = int(is_frame.sum())
-    sources = _strings(table, "source")
-    hours = footage_hours(table)
+    hours = footage_hours(frames)
     reader = TarReader(out_dir)
-    shard_ids = table.column("shard_id").to_numpy()
+    shard_ids = frames.values["shard_id"]
     rejected_tars = sorted(p.name for p in out_dir.glob("rejected-*.tar"))
+    low_consistency = frames.equals("reason_code", LOW_CONSISTENCY)
 
     def tar_of(row: dict) -> str:
         return stored_tar_name(int(row["shard_id"]), "kept" if row["status"] == "kept" else "rejected")
 
-    def row_at(i: int) -> dict:
-        return {c: table.column(c)[i].as_py() for c in COLUMNS}
+    row_at = frames.row
+
+    def counts(mask: np.ndarray) -> list[tuple[str, int]]:
+        n = np.bincount(code_of[mask] + 1, minlength=len(frames.names["reason_code"]) + 1)
+        names = ["(none)"] + frames.names["reason_code"]
+        return sorted(((names[i], int(c)) for i, c in enumerate(n) if c), key=lambda kv: (-kv[1], kv[0]))
 
     # Cards
-    n_sources = len(np.unique(sources.astype(str))) if sources.size else 0
+    n_sources = len(np.unique(frames.codes["source"][is_frame]))
     keep_rate = kept.sum() / total if total else None
     cards = "".join([
         _card(f"{total:,}", "frames seen"), _card(f"{int(kept.sum()):,}", "kept"),
@@ -306,7 +387,7 @@ def build_report(out_dir: Path, *, seed: int = 0, per_gallery: int = GALLERY) ->
     ])
 
     # Reasons
-    rej_counts, err_counts = _counts(code[rejected]), _counts(code[error])
+    rej_counts, err_counts = counts(rejected), counts(error)
     reasons = (f'<div class="charts"><div class="chart"><b>rejected by reason</b>'
                f'{svgplot.hbars(rej_counts, colour=svgplot.ORANGE, title="rejected by reason")}</div>'
                f'<div class="chart"><b>errors by reason</b>'
@@ -321,24 +402,27 @@ def build_report(out_dir: Path, *, seed: int = 0, per_gallery: int = GALLERY) ->
         lo_hi = {"lo": 0.0, "hi": 1.0} if col.endswith("_fraction") else {}
         unit = "px" if col.endswith("_px") or col.startswith("disp_") else "fraction"
         title = f"{label(col)} ({opt} {thr:g})" if thr is not None else label(col)
-        hists.append(f'<div class="chart">{svgplot.histogram(_np(table, col)[measured], threshold=thr, keep=keep, title=title, unit=unit, **lo_hi)}</div>')
+        hists.append(f'<div class="chart">{svgplot.histogram(frames.values[col][measured], threshold=thr, keep=keep, title=title, unit=unit, **lo_hi)}</div>')
 
     # Keep rate per source, worst first
     per_source = []
     if total:
-        src_f = sources[is_frame].astype(str)
-        names, inverse, n = np.unique(src_f, return_inverse=True, return_counts=True)
-        k = np.bincount(inverse, weights=kept[is_frame].astype(float), minlength=names.size)
-        rate = k / n
-        order = np.lexsort((names, rate))[:30]
+        src = frames.codes["source"][is_frame]
+        n = np.bincount(src, minlength=len(frames.names["source"]))
+        k = np.bincount(src, weights=kept[is_frame].astype(float), minlength=n.size)
+        seen = np.flatnonzero(n)
+        names = np.array(frames.names["source"], dtype=object)
+        rate = np.zeros(n.size)
+        rate[seen] = k[seen] / n[seen]
+        order = seen[np.lexsort((names[seen].astype(str), rate[seen]))][:30]
         per_source = [(f"{Path(names[i]).name} ({int(n[i])})", float(rate[i])) for i in order]
     source_note = f"{len(per_source)} worst of {n_sources} sources" if n_sources > len(per_source) else f"{n_sources} source(s)"
     source_chart = svgplot.hbars(per_source, colour=svgplot.GREEN, fmt=lambda v: f"{v:.0%}", max_value=1.0,
                                  width=640, title="keep rate per source")
 
     # What-if curve
-    consistent = _np(table, "consistent_fraction")
-    eligible = kept | (rejected & (code == LOW_CONSISTENCY))
+    consistent = frames.values["consistent_fraction"].astype(np.float64)
+    eligible = kept | (rejected & low_consistency)
     min_c = opts.get("min_consistent")
     if np.isfinite(consistent[eligible]).any():
         ts, n_kept = what_if(consistent, eligible)
@@ -355,15 +439,14 @@ def build_report(out_dir: Path, *, seed: int = 0, per_gallery: int = GALLERY) ->
     g1 = [(row_at(i), "lowest consistency among kept frames") for i in low]
     rand = np.sort(rng.choice(kept_idx, size=min(per_gallery, kept_idx.size), replace=False)) if kept_idx.size else []
     g3 = [(row_at(i), f"random kept frame (seed {seed})") for i in rand]
-    near_idx = np.flatnonzero(rejected & (code == LOW_CONSISTENCY))
+    near_idx = np.flatnonzero(rejected & low_consistency)
     near = near_idx[np.argsort(-np.nan_to_num(consistent[near_idx], nan=-np.inf), kind="stable")][:per_gallery]
     g2 = [(row_at(i), "closest below the threshold") for i in near]
     g4 = []
     for reason, _ in rej_counts:
-        idx = np.flatnonzero(rejected & (code == reason))
-        keys = table.column("key")
-        stored = next((int(i) for i in idx[:200] if reader.contains(
-            stored_tar_name(int(shard_ids[i]), "rejected"), keys[int(i)].as_py())), int(idx[0]))
+        idx = np.flatnonzero(rejected & frames.equals("reason_code", reason))
+        stored = next((int(i) for i in idx[:50] if reader.contains(
+            stored_tar_name(int(shard_ids[i]), "rejected"), row_at(int(i))["key"])), int(idx[0]))
         g4.append((row_at(stored), f"example of {reason}"))
     kept_note = "left | disparity (turbo, 0 to p99) | mask (green consistent, red inconsistent, blue sky, yellow sky-undecided, grey no label)"
     rej_note = ("from rejected-*.tar" if rejected_tars else
