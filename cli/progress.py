@@ -13,7 +13,8 @@ from collections import deque
 
 from rich.console import Console
 from rich.markup import escape
-from rich.progress import BarColumn, Progress, TextColumn
+from rich.progress import BarColumn, Progress, ProgressColumn
+from rich.text import Text
 
 TOP_REASONS = 5  # reasons listed in the summary; the rest are counted in one line
 RATE_WINDOW_S = 30.0  # frames/s over the last half minute: follows a change of pace, steady on short stalls
@@ -39,10 +40,22 @@ def format_bytes(n: int) -> str:
     return f"{value:.1f} PB"
 
 
+class _LineColumn(ProgressColumn):
+    """The numbers, recomputed at every refresh: rate and ETA age while no frame finishes."""
+
+    def __init__(self, owner: "FrameProgress"):
+        super().__init__()
+        self.owner = owner
+
+    def render(self, task) -> Text:
+        return Text(self.owner.line())
+
+
 class FrameProgress:
     """Frames done of planned, kept, frames/s, ETA and errors of one run.
 
-    On a terminal a rich bar refreshed twice a second; elsewhere (a cluster
+    On a terminal a rich bar redrawn twice a second (its numbers recomputed
+    at each redraw); elsewhere (a cluster
     job's log) one plain line every ``every_s`` seconds, from a timer thread,
     so the log shows the run is alive even while no frame finishes. Use as a
     context manager; feed it :meth:`on_plan`, :meth:`on_frame` and
@@ -61,7 +74,7 @@ class FrameProgress:
         self.started = time.monotonic()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
-        self._progress = Progress(BarColumn(), TextColumn("{task.fields[text]}"), console=console,
+        self._progress = Progress(BarColumn(), _LineColumn(self), console=console,
                                   transient=False, refresh_per_second=2) if self.tty else None
         self._task = None
 
@@ -133,7 +146,7 @@ class FrameProgress:
         if self._progress is not None and self._task is not None:
             with self.lock:
                 total, done = self.planned, self.done
-            self._progress.update(self._task, total=total, completed=done, text=self.line())
+            self._progress.update(self._task, total=total, completed=done)
 
     def _tick(self) -> None:
         while not self._stop.wait(self.every_s):
@@ -142,7 +155,7 @@ class FrameProgress:
     def __enter__(self) -> "FrameProgress":
         if self._progress is not None:
             self._progress.start()
-            self._task = self._progress.add_task("curate", total=None, text=self.line())
+            self._task = self._progress.add_task("curate", total=self.planned)
         else:
             self._thread = threading.Thread(target=self._tick, name="sde-progress", daemon=True)
             self._thread.start()
