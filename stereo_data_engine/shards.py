@@ -11,8 +11,10 @@ webdataset: :func:`iter_tar_samples` streams one tar's samples in order,
 :func:`iter_stored_samples` every tar of one kind in an output, and
 :func:`find_frame` + :func:`read_tar_sample` seek one sample by key (member
 offsets from the tar headers, no data read but that sample's). Tars are read
-as data, never extracted; member names are checked first. File access goes
-through :func:`open_binary` (one place for other storage).
+as data, never extracted; member names are checked first. Outputs may be
+local folders or fsspec URLs: file access goes through
+:mod:`~stereo_data_engine.outputs` (:func:`open_binary`, listings, ranged
+reads), so a remote output is read in place.
 """
 
 from __future__ import annotations
@@ -27,6 +29,7 @@ import cv2
 import numpy as np
 
 from .conventions import MaskFlag, decode_disparity
+from .outputs import OutputFolder, open_file, split_location
 
 
 class SampleDecodeError(ValueError):
@@ -105,9 +108,10 @@ class StoredSampleError(ValueError):
     """A stored sample that cannot be found or read (one-line message)."""
 
 
-def open_binary(path: Path | str) -> BinaryIO:
-    """Open a file of an output for reading (the one I/O entry point here)."""
-    return open(path, "rb")
+def open_binary(path: Path | str, *, random_access: bool = False) -> BinaryIO:
+    """Open a file of an output for reading, a local path or a URL (the one
+    I/O entry point here; see :meth:`~stereo_data_engine.outputs.OutputFolder.open`)."""
+    return open_file(path, random_access=random_access)
 
 
 def stored_tar_name(shard_id: int, kind: str = "kept") -> str:
@@ -130,11 +134,11 @@ def iter_tar_samples(path: Path | str) -> Iterator[dict]:
     """The samples of one tar in order: ``{"__key__": key, ext: bytes, ...}``
     (the raw form :func:`decode_sample` takes). A sample's members are
     consecutive (the writer's order)."""
-    path = Path(path)
+    name = split_location(path)[1]
     current: dict | None = None
-    with open_binary(path) as fh, tarfile.open(fileobj=fh, mode="r:") as tf:
+    with open_binary(path) as fh, tarfile.open(fileobj=fh, mode="r|") as tf:  # one sequential pass
         for member in tf:
-            key, ext = _member_key(path.name, member)
+            key, ext = _member_key(name, member)
             if current is not None and current["__key__"] != key:
                 yield current
                 current = None
@@ -149,21 +153,22 @@ def iter_stored_samples(out_dir: Path | str, kind: str = "kept") -> Iterator[dic
     """Every stored sample of one kind (``"kept"`` or ``"rejected"``) in an
     output, shard by shard in id order, as raw samples (see
     :func:`iter_tar_samples`). An output without rejected tars yields none."""
-    out_dir = Path(out_dir)
+    folder = OutputFolder(out_dir)
     pattern = TAR_KINDS[kind].replace("{:06d}", "[0-9]" * 6) if kind in TAR_KINDS else None
     if pattern is None:
         raise ValueError(f"kind must be one of {', '.join(TAR_KINDS)}, got {kind!r}")
-    for tar_path in sorted(out_dir.glob(pattern)):
-        yield from iter_tar_samples(tar_path)
+    for name in folder.names(pattern):
+        yield from iter_tar_samples(folder.where(name))
 
 
 def tar_member_index(path: Path | str) -> dict[str, dict[str, tuple[int, int]]]:
-    """``key -> {ext: (data offset, size)}`` of one tar, from its headers only."""
-    path = Path(path)
+    """``key -> {ext: (data offset, size)}`` of one tar, from its headers only
+    (remote: one ranged read per header, none of the data)."""
+    name = split_location(path)[1]
     index: dict[str, dict[str, tuple[int, int]]] = {}
-    with open_binary(path) as fh, tarfile.open(fileobj=fh, mode="r:") as tf:
+    with open_binary(path, random_access=True) as fh, tarfile.open(fileobj=fh, mode="r:") as tf:
         for member in tf:
-            key, ext = _member_key(path.name, member)
+            key, ext = _member_key(name, member)
             index.setdefault(key, {})[ext] = (member.offset_data, member.size)
     return index
 
@@ -171,21 +176,21 @@ def tar_member_index(path: Path | str) -> dict[str, dict[str, tuple[int, int]]]:
 def read_tar_sample(path: Path | str, key: str) -> dict[str, bytes]:
     """The members (extension -> bytes) of sample ``key`` in one tar, read by
     seeking to each member's data."""
-    path = Path(path)
+    folder, name = split_location(path)
     if not KEY_RE.match(key):
         raise StoredSampleError(f"{key!r} is not a sample key (expected <source-name>_<6-digit frame index>)")
     try:
         where = tar_member_index(path).get(key)
     except (tarfile.TarError, OSError) as exc:
-        raise StoredSampleError(f"{path.name}: unreadable tar ({exc})") from None
+        raise StoredSampleError(f"{name}: unreadable tar ({exc})") from None
     if not where:
-        raise StoredSampleError(f"{path.name}: no sample {key}")
-    out: dict[str, bytes] = {}
-    with open_binary(path) as fh:
-        for ext, (offset, size) in sorted(where.items()):
-            fh.seek(offset)
-            out[ext] = fh.read(size)
-    return out
+        raise StoredSampleError(f"{name}: no sample {key}")
+    # A sample's members are consecutive: one read from the first to the last.
+    spans = sorted(where.items(), key=lambda kv: kv[1][0])
+    start = spans[0][1][0]
+    end = max(offset + size for _, (offset, size) in spans)
+    data = OutputFolder(folder).read_range(name, start, end - start)
+    return {ext: data[offset - start: offset - start + size] for ext, (offset, size) in spans}
 
 
 def find_frame(out_dir: Path | str, key: str) -> dict:
@@ -195,21 +200,22 @@ def find_frame(out_dir: Path | str, key: str) -> dict:
     run kept them), else ``None``."""
     import pyarrow.dataset as ds
 
-    out_dir = Path(out_dir)
+    folder = OutputFolder(out_dir)
     if not KEY_RE.match(key):
         raise StoredSampleError(f"{key!r} is not a sample key (expected <source-name>_<6-digit frame index>)")
-    files = sorted(str(p) for p in out_dir.glob("shard-*.frames.parquet"))
+    files = folder.names("shard-*.frames.parquet")
     if not files:
-        raise StoredSampleError(f"{out_dir}: no shard-*.frames.parquet files")
-    table = ds.dataset(files, format="parquet").to_table(filter=ds.field("key") == key)
+        raise StoredSampleError(f"{folder}: no shard-*.frames.parquet files")
+    # The filter is pushed down: row groups whose key statistics exclude it are not read.
+    table = folder.dataset(files).to_table(filter=ds.field("key") == key)
     if table.num_rows == 0:
-        raise StoredSampleError(f"{out_dir}: no frame with key {key}")
+        raise StoredSampleError(f"{folder}: no frame with key {key}")
     row = table.to_pylist()[0]
     row["stored"] = None
     if row["status"] == "kept":
         row["stored"] = stored_tar_name(row["shard_id"], "kept")
     elif row["status"] == "rejected":
         name = stored_tar_name(row["shard_id"], "rejected")
-        if (out_dir / name).exists() and key in tar_member_index(out_dir / name):
+        if folder.exists(name) and key in tar_member_index(folder.where(name)):
             row["stored"] = name
     return row

@@ -14,8 +14,8 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
-import pyarrow.parquet as pq
 
+from .outputs import OutputFolder
 from .writer import FRAMES_SCHEMA
 
 # Distributions reported by `sde stats` (column, unit).
@@ -59,36 +59,38 @@ def format_number(value: float) -> str:
     return f"{value:.3g}"
 
 
-def _sidecars(out_dir: Path) -> list[str]:
-    files = sorted(str(p) for p in Path(out_dir).glob("shard-*.frames.parquet"))
+def _sidecars(folder: OutputFolder) -> list[str]:
+    files = folder.names("shard-*.frames.parquet")
     if not files:
-        raise FileNotFoundError(f"{out_dir}: no shard-*.frames.parquet files (not a curation output, or nothing finished)")
+        raise FileNotFoundError(f"{folder}: no shard-*.frames.parquet files (not a curation output, or nothing finished)")
     return files
 
 
-def read_frames(out_dir: Path, columns: list[str] | None = None) -> pa.Table:
+def read_frames(out_dir: Path | str, columns: list[str] | None = None) -> pa.Table:
     """The frames of every sidecar as one table (one chunk per column).
 
     Files are read in a few threads (parquet decoding releases the GIL),
     string columns as dictionaries (they are low-cardinality and stored
     dictionary-encoded) and decoded once at the end: with many small
-    sidecars the per-file cost is what counts."""
-    files = _sidecars(out_dir)
+    sidecars the per-file cost is what counts. ``out_dir`` may be an fsspec
+    URL: only the footers and the asked-for columns' chunks are fetched."""
+    folder = OutputFolder(out_dir)
+    files = _sidecars(folder)
     columns = list(columns or FRAMES_SCHEMA.names)
     strings = [c for c in columns if FRAMES_SCHEMA.field(c).type == pa.string()]
 
-    def one(path: str) -> pa.Table:
+    def one(name: str) -> pa.Table:
         try:
-            return pq.ParquetFile(path, read_dictionary=strings).read(columns=columns, use_threads=False)
+            return folder.read_parquet(name, columns, read_dictionary=strings)
         except (pa.ArrowInvalid, OSError, KeyError) as exc:
-            raise ValueError(f"{path}: unreadable frames sidecar ({exc})") from None
+            raise ValueError(f"{folder.where(name)}: unreadable frames sidecar ({exc})") from None
 
     with ThreadPoolExecutor(max_workers=min(8, os.cpu_count() or 1)) as pool:
         tables = list(pool.map(one, files, chunksize=64))
     try:
         table = pa.concat_tables(tables).unify_dictionaries().combine_chunks()
     except pa.ArrowInvalid as exc:
-        raise ValueError(f"{out_dir}: sidecars with different columns ({exc})") from None
+        raise ValueError(f"{folder}: sidecars with different columns ({exc})") from None
     return pa.table({c: pc.cast(table.column(c), FRAMES_SCHEMA.field(c).type) for c in columns})
 
 
@@ -164,5 +166,5 @@ def summarize(out_dir: Path) -> dict:
         "errors_by_reason": by_reason("error"),
         "distributions": distributions,
         "sources": per_source,
-        "shards": len(list(Path(out_dir).glob("shard-*.stats.json"))),
+        "shards": len(OutputFolder(out_dir).names("shard-*.stats.json")),
     }

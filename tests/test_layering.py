@@ -43,7 +43,7 @@ LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
     )),
     ("places", (
         "stereo_data_engine.config", "stereo_data_engine.writer", "stereo_data_engine.shards",
-        "stereo_data_engine.storage", "stereo_data_engine.sources",
+        "stereo_data_engine.storage", "stereo_data_engine.outputs", "stereo_data_engine.sources",
     )),
     ("stages", (
         "stereo_data_engine.frames", "stereo_data_engine.rectify", "stereo_data_engine.align",
