@@ -149,7 +149,7 @@ def bench_cmd(
     width: int = typer.Option(640, "--width", help="Input width in px (>= 32; an ONNX export needs at least its max_disparity)."),
     device: str = typer.Option("auto", "--device", help=_DEVICE_HELP),
     iters: Optional[int] = typer.Option(None, "--iters", help="Refinement iterations of student checkpoints (default: the checkpoint's config)."),
-    amp: bool = typer.Option(False, "--amp/--no-amp", help="Autocast (bf16/fp16) for student checkpoints on CUDA."),
+    amp: bool = typer.Option(True, "--amp/--no-amp", help="Autocast (fp16/bf16) for student checkpoints on CUDA, the deployed precision (ignored on the CPU, whose timings are labelled CPU)."),
     batch: int = typer.Option(1, "--batch", help="Pairs per call (batched for torch/onnx models, a loop for SGBM)."),
     warmup: int = typer.Option(3, "--warmup", help="Untimed calls per model before timing."),
     repeats: int = typer.Option(10, "--repeats", help="Timed calls per model, interleaved across models."),

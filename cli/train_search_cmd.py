@@ -131,7 +131,7 @@ def search(
         fail(str(err))
     summary["seconds"] = round(time.perf_counter() - start, 1)
     rows = summary.pop("rows")
-    _print_table(rows)
+    _print_table(rows, f"{summary['device']}: {summary['timing']}")
     if as_json:
         out_console.print_json(json.dumps(summary))
     elif "chosen" in summary:
@@ -140,8 +140,8 @@ def search(
                       f"(budget {c['budget_ms']:+.3f}); checkpoint {summary['checkpoint']}")
 
 
-def _print_table(rows: list[dict], per_block: int = 5) -> None:
-    table = Table(title="candidates (best Δerror per block)")
+def _print_table(rows: list[dict], timing: str, per_block: int = 5) -> None:
+    table = Table(title=f"candidates (best Δerror per block); Δtime on {timing}")
     for col in ("block", "name", "status", "Δerror px", "Δtime ms", "train loss", "chosen"):
         table.add_column(col, justify="right" if col not in ("name", "status") else "left")
     for block in sorted({r["block"] for r in rows}):

@@ -42,13 +42,15 @@ def test_all_models_in_one_table(models):
         assert r.runs == 3
         assert 0 < r.latency_ms_min <= r.latency_ms_median <= r.latency_ms_p90
         assert r.throughput_pairs_per_s > 0
-        assert r.memory_kind == "rss_growth" and r.peak_memory_mib >= 0
+        # (peak_memory_mib is clamped at 0 by the meter itself: nothing to assert on its sign)
+        assert r.memory_kind == "rss_growth" and isinstance(r.peak_memory_mib, float)
+        assert r.timed_on == "CPU" and r.gpu_ms_median is None
     data = json.loads(json.dumps(report.to_json()))
     assert data["height"] == H and data["width"] == W and len(data["rows"]) == 4
     console = Console(record=True, width=250)
     console.print(report.table())
     text = console.export_text()
-    assert all(m in text for m in models) and f"{W}x{H}" in text
+    assert all(m in text for m in models) and f"{W}x{H}" in text and "timed on CPU" in text
 
 
 def test_batch_and_repeated_model(models):

@@ -4,7 +4,9 @@ Every MODEL (:func:`train.evaluate.load_model`: a student checkpoint, an
 ``.onnx`` export, ``sgbm`` or any teacher SPEC) is timed end to end on the
 same rendered synthetic stereo pair at the requested size: uint8 RGB in,
 float32 disparity on the host out (host↔device copies included, as a caller
-sees it).
+sees it). Torch models on CUDA are also timed with CUDA events around each call
+(``gpu_ms_median``); every row says where it was timed (``timed_on``: a CPU
+timing is labelled CPU).
 
 Procedure, chosen so that *ratios* between models are meaningful on a noisy
 machine:
@@ -61,6 +63,8 @@ class BenchRow:
     load_seconds: float
     runs: int
     identity: dict = field(default_factory=dict)
+    timed_on: str = "CPU"  # "CPU", "CUDA (autocast)", "CUDA (fp32)" or "CUDA": a CPU timing says so
+    gpu_ms_median: float | None = None  # CUDA events around each call (torch models on CUDA)
 
 
 @dataclass
@@ -86,18 +90,21 @@ class BenchReport:
         from rich.table import Table
 
         it = "config default" if self.iters is None else str(self.iters)
+        where = sorted({r.timed_on for r in self.rows})
         table = Table(
             title=f"{self.width}x{self.height}, batch {self.batch}, device {self.device}, iters {it}, "
-            f"{self.repeats} interleaved rounds after {self.warmup} warm-up calls"
+            f"{self.repeats} interleaved rounds after {self.warmup} warm-up calls; timed on {', '.join(where)}"
         )
-        for name, justify in (("model", "left"), ("kind", "left"), ("median ms", "right"), ("p90 ms", "right"),
-                              ("pairs/s", "right"), ("x first", "right"), ("peak MiB", "right")):
+        for name, justify in (("model", "left"), ("kind", "left"), ("timed on", "left"), ("median ms", "right"),
+                              ("p90 ms", "right"), ("GPU ms", "right"), ("pairs/s", "right"), ("x first", "right"),
+                              ("peak MiB", "right")):
             table.add_column(name, justify=justify, overflow="fold")
         first = self.rows[0].latency_ms_median if self.rows else None
         for r in self.rows:
             mem = "—" if r.peak_memory_mib is None else f"{r.peak_memory_mib:.0f} ({_MEM_SHORT[r.memory_kind]})"
             ratio = r.latency_ms_median / first if first else float("nan")
-            table.add_row(r.label, r.kind, f"{r.latency_ms_median:.1f}", f"{r.latency_ms_p90:.1f}",
+            gpu = "—" if r.gpu_ms_median is None else f"{r.gpu_ms_median:.1f}"
+            table.add_row(r.label, r.kind, r.timed_on, f"{r.latency_ms_median:.1f}", f"{r.latency_ms_p90:.1f}", gpu,
                           f"{r.throughput_pairs_per_s:.2f}", f"{ratio:.2f}", mem)
         return table
 
@@ -166,24 +173,38 @@ def bench(
         built.append(model)
 
     times: list[list[float]] = [[] for _ in built]
+    gpu_times: list[list[float]] = [[] for _ in built]
+    on_cuda = [_where(m) == "cuda-torch" for m in built]
     for _ in range(repeats):
         for i, model in enumerate(built):
+            events = None
+            if on_cuda[i]:  # CUDA events on the model's stream; the host copy of the result syncs
+                events = (torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True))
+                events[0].record()
             t0 = time.perf_counter()
             out = model.predict_batch(lefts, rights, names=names, max_disparity=max_disparity)
             times[i].append(time.perf_counter() - t0)
+            if events is not None:
+                events[1].record()
+                events[1].synchronize()
+                gpu_times[i].append(events[0].elapsed_time(events[1]))
             if len(out) != batch or out[0].shape != (height, width):
                 raise RuntimeError(f"{model.label}: returned {len(out)} maps of {out[0].shape} for {batch} pairs of {(height, width)}")
 
     rows = []
-    for model, t, (mem, kind), load_s in zip(built, times, memory, load_seconds):
+    for model, t, g, cuda, (mem, kind), load_s in zip(built, times, gpu_times, on_cuda, memory, load_seconds):
         ms = np.asarray(t) * 1000.0
+        if cuda:
+            timed_on = f"CUDA ({'autocast' if model.params.get('amp') else 'fp32'})"
+        else:
+            timed_on = "CUDA" if _where(model) == "cuda-other" else "CPU"
         rows.append(BenchRow(
             label=model.label, kind=model.kind,
             latency_ms_median=float(np.median(ms)), latency_ms_p90=float(np.percentile(ms, 90)),
             latency_ms_mean=float(ms.mean()), latency_ms_min=float(ms.min()),
             throughput_pairs_per_s=batch * len(t) / float(sum(t)),
             peak_memory_mib=mem, memory_kind=kind, load_seconds=round(load_s, 3), runs=len(t),
-            identity=model.identity,
+            identity=model.identity, timed_on=timed_on, gpu_ms_median=float(np.median(g)) if g else None,
         ))
     host = {
         "python": platform.python_version(), "machine": platform.machine(), "cpu_count": os.cpu_count(),

@@ -90,6 +90,7 @@ def measure_delta_time(
     *,
     warmup: int = 3,
     repeats: int = 10,
+    fp16: bool = True,
 ) -> tuple[float, float]:
     """Median own time (ms) of the reference block and of ``module`` at ``block_index``,
     each measured inside a full forward of the model (refinement skipped: it runs after
@@ -99,6 +100,9 @@ def measure_delta_time(
     Reference and candidate passes alternate (paired), so drift in a shared machine's
     speed affects both alike; ``warmup`` pairs are discarded. Weights do not matter
     for the time, so untrained candidates can be timed before any training.
+    On CUDA the blocks are timed with CUDA events and, with ``fp16`` (default), under
+    fp16 autocast, as the student is deployed; on the CPU in float32 with
+    ``perf_counter`` (CPU timings: valid for the CPU only).
     Returns ``(reference_ms, candidate_ms)``.
     """
     device = next(reference_model.parameters()).device
@@ -113,7 +117,8 @@ def measure_delta_time(
     try:
         for r in range(warmup + repeats):
             for which, block in (("ref", ref_block), ("cand", module)):
-                with swapped_block(model, block_index, block):
+                with swapped_block(model, block_index, block), torch.autocast(
+                        "cuda", dtype=torch.float16, enabled=device.type == "cuda" and fp16):
                     model(left, right, iters=0)
                 _sync(device)
                 clocks[which].collect()

@@ -61,6 +61,7 @@ class SearchSettings:
     eval_iters: int | None = None  # refinement iterations for Δerror (None: the config's)
     solver: str = "scipy"
     require_faster: bool = True  # train only candidates faster than their block (the paper's rule)
+    fp16: bool = True  # time under fp16 autocast on CUDA (the deployed precision); CPU: float32
     seed: int = 0
 
 
@@ -210,7 +211,8 @@ def run_search(
 
     # Δtime first: it needs no training, and the paper trains only faster candidates.
     timing_file = run / "timing.json"
-    timing_key = f"{_device_name(device)}|{settings.time_size[0]}x{settings.time_size[1]}"
+    precision = "fp16" if device.type == "cuda" and settings.fp16 else "fp32"
+    timing_key = f"{_device_name(device)}|{settings.time_size[0]}x{settings.time_size[1]}|{precision}"
     timing = json.loads(timing_file.read_text()) if timing_file.is_file() else {}
     times = timing.setdefault(timing_key, {})
     for n, cand in enumerate(candidates, start=1):
@@ -218,7 +220,7 @@ def run_search(
             continue
         module = build_candidate(model, cand.block, cand.spec, settings.seed)
         ref_ms, cand_ms = measure_delta_time(model, cand.block, module, settings.time_size,
-                                             warmup=settings.warmup, repeats=settings.repeats)
+                                             warmup=settings.warmup, repeats=settings.repeats, fp16=settings.fp16)
         times[cand.key] = {"block_ms": cand_ms, "reference_block_ms": ref_ms}
         timing_file.write_text(json.dumps(timing, indent=1) + "\n")  # after each: resumable mid-way
         log(f"timed {n}/{len(candidates)} {cand.key}: {cand_ms - ref_ms:+.3f} ms")
@@ -284,6 +286,8 @@ def run_search(
         "reference_epe": ref_epe,
         "device": _device_name(device),
         "timing_device": device.type,  # timings are only valid for the device they were measured on
+        "timing": f"{'CUDA events' if device.type == 'cuda' else 'CPU perf_counter'}, {precision}, "
+                  f"median of {settings.repeats} after {settings.warmup} warm-up",
         "reference_blocks_ms": reference_filter_ms,
         "time_size": list(settings.time_size),
         "candidates": len(candidates),
