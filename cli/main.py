@@ -248,17 +248,75 @@ def validate(
 @app.command("inspect")
 def inspect_sample(
     out: Path = typer.Argument(..., help="A curation output folder."),
-    key: str = typer.Argument(..., help="Sample key, e.g. clip_000120."),
-    output: Path = typer.Option(..., "-o", "--output", help="PNG to write the panel to."),
+    key: Optional[str] = typer.Argument(None, help="Frame key, e.g. clip_000120 (kept, rejected or error)."),
+    output: Path = typer.Option(..., "-o", "--output", help="PNG to write the panel (or contact sheet) to."),
+    reason: Optional[str] = typer.Option(None, "--reason", help="Draw a contact sheet of the frames with this reason code (e.g. low_consistency, blurred; or kept) instead of one frame."),
+    limit: int = typer.Option(16, "--limit", help="At most this many frames on the contact sheet."),
 ) -> None:
-    """Draw one sample: left, right, disparity, both normal maps, the mask over the image."""
-    from stereo_data_engine.panel import PanelError, write_panel
+    """Draw one frame: for a stored frame what the check judged (left, right,
+    disparity, stored angle map / both local-plane normal maps, the mask);
+    for a frame rejected before the models what its gate measured, decoded
+    again from its source. With --reason, a contact sheet of matching frames.
+    Exit 1 with a one-line message when the frame or its source cannot be read."""
+    from stereo_data_engine.frame_view import FrameViewError, contact_sheet, render_frame
+    from stereo_data_engine.panel import PanelError, write_png
 
+    if (key is None) == (reason is None):
+        _fail("give a KEY or --reason CODE (not both)")
     try:
-        write_panel(out, key, output)
-    except PanelError as exc:
+        if reason is not None:
+            image, matching = contact_sheet(out, reason, limit)
+            write_png(image, output)
+            console.print(f"wrote {escape(str(output))} ({min(limit, matching)} of {matching} frame(s) with {escape(reason)})",
+                          highlight=False)
+            return
+        write_png(render_frame(out, key), output)
+    except (FrameViewError, PanelError) as exc:
         _fail(str(exc), 1)
-    console.print(f"wrote {output}")
+    console.print(f"wrote {escape(str(output))}", highlight=False)
+
+
+@app.command(context_settings={"allow_extra_args": True, "ignore_unknown_options": True})
+def refilter(
+    ctx: typer.Context,
+    src: Path = typer.Argument(..., help="A finished curation output (ideally curated with --keep-rejected)."),
+    out: Path = typer.Option(..., "--out", "-o", help="Output folder for the re-decided run."),
+    normal_threshold: Optional[float] = typer.Option(None, "--normal-threshold", help="New max angle (degrees) between the local planes' normals [default: SRC's]."),
+    normal_tolerance: Optional[float] = typer.Option(None, "--normal-tolerance", help="New plane tolerance (px) [default: SRC's]."),
+    normal_residual: Optional[float] = typer.Option(None, "--normal-residual", help="New max cell residual difference (px) [default: SRC's]."),
+    min_consistent: Optional[float] = typer.Option(None, "--min-consistent", help="New minimum consistent fraction [default: SRC's]."),
+    min_valid: Optional[float] = typer.Option(None, "--min-valid", help="New minimum valid fraction [default: SRC's]."),
+    max_sky: Optional[float] = typer.Option(None, "--max-sky", help="New maximum sky fraction [default: SRC's]."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Delete this tool's files in OUT and start afresh."),
+    as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON on stdout."),
+) -> None:
+    """Re-decide every stored frame of SRC under new thresholds, without any
+    model, into OUT (shards, rejected tars, parquet, stats, index, plan). OUT's
+    tars are byte-identical to a fresh sde curate with those thresholds.
+    Options that need the models or the images again exit 2 naming the option."""
+    from stereo_data_engine.refilter import RefilterError, not_refilterable_message, refilter_output
+
+    for arg in ctx.args:
+        _fail(not_refilterable_message(arg.split("=", 1)[0]) if arg.startswith("-") else f"unexpected argument {arg!r}")
+    given = {"normal_threshold_deg": normal_threshold, "normal_tolerance_px": normal_tolerance,
+             "normal_residual_px": normal_residual, "min_consistent": min_consistent, "min_valid": min_valid,
+             "max_sky": max_sky}
+    try:
+        summary = refilter_output(src, out, {k: v for k, v in given.items() if v is not None}, overwrite=overwrite)
+    except RefilterError as exc:
+        _fail(str(exc))
+    result = {"src": str(summary.src), "out": str(summary.dst), "shards_total": summary.shards_total,
+              "shards_run": summary.shards_run, "frames_total": summary.frames_total,
+              "frames_kept": summary.frames_kept, "frames_rejected": summary.frames_rejected,
+              "frames_error": summary.frames_error, "kept_before": summary.kept_before,
+              "newly_kept": summary.newly_kept, "newly_rejected": summary.newly_rejected,
+              "elapsed_s": summary.elapsed_s}
+    if as_json:
+        out_console.print_json(json.dumps(result))
+    else:
+        console.print(f"refiltered: {summary.frames_kept} of {summary.frames_total} frames kept (was "
+                      f"{summary.kept_before}; {summary.newly_kept} newly kept, {summary.newly_rejected} newly "
+                      f"rejected) in {summary.elapsed_s:.1f} s → {escape(str(summary.dst))}", highlight=False)
 
 
 @app.command()

@@ -533,6 +533,10 @@ class RectificationCheck:
         vertical offset shows as ``|offset| ~ error``; a rotation as offset ~ 0).
     disp_min_px, disp_max_px: the ``percentiles`` (default 5th and 98th: false matches on repetitive texture, a few percent of all, must neither shift the pair nor widen the range) of
         ``x_left - x_right``.
+    points_left, points_right: ``float64 (N, 2)`` ``(x, y)`` of the
+        surviving matches, full-resolution pixels (``None`` when the check
+        stopped before refinement); for pictures (``sde inspect``), not
+        compared.
     """
 
     num_matches: int
@@ -542,6 +546,8 @@ class RectificationCheck:
     vertical_offset_px: float
     disp_min_px: float
     disp_max_px: float
+    points_left: np.ndarray | None = field(default=None, compare=False, repr=False)
+    points_right: np.ndarray | None = field(default=None, compare=False, repr=False)
 
     def reject_reason(self, max_vertical_error_px: float = 1.0) -> str | None:
         """``None`` if the pair passes, else ``"too_few_matches: ..."`` or
@@ -619,10 +625,12 @@ def check_rectification(
     det_l, det_r = _downscale(ref_l, det_s / ref_s), _downscale(ref_r, det_s / ref_s)
     up = ref_s / det_s  # detection px -> refinement px
 
-    def result(n: int, dy: np.ndarray | None = None, dx: np.ndarray | None = None) -> RectificationCheck:
+    def result(n: int, dy: np.ndarray | None = None, dx: np.ndarray | None = None,
+               points: tuple[np.ndarray, np.ndarray] | None = None) -> RectificationCheck:
+        points_l, points_r = points if points is not None else (None, None)
         if n < min_matches or dy is None or dx is None:
             nan = float("nan")
-            return RectificationCheck(n, min_matches, False, nan, nan, nan, nan)
+            return RectificationCheck(n, min_matches, False, nan, nan, nan, nan, points_l, points_r)
         lo, hi = np.percentile(dx, percentiles)
         return RectificationCheck(
             num_matches=n,
@@ -632,6 +640,8 @@ def check_rectification(
             vertical_offset_px=float(np.median(dy)),
             disp_min_px=float(lo),
             disp_max_px=float(hi),
+            points_left=points_l,
+            points_right=points_r,
         )
 
     orb = cv2.ORB_create(
@@ -678,7 +688,8 @@ def check_rectification(
     ok &= np.abs(dy) <= max_dy_det * up
     dx = pl[:, 0] - pr[:, 0]
     n = int(ok.sum())
-    return result(n, dy[ok] / ref_s, dx[ok] / ref_s)
+    full = lambda p: (p[ok] + 0.5) / ref_s - 0.5  # noqa: E731 - refinement px centres -> full resolution
+    return result(n, dy[ok] / ref_s, dx[ok] / ref_s, (full(pl), full(pr)))
 
 
 _LK_WINDOW = (15, 15)

@@ -288,7 +288,9 @@ def refilter_shard(run: SourceRun, shard_index: int, cfg: CurateConfig, dst: Pat
                 continue
             new_row, sample = redecide_sample(row, raw, cfg)
             writer.add_row(new_row)
-            writer.add_sample(sample, rejected=new_row["status"] != FrameStatus.KEPT.value)
+            is_rejected = new_row["status"] != FrameStatus.KEPT.value
+            if not is_rejected or cfg.keep_rejected:  # as curate: rejected samples only with --keep-rejected
+                writer.add_sample(sample, rejected=is_rejected)
         for stream, what in ((kept, "shard"), (rejected, "rejected")):
             extra = next(stream, None)
             if extra is not None:

@@ -223,7 +223,8 @@ def test_inspect_writes_a_panel(curated, tmp_path):
     result = runner.invoke(app, ["inspect", str(out), key, "-o", str(panel)])
     assert result.exit_code == 0, result.output
     img = cv2.imread(str(panel))
-    assert img.shape == (2 * 192, 3 * 320, 3)
+    # Two rows of four 320x192 tiles, each under its caption band, under a title band.
+    assert img.shape[1] == 4 * 320 and 2 * 192 < img.shape[0] < 2 * 192 + 160
     missing = runner.invoke(app, ["inspect", str(out), "clip_000999", "-o", str(panel)])
     assert missing.exit_code == 1 and "no frame with key clip_000999" in missing.output
     hostile = runner.invoke(app, ["inspect", str(out), "../../etc/passwd", "-o", str(panel)])
