@@ -65,7 +65,7 @@ def summary_block(demo_out: Path) -> str:
     cmd = [sys.executable, "-m", "cli.main", "curate", str(clip), "--out", str(demo_out / "shards"), "--stride", "1",
            "--fov-deg", repr(float(scene["rig"]["fov_deg"])), "--rig", "parallel", "--mono",
            f"files:{demo_out / 'input' / 'mono'}", "--mono-output", "inverse", "--samples-per-shard", "16"]
-    env = dict(os.environ, COLUMNS="100", TERM="dumb")
+    env = dict(os.environ, COLUMNS="400", TERM="dumb")  # one line per line: no wrapping by rich
     env.pop("FORCE_COLOR", None)
     res = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
     text = res.stderr
@@ -73,7 +73,6 @@ def summary_block(demo_out: Path) -> str:
         raise SystemExit(f"re-running the demo's curation did not resume (options drifted from the demo?):\n{text}")
     start = text.index("done: ")
     shown = text[start:].replace(str(demo_out / "shards"), "demo-out/shards")
-    shown = " ".join(shown.splitlines()[0].split()) + "\n" + "\n".join(shown.splitlines()[1:])
     return "```text\n$ sde curate demo-out/input/clip.mp4 --out demo-out/shards ...   # the demo's run\n" + shown.rstrip() + "\n```"
 
 
