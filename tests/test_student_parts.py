@@ -82,6 +82,50 @@ def test_convex_upsampling_of_a_constant_field_is_constant():
     torch.testing.assert_close(up, torch.full_like(up, 3.25))
 
 
+def _linear_weights_logits(factor: int, h: int, w: int) -> torch.Tensor:
+    """Mask logits whose softmax is bilinear interpolation: fine pixel (i, j) of a cell
+    sits at coarse offset u = (i + 0.5) / factor - 0.5 (rows) and v likewise (columns)."""
+    weights = torch.zeros(9, factor, factor)
+    for i in range(factor):
+        for j in range(factor):
+            u, v = (i + 0.5) / factor - 0.5, (j + 0.5) / factor - 0.5
+            wy = {-1: max(-u, 0.0), 0: 1 - abs(u), 1: max(u, 0.0)}
+            wx = {-1: max(-v, 0.0), 0: 1 - abs(v), 1: max(v, 0.0)}
+            for k, (dy, dx) in enumerate((dy, dx) for dy in (-1, 0, 1) for dx in (-1, 0, 1)):
+                weights[k, i, j] = wy[dy] * wx[dx]
+    logits = torch.where(weights > 0, weights.clamp(min=1e-30).log(), torch.full_like(weights, -1e4))
+    return logits.reshape(1, 9 * factor * factor, 1, 1).expand(1, -1, h, w).contiguous()
+
+
+def test_convex_upsampling_of_a_ramp_puts_every_fine_pixel_in_its_place():
+    """On the ramp 2x + 7y (distinct slopes: a swapped row/column or tile order shows),
+    bilinear convex weights give the finer ramp at the fine pixels' centres exactly,
+    away from the replicated border; random weights match an explicit loop everywhere."""
+    f, h, w = 4, 5, 7
+    ys, xs = torch.meshgrid(torch.arange(h, dtype=torch.float64), torch.arange(w, dtype=torch.float64), indexing="ij")
+    field = (2 * xs + 7 * ys)[None, None]
+    up = convex_upsample(field, _linear_weights_logits(f, h, w).double(), f)
+    fy, fx = torch.meshgrid(torch.arange(f * h, dtype=torch.float64), torch.arange(f * w, dtype=torch.float64),
+                            indexing="ij")
+    expected = 2 * ((fx + 0.5) / f - 0.5) + 7 * ((fy + 0.5) / f - 0.5)
+    inner = (slice(f, -f), slice(f, -f))  # the outermost coarse cells see a replicated neighbour
+    torch.testing.assert_close(up[0, 0][inner], expected[inner], rtol=0, atol=1e-6)  # float32 weights
+
+    torch.manual_seed(0)
+    logits = torch.randn(1, 9 * f * f, h, w, dtype=torch.float64) * 3
+    up = convex_upsample(field, logits, f)
+    weights = logits.view(9, f, f, h, w).softmax(0)
+    padded = F.pad(field, (1, 1, 1, 1), mode="replicate")[0, 0]
+    loop = torch.zeros(f * h, f * w, dtype=torch.float64)
+    for y in range(h):
+        for x in range(w):
+            for i in range(f):
+                for j in range(f):
+                    for k, (dy, dx) in enumerate((dy, dx) for dy in (-1, 0, 1) for dx in (-1, 0, 1)):
+                        loop[f * y + i, f * x + j] += weights[k, i, j, y, x] * padded[y + 1 + dy, x + 1 + dx]
+    torch.testing.assert_close(up[0, 0], loop, rtol=0, atol=1e-9)
+
+
 @pytest.mark.parametrize(
     "spec",
     [
