@@ -75,7 +75,7 @@ def curate(
     threads_per_worker: Optional[int] = typer.Option(None, "--threads-per-worker", help="OpenCV/torch threads per worker (default: cores / workers)."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Delete this tool's files in OUT and start afresh."),
     as_json: bool = typer.Option(False, "--json", help="Print the run summary as JSON on stdout."),
-    progress_every: float = typer.Option(10.0, "--progress-every", help="Seconds between plain progress lines when stderr is not a terminal (a cluster job's log); a terminal gets a live bar."),
+    progress_every: float = typer.Option(2.0, "--progress-every", help="Seconds between plain progress lines when stderr is not a terminal (a cluster job's log; raise it for quieter logs); a terminal gets a live bar."),
 ) -> None:
     """Curate stereo sources into pseudo-labelled WebDataset shards in OUT.
 

@@ -61,7 +61,7 @@ class FrameProgress:
     context manager; feed it :meth:`on_plan`, :meth:`on_frame` and
     :meth:`on_shard_done` (safe from any thread)."""
 
-    def __init__(self, console: Console, every_s: float = 10.0):
+    def __init__(self, console: Console, every_s: float = 2.0):
         self.console = console
         self.every_s = every_s
         self.tty = console.is_terminal

@@ -105,3 +105,32 @@ def _rows(path: Path) -> list[dict]:
     import pyarrow.parquet as pq
 
     return pq.read_table(path, columns=["key", "status", "reason_code"]).to_pylist()
+
+
+def test_plain_lines_keep_coming_while_no_frame_finishes_and_the_rate_decays():
+    """A slow teacher: no frame ends for a while; the log still gets its
+    lines (default every 2 s), and frames/s falls instead of freezing."""
+    import io
+    import time as _time
+
+    from rich.console import Console
+
+    from cli.progress import FrameProgress
+    from stereo_data_engine.frame_events import FrameEvent, FrameTally
+
+    assert FrameProgress(Console(file=io.StringIO())).every_s == 2.0
+    buf = io.StringIO()
+    progress = FrameProgress(Console(file=buf, width=200), every_s=0.1)
+    tally = FrameTally(planned=100)
+    with progress:
+        for i in range(4):
+            tally.add("kept")
+            progress.on_frame(FrameEvent(0, f"c_{i:06d}", i, "written", "kept"), tally)
+            _time.sleep(0.02)
+        fast = progress.fields()["frames_per_s"]
+        _time.sleep(0.45)
+        slow = progress.fields()["frames_per_s"]
+    lines = [LINE.search(line) for line in buf.getvalue().splitlines()]
+    assert len(lines) >= 4 and all(lines)
+    assert all(m.group(1, 2) == ("4", "100") for m in lines[-3:])
+    assert slow < fast / 3 and lines[-1].group(6) != "?"
