@@ -353,6 +353,32 @@ def test_search_command_end_to_end_and_resume(reference, reference_dir, tmp_path
     assert bad.exit_code == 2 and "fastest combination" in " ".join(bad.output.split())
 
 
+def test_tight_budget_assembles_the_trained_candidate_weights(reference, reference_dir, tmp_path):
+    """A budget below zero that the reference (Δtime 0) cannot meet: the assembled model
+    carries the chosen candidate's trained weights, tensor for tensor, and the Pareto PNG."""
+    from safetensors.torch import load_file
+
+    restriction = {"blocks": {b: (["excite"] if b == 7 else []) for b in range(8)}}  # excite vs res3d at 1/4
+    settings = SearchSettings(steps=3, time_size=(64, 96), warmup=1, repeats=5)
+    train, val = stereo_batches(2, seed=3), stereo_batches(1, seed=4)
+    table = run_search(reference_dir, tmp_path / "run", train, val, settings, restriction)
+    row = next(r for r in table["rows"] if r["name"] == "excite")
+    assert row["status"] == "trained" and row["delta_time_ms"] < 0  # faster than the block it replaces
+    budget = row["delta_time_ms"] / 2
+    summary = run_search(reference_dir, tmp_path / "run", None, None,
+                         dataclasses.replace(settings, budget_ms=budget), restriction)
+    assert summary["trained_now"] == 0 and summary["chosen"]["delta_time_ms"] <= budget < 0
+    searched = load_student(summary["checkpoint"])
+    assert searched.config.cost_filter[7].kind == "excite"
+    assert searched.config.cost_filter[:7] == reference.config.cost_filter[:7]
+    trained = load_file(str(tmp_path / "run" / "candidates" / "07_excite" / "block.safetensors"))
+    mine = searched.cost_filter.blocks[7].state_dict()
+    assert trained.keys() == mine.keys() and all(torch.equal(trained[k], mine[k]) for k in trained)
+    untrained = build_candidate(reference, 7, searched.config.cost_filter[7], 0).state_dict()
+    assert any(not torch.equal(trained[k], untrained[k]) for k in trained if trained[k].is_floating_point())
+    assert (tmp_path / "run" / "pareto.png").stat().st_size > 1000
+
+
 @pytest.mark.parametrize("device, message", [("gpu", "unknown device 'gpu'"), ("cuda:x", "unknown device")])
 def test_search_and_prune_commands_reject_an_unknown_device(reference_dir, tmp_path, device, message):
     """``--device`` means what it means for ``sde train distill``; a typo is a usage error
