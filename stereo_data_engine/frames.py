@@ -145,17 +145,19 @@ def split_packed(frame_rgb: np.ndarray, layout: str, swap_eyes: bool = False) ->
 @contextmanager
 def local_source(spec: SourceSpec) -> Iterator[SourceSpec]:
     """``spec`` with remote (fsspec URL) paths replaced by local copies for
-    the duration of the block; a source that cannot be fetched is a
-    :class:`SourceReadError`."""
-    from .storage import is_output_full, is_url, local_copy
+    the duration of the block, from the per-machine source cache
+    (:func:`~stereo_data_engine.storage.cached_source`: the shards of one
+    source on one machine fetch it once); a source that cannot be fetched
+    is a :class:`SourceReadError`."""
+    from .storage import cached_source, is_output_full, is_url
 
     if not is_url(spec.path) and not (spec.right and is_url(spec.right)):
         yield spec
         return
     with ExitStack() as stack:
         try:
-            path = str(stack.enter_context(local_copy(spec.path)))
-            right = str(stack.enter_context(local_copy(spec.right))) if spec.right else None
+            path = str(stack.enter_context(cached_source(spec.path)))
+            right = str(stack.enter_context(cached_source(spec.right))) if spec.right else None
         except OSError as exc:
             if is_output_full(exc):
                 raise
@@ -164,14 +166,119 @@ def local_source(spec: SourceSpec) -> Iterator[SourceSpec]:
 
 
 def probe_source(spec: SourceSpec) -> SourceInfo:
-    """Frame count, fps and eye size, without decoding the whole source
-    (a remote source is fetched to a local temporary copy first).
+    """Frame count, fps and eye size, without decoding the whole source.
+
+    A remote video is probed where it lies (:func:`probe_remote_video`:
+    the container's header through ranged reads); a remote image-pair
+    folder by listing it. Only a remote video whose container does not
+    state its frame count (MKV, MPEG-TS, AVI without an index) is fetched
+    (into the source cache, where its shards then find it) and probed like
+    a local file, so the plan is the same as for a local copy.
 
     Raises :class:`SourceReadError` with a one-line reason for sources that
     cannot be read at all.
     """
+    from .storage import is_output_full, is_url
+
+    remote = is_url(spec.path) or bool(spec.right and is_url(spec.right))
+    if remote and spec.kind == "image-folder":
+        return SourceInfo(num_frames=_remote_pair_count(spec.path), fps=None, eye_size=None)
+    if remote:
+        try:
+            left = probe_remote_video(spec.path)
+            right = probe_remote_video(spec.right) if spec.right else None
+        except SourceReadError:
+            raise
+        except OSError as exc:
+            if is_output_full(exc):
+                raise
+            raise SourceReadError(f"{display_path(spec.path)}: cannot fetch ({exc})") from None
+        if left is not None and (spec.right is None or right is not None):
+            return _info_from_probes(spec, left, right)
     with local_source(spec) as local:
         return _probe_local(local)
+
+
+@dataclass(frozen=True)
+class VideoProbe:
+    """What a container header says: frame count, fps, frame size."""
+
+    num_frames: int
+    fps: float | None
+    size: tuple[int, int]
+
+
+def probe_remote_video(url: str) -> VideoProbe | None:
+    """Probe a remote video through a file object with ranged reads.
+
+    Decoder choice: PyAV (FFmpeg's demuxer on a Python file object) for the
+    probe only, since OpenCV opens paths, not file objects; the pixels are
+    still decoded by OpenCV's FFmpeg backend from the cached local file, the
+    decoder of a local run, so a remote run's samples are byte-identical to
+    a local run's. The values are those OpenCV reports: ``nb_frames`` of the
+    first video stream, its average frame rate (else FFmpeg's guess), the
+    coded width and height. ``None`` (the caller fetches the file) when the
+    container does not state the frame count, or the stream is rotated
+    (OpenCV would report the rotated size)."""
+    import av
+
+    from .storage import open_remote
+
+    shown = display_path(url)
+    with open_remote(url) as fh:
+        try:
+            container = av.open(fh, mode="r")
+        except (av.FFmpegError, ValueError) as exc:
+            raise SourceReadError(f"{shown}: cannot open as video (unreadable, truncated or not a video file: {exc})") from None
+        try:
+            if not container.streams.video:
+                raise SourceReadError(f"{shown}: cannot open as video (no video stream)")
+            stream = container.streams.video[0]
+            rate = stream.average_rate or stream.guessed_rate
+            rotated = str(stream.metadata.get("rotate", "0")).strip() not in ("", "0")
+            count, size = int(stream.frames or 0), (int(stream.codec_context.width), int(stream.codec_context.height))
+        finally:
+            container.close()
+    if count <= 0 or rotated or min(size) <= 0:
+        return None
+    fps = float(rate) if rate else None
+    return VideoProbe(count, fps if fps and fps > 0 else None, size)
+
+
+def _info_from_probes(spec: SourceSpec, left: VideoProbe, right: VideoProbe | None) -> SourceInfo:
+    """:class:`SourceInfo` from header probes, by the rules of :func:`_probe_local`."""
+    count, (fw, fh) = left.num_frames, left.size
+    if spec.kind == "video-pair":
+        assert right is not None
+        if right.size != left.size:
+            raise SourceReadError(f"{display_path(spec.path)}: left eye is {fw}x{fh} but right eye file "
+                                  f"{display_path(spec.right)} is {right.size[0]}x{right.size[1]}")
+        count = min(count, right.num_frames)
+        size = (fw, fh)
+    else:
+        size = eye_size_for_layout(fw, fh, spec.layout, spec.path)
+    return SourceInfo(num_frames=count, fps=left.fps, eye_size=size)
+
+
+def _remote_pair_count(url: str) -> int:
+    """Pairs of a remote image-pair folder, by listing ``left/`` and
+    ``right/`` (the names :func:`~stereo_data_engine.sources.list_image_pairs`
+    would pair; nothing is fetched)."""
+    from .sources import IMAGE_EXTENSIONS
+    from .storage import filesystem, normalize_location
+
+    fs, root = filesystem(normalize_location(url))
+    exts = set(IMAGE_EXTENSIONS)
+    names: set[str] = set()
+    try:
+        for side in ("left", "right"):
+            for entry in fs.ls(f"{root.rstrip('/')}/{side}", detail=True):
+                name = entry["name"].rstrip("/").rsplit("/", 1)[-1]
+                if entry.get("type") == "file" and os.path.splitext(name)[1].lower() in exts:
+                    names.add(name)
+    except OSError as exc:
+        raise SourceReadError(f"{display_path(url)}: cannot list ({exc})") from None
+    return len(names)
 
 
 def _probe_local(spec: SourceSpec) -> SourceInfo:

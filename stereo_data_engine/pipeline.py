@@ -57,6 +57,7 @@ from .rectify import (
     shift_right_image,
 )
 from .sources import SourceSpec, display_path
+from .storage import local_file
 from .writer import Sample, ShardWriter, encode_image, encode_png
 
 
@@ -442,7 +443,11 @@ def _source_context(spec: SourceSpec, cfg: CurateConfig) -> SourceContext:
     rectifier = None
     if spec.calib is not None:
         # warn=False: the plan warned once about this file, not every worker again
-        rectifier = Rectifier.from_calibration(load_calibration(spec.calib, warn=False))
+        try:  # a URL: the copy the plan fetched into this machine's cache (or fetched now)
+            calib = local_file(spec.calib)
+        except OSError as exc:
+            raise CalibrationError(f"{spec.calib}: cannot fetch ({exc})") from None
+        rectifier = Rectifier.from_calibration(load_calibration(calib, warn=False))
     return SourceContext(spec, rectifier, spec.fov_deg if spec.fov_deg is not None else cfg.fov_deg)
 
 

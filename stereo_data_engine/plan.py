@@ -27,6 +27,7 @@ from .config import CurateConfig
 from .frames import SourceInfo, SourceReadError, first_pair_size, frame_range_for_times, local_source, probe_source
 from .rectify import CalibrationError, frame_size_problem, load_calibration
 from .sources import SourceSpec, display_path
+from .storage import local_file
 
 PLAN_FILE = "plan.json"
 PLAN_VERSION = 1
@@ -114,6 +115,17 @@ def sources_digest(sources: Iterable[SourceSpec]) -> str:
     return h.hexdigest()[:16]
 
 
+def _calibration_exists(location: str) -> bool:
+    """A local calibration file, or a URL (fetched once per machine, see
+    :func:`~stereo_data_engine.storage.local_file`) that can be read."""
+    try:
+        return local_file(location).is_file()
+    except FileNotFoundError:
+        return False
+    except OSError as exc:
+        raise SourceReadError(f"{location}: cannot fetch the calibration file ({exc})") from None
+
+
 def _calibration_problem(spec: SourceSpec, info: SourceInfo, sizes: dict) -> str | None:
     """``calibration_invalid: ...`` / ``calibration_mismatch: ...`` for a
     calibration that cannot rectify this source's frames, else None. Image
@@ -122,7 +134,7 @@ def _calibration_problem(spec: SourceSpec, info: SourceInfo, sizes: dict) -> str
         return None
     try:
         if spec.calib not in sizes:  # sources of one rig share a calibration file: read it once per plan
-            sizes[spec.calib] = load_calibration(spec.calib).image_size
+            sizes[spec.calib] = load_calibration(local_file(spec.calib)).image_size
         cw, ch = sizes[spec.calib]
     except CalibrationError as exc:
         return f"calibration_invalid: {exc}"
@@ -143,7 +155,7 @@ def _source_segments(index: int, spec: SourceSpec, cfg: CurateConfig,
     try:
         info = probe_source(spec)
         first, end = frame_range_for_times(info, cfg.start_s, cfg.end_s, spec.path)
-        if spec.calib is not None and not Path(spec.calib).is_file():
+        if spec.calib is not None and not _calibration_exists(spec.calib):
             raise SourceReadError(f"{spec.calib}: calibration file not found")
         calib_problem = _calibration_problem(spec, info, {} if calib_sizes is None else calib_sizes)
     except SourceReadError as exc:

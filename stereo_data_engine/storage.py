@@ -15,10 +15,16 @@ which object stores make visible atomically. An upload is retried a few
 times in place for transient errors; if it still fails the shard attempt
 fails (:class:`UploadError`) and the executor retries the shard.
 
-The input side is :func:`local_copy`: a remote video, image-pair folder or
-backend folder is copied to a local temporary path for the duration of a
-``with`` block, since the decoders (FFmpeg through OpenCV) and the backends
-read local files.
+The input side: planning probes a remote video through a file object with
+ranged reads (:func:`open_remote`, see ``frames.probe_source``); a worker
+that decodes a remote source uses :func:`cached_source`, a copy fetched
+once per machine into a bounded cache (``SDE_CACHE_DIR``/sources, at most
+``SDE_SOURCE_CACHE_GB`` GB, least recently used first out), so the shards
+of one source on one machine fetch it once; the decoder (FFmpeg through
+OpenCV) then reads a local file, the same decoder as a local run.
+:func:`local_copy` (a temporary copy for one ``with`` block) remains for
+``SDE_SOURCE_CACHE_GB=0``. Backend paths and calibration files are fetched
+once into the cache too (:func:`localize`).
 """
 
 from __future__ import annotations
@@ -297,4 +303,156 @@ def localize(url: str, root: Path | None = None) -> Path:
     else:
         fs.get_file(path, str(dest))
     marker.write_text(url + "\n")
+    return dest
+
+
+# ---------------------------------------------------------------- source cache
+
+DEFAULT_SOURCE_CACHE_GB = 50.0
+REMOTE_READ_BLOCK = 1 << 16  # ranged reads of a probe: 64 KiB blocks (FFmpeg reads 32 KiB at a time)
+
+
+def cache_root() -> Path:
+    return Path(os.environ.get("SDE_CACHE_DIR") or Path.home() / ".cache" / "sde")
+
+
+def source_cache_limit() -> int:
+    """Bytes the per-machine source cache may hold (``SDE_SOURCE_CACHE_GB``,
+    default 50; 0 turns the cache off: every use fetches a temporary copy)."""
+    text = os.environ.get("SDE_SOURCE_CACHE_GB")
+    if text is None or not text.strip():
+        return int(DEFAULT_SOURCE_CACHE_GB * 1e9)
+    try:
+        value = float(text)
+    except ValueError:
+        raise StorageError(f"SDE_SOURCE_CACHE_GB={text!r}: not a number of GB") from None
+    if not value >= 0:
+        raise StorageError(f"SDE_SOURCE_CACHE_GB={text!r}: must be >= 0")
+    return int(value * 1e9)
+
+
+def open_remote(url: str, block_size: int = REMOTE_READ_BLOCK):
+    """A seekable binary file object on a remote file for header reads
+    that jump (an MP4's index is often at the end): blocks of
+    ``block_size`` bytes, each fetched once by a ranged request and kept."""
+    fs, path = filesystem(normalize_location(url))
+    return fs.open(path, "rb", cache_type="blockcache", block_size=block_size, cache_options={"maxblocks": 64})
+
+
+def _object_version(fs, path: str) -> str:
+    """What identifies the content at ``path``: size plus ETag / mtime
+    (a file or every file of a folder), so a rewritten object is fetched
+    again rather than served stale."""
+    if fs.isdir(path):
+        entries = fs.find(path.rstrip("/"), detail=True)
+        items = sorted((k, v.get("size"), v.get("ETag") or v.get("mtime") or v.get("LastModified")) for k, v in entries.items())
+    else:
+        info = fs.info(path)
+        items = [(path, info.get("size"), info.get("ETag") or info.get("mtime") or info.get("LastModified"))]
+    return hashlib.sha256(repr(items).encode()).hexdigest()[:16]
+
+
+def _dir_bytes(path: Path) -> int:
+    if path.is_file():
+        return path.stat().st_size
+    return sum(p.stat().st_size for p in path.rglob("*") if p.is_file())
+
+
+def _evict(root: Path, keep: Path, limit: int) -> None:
+    """Remove least recently used finished entries until the cache fits
+    ``limit``; entries in use (shared lock held) or being fetched stay."""
+    import fcntl
+
+    entries = []
+    for entry in root.iterdir():
+        marker = entry / ".complete"
+        if entry == keep or not marker.exists():
+            continue
+        entries.append((marker.stat().st_mtime, entry))
+    total = sum(_dir_bytes(e / "data") for _, e in entries if (e / "data").exists()) + _dir_bytes(keep / "data")
+    for _, entry in sorted(entries):
+        if total <= limit:
+            return
+        lock = entry / ".lock"
+        try:
+            fh = open(lock, "a+")
+        except OSError:
+            continue
+        with fh:
+            try:
+                fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except OSError:
+                continue  # in use by a worker
+            size = _dir_bytes(entry / "data") if (entry / "data").exists() else 0
+            (entry / ".complete").unlink(missing_ok=True)
+            shutil.rmtree(entry / "data", ignore_errors=True)
+            total -= size
+
+
+@contextmanager
+def cached_source(location: str) -> Iterator[Path]:
+    """A local path for a remote source (a file or a folder), from the
+    per-machine source cache, fetched on first use; the entry is locked
+    (shared) for the ``with`` block so eviction leaves it alone. Local
+    locations are yielded as they are; with the cache off (limit 0) a
+    temporary copy is used (:func:`local_copy`)."""
+    import fcntl
+
+    if not is_url(location):
+        yield local_path(location)
+        return
+    limit = source_cache_limit()
+    if limit == 0:
+        with local_copy(location) as path:
+            yield path
+        return
+    url = normalize_location(location)
+    fs, path = filesystem(url)
+    version = _object_version(fs, path)
+    root = cache_root() / "sources"
+    entry = root / hashlib.sha256(f"{url}\n{version}".encode()).hexdigest()[:24]
+    entry.mkdir(parents=True, exist_ok=True)
+    name = posixpath.basename(path.rstrip("/")) or "source"
+    data = entry / "data" / name
+    with open(entry / ".lock", "a+") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)  # one fetch per machine; others wait for it
+        try:
+            if not (entry / ".complete").exists():
+                shutil.rmtree(entry / "data", ignore_errors=True)
+                (entry / "data").mkdir()
+                if fs.isdir(path):
+                    fs.get(path.rstrip("/") + "/", str(data), recursive=True)
+                else:
+                    fs.get_file(path, str(data))
+                (entry / ".complete").write_text(url + "\n")
+                _evict(root, entry, limit)
+            os.utime(entry / ".complete")  # least recently used goes first
+        finally:
+            fcntl.flock(lock, fcntl.LOCK_SH)  # downgrade: readers share the entry
+        try:
+            yield data
+        finally:
+            fcntl.flock(lock, fcntl.LOCK_UN)
+
+
+def local_file(location: str | os.PathLike) -> Path:
+    """A local path for a small file that may be a URL (a calibration
+    file): a remote one is fetched once per content version into the
+    cache (``SDE_CACHE_DIR``/files) and that copy's path returned; its
+    file name is kept, since readers go by the extension. A missing remote
+    file raises :class:`FileNotFoundError`."""
+    if not is_url(location):
+        return local_path(location)
+    url = normalize_location(location)
+    fs, path = filesystem(url)
+    version = _object_version(fs, path)  # FileNotFoundError when missing
+    dest = cache_root() / "files" / hashlib.sha256(f"{url}\n{version}".encode()).hexdigest()[:24] / posixpath.basename(path)
+    if not dest.is_file():
+        dest.parent.mkdir(parents=True, exist_ok=True)
+        tmp = dest.with_name(f".{dest.name}.{os.getpid()}.part")
+        try:
+            fs.get_file(path, str(tmp))
+            os.replace(tmp, dest)
+        finally:
+            tmp.unlink(missing_ok=True)
     return dest
