@@ -325,9 +325,9 @@ def _thumb_html(jpeg: bytes | None, row: dict, why: str) -> str:
     img = (f'<img alt="{html.escape(row["key"])}" src="data:image/jpeg;base64,{base64.b64encode(jpeg).decode()}">'
            if jpeg else '<div class="none">no stored sample (rejected tars hold the frames rejected after the models, '
            'with --keep-rejected)</div>')
-    reason = row.get("reason") or "kept"
+    status = html.escape(str(row["status"])) + (f" · {html.escape(str(row['reason']))}" if row.get("reason") else "")
     return (f'<figure class="thumb">{img}<figcaption><code>{html.escape(row["key"])}</code> · '
-            f'{html.escape(str(row["status"]))} · {html.escape(str(reason))}<div>{html.escape(nums)}</div>'
+            f'{status}<div>{html.escape(nums)}</div>'
             f'<div>{html.escape(why)}</div></figcaption></figure>')
 
 
