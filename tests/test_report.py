@@ -191,3 +191,18 @@ def test_stats_fits_80_columns_without_cutting_names(curated):
                                    capture_output=True, text=True, cwd=Path(__file__).resolve().parents[1],
                                    env={**os.environ, "COLUMNS": "80"}, timeout=120).stdout)
     assert "consistent_fraction" in js["distributions"] and "vertical_error_px" in js["distributions"]
+
+
+def test_under_ci_a_missing_chromium_fails_the_browser_test(tmp_path):
+    """CI=true and no chromium on PATH: the browser test fails, it does not skip."""
+    if os.environ.get("SDE_INNER_BROWSER_CHECK"):
+        pytest.skip("inner run")
+    bare = tmp_path / "bin"
+    bare.mkdir()
+    env = {**os.environ, "CI": "true", "PATH": str(bare), "SDE_INNER_BROWSER_CHECK": "1"}
+    env.pop("SDE_REPORT_SCREENSHOT", None)
+    res = subprocess.run([os.sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider",
+                          f"{Path(__file__).resolve()}::test_the_page_renders_in_headless_chromium"],
+                         cwd=Path(__file__).resolve().parents[1], env=env, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 1 and "chromium is not installed" in res.stdout, res.stdout[-3000:]
+    assert " skipped" not in res.stdout.splitlines()[-1]
