@@ -527,11 +527,13 @@ def normal_agreement(
 
 PLANE_CODE_UNKNOWN = 65535  # "no value" (a NaN: the cell's planes are unknown)
 PLANE_CODE_MAX = 65534  # larger values are stored as this (beyond every threshold's range)
-# Member name -> units per code step. angle: 0.01 deg (0-180 deg); plane
-# deviation and residual: 0.001 px, saturating at 65.534 px, above the
+# Member name -> code steps per unit. angle: 0.1 deg (0-180 deg); plane
+# deviation and residual: 0.01 px, saturating at 655.34 px, far above the
 # largest --normal-tolerance (16) and --normal-residual (64) accepted, so a
-# saturated value fails those tests exactly as the true value would.
-PLANE_MEMBERS = {"angle.png": 100.0, "planedev.png": 1000.0, "planeres.png": 1000.0}
+# saturated value fails those tests exactly as the true value would. Finer
+# steps would only add bytes (~25% more PNG): the decision is made from
+# these values, so no precision is lost to a re-decision either way.
+PLANE_MEMBERS = {"angle.png": 10.0, "planedev.png": 100.0, "planeres.png": 100.0}
 
 
 def _quantise(x: np.ndarray, steps_per_unit: float) -> np.ndarray:
@@ -552,49 +554,78 @@ def _dequantise(code: np.ndarray, steps_per_unit: float) -> np.ndarray:
 
 @dataclass(frozen=True, eq=False)  # arrays
 class PlaneCodes:
-    """The quantities the normal check's thresholds read, as stored:
-    ``uint16 (H, W)`` codes of the members ``angle.png`` (angle between the
-    teacher's and the mono's local-plane normals, 0.01 deg per step),
-    ``planedev.png`` (the planes' tilt apart across the window, 0.001 px per
-    step) and ``planeres.png`` (the cell's residual against its plane, teacher
-    minus mono, 0.001 px per step); 65535 = unknown, 65534 = at least
-    65.534 px (deviation/residual). Curation decides from :meth:`maps` (the
-    dequantised values), so re-deciding from the stored PNGs is exact.
+    """The quantities the normal check's thresholds read, as stored.
+
+    The check's maps are constant per cell of the local plane fit
+    (:func:`stereo_data_engine.normals.plane_grid`; 4 px cells for the
+    28 px window), so they are stored per cell: ``uint16 (ceil(H / c),
+    ceil(W / c))`` codes, ``c = cell_px``, of the members ``angle.png``
+    (angle between the teacher's and the mono's local-plane normals, 0.1
+    deg per step), ``planedev.png`` (the planes' tilt apart across the
+    window, 0.01 px per step) and ``planeres.png`` (the cell's residual
+    against its plane, teacher minus mono, 0.01 px per step); 65535 =
+    unknown, 65534 = at least 655.34 px (deviation/residual). Pixel ``(y,
+    x)`` takes cell ``(y // c, x // c)``. Curation decides from :meth:`maps`
+    (the dequantised, per-pixel values), so re-deciding from the stored PNGs
+    is exact.
     """
 
     angle: np.ndarray
     deviation: np.ndarray
     residual: np.ndarray
+    cell_px: int
+    shape: tuple[int, int]  # (H, W) of the frame
 
     @classmethod
-    def quantise(cls, angle_deg: np.ndarray, deviation_px: np.ndarray, residual_px: np.ndarray) -> "PlaneCodes":
-        """Float maps (``NaN`` unknown, :class:`~stereo_data_engine.normals.PlaneComparison`) -> codes."""
+    def quantise(cls, angle_deg: np.ndarray, deviation_px: np.ndarray, residual_px: np.ndarray,
+                 cell_px: int) -> "PlaneCodes":
+        """Per-pixel float maps (``NaN`` unknown,
+        :class:`~stereo_data_engine.normals.PlaneComparison`, constant per
+        ``cell_px`` cell) -> per-cell codes (each cell's first pixel)."""
+        if not (isinstance(cell_px, int) and cell_px >= 1):
+            raise ValueError(f"cell_px must be an integer >= 1, got {cell_px!r}")
         scales = list(PLANE_MEMBERS.values())
-        return cls(_quantise(angle_deg, scales[0]), _quantise(deviation_px, scales[1]), _quantise(residual_px, scales[2]))
+        maps = [_check_float_map(n, m) for n, m in zip(PLANE_MEMBERS, (angle_deg, deviation_px, residual_px))]
+        if len({m.shape for m in maps}) != 1:
+            raise ValueError(f"plane maps differ in shape: {[m.shape for m in maps]}")
+        codes = [_quantise(m[::cell_px, ::cell_px], k) for m, k in zip(maps, scales)]
+        return cls(*codes, cell_px=cell_px, shape=maps[0].shape)
 
     def maps(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``float32 (H, W)`` angle (deg), deviation (px), residual (px); ``NaN`` unknown."""
+        h, w, c = *self.shape, self.cell_px
         scales = list(PLANE_MEMBERS.values())
-        return (_dequantise(self.angle, scales[0]), _dequantise(self.deviation, scales[1]),
-                _dequantise(self.residual, scales[2]))
+        out = []
+        for code, k in zip((self.angle, self.deviation, self.residual), scales):
+            cells = _dequantise(code, k)
+            out.append(np.ascontiguousarray(np.repeat(np.repeat(cells, c, axis=0), c, axis=1)[:h, :w]))
+        return tuple(out)
 
     def members(self) -> dict[str, np.ndarray]:
-        """Member name -> ``uint16 (H, W)`` code (what the sample stores as 16-bit PNGs)."""
+        """Member name -> ``uint16`` per-cell code (what the sample stores as 16-bit PNGs)."""
         return dict(zip(PLANE_MEMBERS, (self.angle, self.deviation, self.residual)))
 
+    @staticmethod
+    def grid_shape(shape: tuple[int, int], cell_px: int) -> tuple[int, int]:
+        """The stored maps' shape for a frame of ``shape`` (H, W)."""
+        return -(-shape[0] // cell_px), -(-shape[1] // cell_px)
+
     @classmethod
-    def from_members(cls, codes: dict[str, np.ndarray]) -> "PlaneCodes":
-        """Inverse of :meth:`members`; raises ``ValueError`` on a missing or non-uint16 map."""
+    def from_members(cls, codes: dict[str, np.ndarray], *, cell_px: int, shape: tuple[int, int]) -> "PlaneCodes":
+        """Inverse of :meth:`members` for a frame of ``shape`` (H, W) and the
+        sample's ``plane_cell_px``; raises ``ValueError`` on a missing,
+        non-uint16 or wrongly sized map."""
+        if not (isinstance(cell_px, int) and cell_px >= 1):
+            raise ValueError(f"plane_cell_px must be an integer >= 1, got {cell_px!r}")
+        expected = cls.grid_shape(shape, cell_px)
         arrays = []
         for name in PLANE_MEMBERS:
             a = codes.get(name)
-            if not isinstance(a, np.ndarray) or a.dtype != np.uint16 or a.ndim != 2:
-                raise ValueError(f"{name} must be a uint16 (H, W) map, got "
+            if not isinstance(a, np.ndarray) or a.dtype != np.uint16 or a.shape != expected:
+                raise ValueError(f"{name} must be a uint16 {expected} map, got "
                                  f"{getattr(a, 'dtype', type(a).__name__)} {getattr(a, 'shape', '')}")
             arrays.append(a)
-        if len({a.shape for a in arrays}) != 1:
-            raise ValueError(f"plane maps differ in shape: {[a.shape for a in arrays]}")
-        return cls(*arrays)
+        return cls(*arrays, cell_px=cell_px, shape=(int(shape[0]), int(shape[1])))
 
 
 def masks_from_stored(
@@ -624,8 +655,8 @@ def masks_from_stored(
     if planes is None:
         consistent, skipped = np.zeros(shape, bool), True
     else:
-        if planes.angle.shape != shape:
-            raise ValueError(f"plane maps {planes.angle.shape} and mask {shape} differ in shape")
+        if planes.shape != shape:
+            raise ValueError(f"plane maps of a {planes.shape} frame and mask {shape} differ in shape")
         angle, deviation, residual = planes.maps()
         consistent = normal_agreement(angle, deviation, residual, threshold_deg=threshold_deg,
                                       tolerance_px=tolerance_px, max_residual_px=max_residual_px) & ~sky & valid

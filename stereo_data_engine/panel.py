@@ -165,7 +165,11 @@ def stored_panel(row: dict, members: dict[str, bytes], options: dict) -> np.ndar
 
     planes = None
     if all(n in members for n in PLANE_MEMBERS):
-        planes = PlaneCodes.from_members({n: _decode(members[n], cv2.IMREAD_UNCHANGED) for n in PLANE_MEMBERS})
+        try:
+            planes = PlaneCodes.from_members({n: _decode(members[n], cv2.IMREAD_UNCHANGED) for n in PLANE_MEMBERS},
+                                             cell_px=meta.get("plane_cell_px"), shape=left.shape[:2])
+        except ValueError as exc:
+            raise PanelError(f"{meta['key']}: {exc}") from None
     aligned = _aligned_mono(options, meta, row, left, disp.shape)
     if aligned is not None:
         # The check's support: both maps known, not sky.

@@ -356,7 +356,7 @@ def finish_frame(p: PendingFrame, cfg: CurateConfig, identities: dict) -> FrameR
                 aligned = apply_scale_shift(inverse, fit)  # <= 0 where the fit puts a pixel beyond infinity: unknown
                 planes = nrm.compare_local_planes(disparity, aligned, K, window_px=cfg.normal_window_px, exclude=sky)
                 # Decide from what is stored: re-deciding from the PNGs is then exact.
-                codes = PlaneCodes.quantise(planes.angle_deg, planes.deviation_px, planes.residual_px)
+                codes = PlaneCodes.quantise(planes.angle_deg, planes.deviation_px, planes.residual_px, planes.cell_px)
                 angle, deviation, residual = codes.maps()
                 mono_known = np.isfinite(aligned) & (aligned > 0)
     if fixed_reason is not None and not cfg.keep_rejected:
@@ -417,6 +417,7 @@ def finish_frame(p: PendingFrame, cfg: CurateConfig, identities: dict) -> FrameR
         "normal_check": normal_check,
         "normal_window_px": cfg.normal_window_px,
         "num_checked_px": fr.num_checked,
+        "plane_cell_px": None if codes is None else codes.cell_px,
         "vertical_error_px": p.vertical_error_px,
         "valid_fraction": fr.valid_fraction,
         "sky_fraction": fr.sky_fraction,

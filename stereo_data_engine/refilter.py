@@ -196,10 +196,13 @@ def redecide_sample(row: dict, raw: dict, cfg: CurateConfig) -> tuple[dict, Samp
     planes = None
     if meta.get("normal_check") == "done":
         try:
-            planes = PlaneCodes.from_members({n: _png(raw[n], f"{key}.{n}", np.uint16) for n in PLANE_MEMBERS})
+            planes = PlaneCodes.from_members({n: _png(raw[n], f"{key}.{n}", np.uint16) for n in PLANE_MEMBERS},
+                                             cell_px=meta["plane_cell_px"], shape=(meta["height"], meta["width"]))
         except KeyError as exc:
             raise RefilterError(f"{key}: the sample lacks {exc.args[0]} (written before plane maps were stored: "
                                 "re-run sde curate)") from None
+        except ValueError as exc:
+            raise RefilterError(f"{key}: {exc}") from None
     if "num_checked_px" not in meta:
         raise RefilterError(f"{key}: the sample has no num_checked_px (written before refilter existed: re-run sde curate)")
     lr_checked = meta.get("lr_consistent_fraction") is not None

@@ -23,7 +23,7 @@ import pyarrow.parquet as pq
 
 import schemas
 
-from .masks import PLANE_MEMBERS
+from .masks import PLANE_MEMBERS, PlaneCodes
 from .outputs import HashingReader, OutputFolder
 from .writer import FRAMES_SCHEMA, TMP_SUFFIX
 
@@ -91,10 +91,16 @@ def _check_tar(folder: OutputFolder, name: str, expected: dict[str, str | None] 
             problems.append(f"{name}: sample {key} has {', '.join(planes)} but its normal check is {meta.get('normal_check')!r}")
         if decode_images:
             size = (meta.get("height"), meta.get("width"))
-            kinds = [("left", cv2.IMREAD_COLOR, np.uint8), ("right", cv2.IMREAD_COLOR, np.uint8),
-                     ("disp.png", cv2.IMREAD_UNCHANGED, np.uint16), ("mask.png", cv2.IMREAD_UNCHANGED, np.uint8)]
-            kinds += [(k, cv2.IMREAD_UNCHANGED, np.uint16) for k in planes]
-            for kind, flags, dtype in kinds:
+            kinds = [("left", cv2.IMREAD_COLOR, np.uint8, size), ("right", cv2.IMREAD_COLOR, np.uint8, size),
+                     ("disp.png", cv2.IMREAD_UNCHANGED, np.uint16, size),
+                     ("mask.png", cv2.IMREAD_UNCHANGED, np.uint8, size)]
+            cell = meta.get("plane_cell_px")
+            if planes and isinstance(cell, int) and cell >= 1 and all(isinstance(v, int) for v in size):
+                # Plane maps are stored per cell of the fit (masks.PlaneCodes).
+                kinds += [(k, cv2.IMREAD_UNCHANGED, np.uint16, PlaneCodes.grid_shape(size, cell)) for k in planes]
+            elif planes:
+                problems.append(f"{name}: {key}.json has plane maps but plane_cell_px {cell!r}")
+            for kind, flags, dtype, size in kinds:
                 img = cv2.imdecode(np.frombuffer(members[kind], np.uint8), flags)
                 if img is None:
                     problems.append(f"{name}: {key} {kind} does not decode")

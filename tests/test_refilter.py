@@ -201,3 +201,36 @@ def test_validate_checks_rejected_tars(src, tmp_path):
     problems = validate_output(out)["problems"]
     assert any("rejected-000001.tar: sha256" in p for p in problems)
     assert any("not listed as rejected after the models" in p for p in problems)
+
+
+def test_plane_codes_round_trip_and_the_stored_rule_equals_compute_masks():
+    """Pure: the per-cell codes expand to the per-pixel maps the check reads,
+    and masks_from_stored gives compute_masks' flags and fractions."""
+    from stereo_data_engine.masks import (PlaneCodes, compute_masks, encode_mask_flags, frame_fractions,
+                                          masks_from_stored)
+
+    rng = np.random.default_rng(0)
+    h, w, cell = 37, 50, 4  # not multiples of the cell: the last cells are partial
+    cells = lambda a: np.repeat(np.repeat(a, cell, 0), cell, 1)[:h, :w].astype(np.float32)  # noqa: E731
+    angle = cells(rng.uniform(0, 60, (10, 13)))
+    deviation = cells(rng.uniform(0, 2, (10, 13)))
+    residual = cells(rng.exponential(1.0, (10, 13)) * 20)  # some beyond the 655 px saturation
+    angle[:4, :8] = np.nan
+    codes = PlaneCodes.quantise(angle, deviation, residual, cell)
+    assert codes.angle.shape == (10, 13) == PlaneCodes.grid_shape((h, w), cell)
+    a, d, r = codes.maps()
+    assert a.shape == (h, w) and np.isnan(a[:4, :8]).all()
+    assert np.nanmax(np.abs(a - angle)) <= 0.05 + 1e-4 and np.nanmax(np.abs(d - deviation)) <= 0.005 + 1e-5
+    disparity = rng.uniform(1, 30, (h, w)).astype(np.float32)
+    disparity[rng.random((h, w)) < 0.2] = np.nan
+    sky = np.zeros((h, w), bool)
+    sky[:3] = True
+    lr = rng.random((h, w)) < 0.8
+    for thr, tol, res in ((30.0, 0.5, 1.0), (12.5, 0.0, 2.0), (45.0, 1.5, 0.3)):
+        ref = compute_masks(disparity, lr, sky, a, threshold_deg=thr, mono_known=np.ones((h, w), bool),
+                            plane_deviation_px=d, tolerance_px=tol, plane_residual_px=r, max_residual_px=res)
+        flags = encode_mask_flags(ref)
+        again = masks_from_stored(flags, codes, lr_checked=True, threshold_deg=thr, tolerance_px=tol, max_residual_px=res)
+        assert np.array_equal(encode_mask_flags(again), flags)
+        want = frame_fractions(ref)
+        assert frame_fractions(again, num_checked=want.num_checked) == want
