@@ -14,7 +14,9 @@ import logging
 import os
 import re
 import threading
+from contextlib import contextmanager
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+from typing import Iterator
 
 import pytest
 
@@ -105,8 +107,12 @@ class FaultProxy:
         self.server.shutdown()
 
 
-@pytest.fixture(scope="module")
-def s3(tmp_path_factory):
+@contextmanager
+def loopback_s3() -> Iterator[tuple[object, FaultProxy]]:
+    """A moto S3 server on 127.0.0.1 behind a :class:`FaultProxy`, with
+    ``AWS_*`` pointing at the proxy and the bucket :data:`BUCKET` made, for
+    the duration of the block: yields ``(s3fs filesystem, proxy)``. Used by
+    the fixture below and by benchmarks/bench_remote.py."""
     logging.getLogger("werkzeug").setLevel(logging.ERROR)
     server = moto_server.ThreadedMotoServer(ip_address="127.0.0.1", port=0, verbose=False)
     server.start()
@@ -134,3 +140,9 @@ def s3(tmp_path_factory):
                 os.environ.pop(k, None)
             else:
                 os.environ[k] = v
+
+
+@pytest.fixture(scope="module")
+def s3(tmp_path_factory):
+    with loopback_s3() as server:
+        yield server
