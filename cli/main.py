@@ -139,14 +139,16 @@ def curate(
         "retries": summary.retries, "source_errors": summary.source_errors, "exit_code": summary.exit_code,
         "top_rejection_reasons": top_reasons(summary.rejected_by_reason, summary.examples_by_reason.get("rejected", {})),
         "top_error_reasons": top_reasons(summary.errors_by_reason, summary.examples_by_reason.get("error", {})),
-        "output_bytes": summary.output_bytes,
+        "output_bytes": summary.output_bytes, "rejected_bytes": summary.rejected_bytes,
     }
     if as_json:
         out_console.print_json(json.dumps(result))
     else:
         console.print(f"done: {summary.frames_kept} of {summary.frames_total} frames kept, {summary.frames_rejected} "
                       f"rejected, {summary.frames_error} error(s) in {summary.shards_total} shard(s), "
-                      f"{format_bytes(summary.output_bytes)} of shards → {escape(str(summary.out_dir))}", highlight=False)
+                      f"{format_bytes(summary.output_bytes)} of shards"
+                      + (f" ({format_bytes(summary.rejected_bytes)} of it rejected samples)" if summary.rejected_bytes else "")
+                      + f" → {escape(str(summary.out_dir))}", highlight=False)
         print_reasons(console, "rejected by reason", "yellow", summary.rejected_by_reason,
                       summary.examples_by_reason.get("rejected", {}))
         print_reasons(console, "errors by reason", "red", summary.errors_by_reason,

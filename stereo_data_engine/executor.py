@@ -52,7 +52,8 @@ class RunSummary:
     rejected_by_reason: dict = field(default_factory=dict)
     # {"rejected"|"error": {reason code: up to 3 example keys}}, over every shard
     examples_by_reason: dict = field(default_factory=dict)
-    output_bytes: int = 0  # the shards' tars (index.json's bytes), over every shard
+    output_bytes: int = 0  # every shard's tars, rejected-*.tar included (index.json's bytes), over every shard
+    rejected_bytes: int = 0  # of which rejected-*.tar (--keep-rejected)
 
     @property
     def exit_code(self) -> int:
@@ -148,5 +149,6 @@ def run_curation(
         errors_by_reason=dict(sorted(errors.items())),
         rejected_by_reason=dict(sorted(rejected.items())),
         examples_by_reason=merge_examples(results[i].get("examples_by_reason") for i in range(len(plan.shards))),
-        output_bytes=sum(int(s["bytes"]) for s in index["shards"]),
+        output_bytes=sum(int(s["bytes"]) + int(s.get("rejected_bytes", 0)) for s in index["shards"]),
+        rejected_bytes=sum(int(s.get("rejected_bytes", 0)) for s in index["shards"]),
     )

@@ -80,7 +80,7 @@ def test_the_summary_names_top_reasons_with_example_keys_and_the_size_in_console
     shown = runner.invoke(app, ["curate", str(folder), "--out", str(out), "--samples-per-shard", "3"])
     assert shown.exit_code == 1, shown.output
     text = " ".join(shown.output.split())
-    tar_bytes = sum(p.stat().st_size for p in out.glob("shard-*.tar"))
+    tar_bytes = sum(p.stat().st_size for p in out.glob("*.tar"))
     rows = [r for p in sorted(out.glob("shard-*.frames.parquet")) for r in _rows(p)]
     errors = [r for r in rows if r["status"] == "error"]
     assert [r["key"] for r in errors] == ["pairs_000002", "pairs_000004"]

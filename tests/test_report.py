@@ -45,6 +45,10 @@ def curated(tmp_path_factory):
     out = root / "out"
     rows = [r for p in sorted(out.glob("shard-*.frames.parquet")) for r in pq.read_table(p).to_pylist()]
     assert summary.frames_kept >= 3 and sum(r["reason_code"] == "low_consistency" for r in rows) >= 3
+    # the run summary's size counts both kinds of tar (the summary's side of --keep-rejected)
+    rejected_bytes = sum(p.stat().st_size for p in out.glob("rejected-*.tar"))
+    assert rejected_bytes > 0 and summary.rejected_bytes == rejected_bytes
+    assert summary.output_bytes == sum(p.stat().st_size for p in out.glob("*.tar"))
     return out, rows
 
 
