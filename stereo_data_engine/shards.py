@@ -163,12 +163,18 @@ def iter_stored_samples(out_dir: Path | str, kind: str = "kept") -> Iterator[dic
 
 def tar_member_index(path: Path | str) -> dict[str, dict[str, tuple[int, int]]]:
     """``key -> {ext: (data offset, size)}`` of one tar, from its headers only
-    (remote: one ranged read per header, none of the data)."""
+    (remote: one ranged read per header, none of the data). Members that are
+    not regular files or not named ``KEY.EXT`` are left out (never read):
+    one hostile member does not hide the tar's other samples; ``sde
+    validate`` reports it."""
     name = split_location(path)[1]
     index: dict[str, dict[str, tuple[int, int]]] = {}
     with open_binary(path, random_access=True) as fh, tarfile.open(fileobj=fh, mode="r:") as tf:
         for member in tf:
-            key, ext = _member_key(name, member)
+            try:
+                key, ext = _member_key(name, member)
+            except StoredSampleError:
+                continue
             index.setdefault(key, {})[ext] = (member.offset_data, member.size)
     return index
 
