@@ -142,3 +142,35 @@ def test_cli_init_and_train_only(shards, trained, tmp_path):
     assert run["train_only"] == ["refiner", "cost_filter"] and run["gamma"] == 0.8 and run["feature_weight"] == 0.1
     bad = CliRunner().invoke(train_app, args[:-2] + ["--train-only", "head", "--out", str(tmp_path / "r2")])
     assert bad.exit_code == 2 and "unknown part" in bad.output
+
+
+def test_synthetic_ground_truth_is_mixed_in_with_its_weight(shards, tmp_path):
+    """--synthetic DIR --synthetic-weight w: about w of the samples come from the
+    ground-truth folder, with its labels; the run trains on the mixture and resumes."""
+    import cv2
+    import numpy as np
+
+    from train.distill import training_stream
+    from train_shards import shifted_pair
+
+    root = tmp_path / "synthetic"
+    for sub in ("left", "right", "disparity"):
+        (root / sub).mkdir(parents=True)
+    for i in range(3):
+        left, right, label = shifted_pair(48, 64, 11, seed=50 + i)
+        cv2.imwrite(str(root / "left" / f"s{i}.png"), left[..., ::-1])
+        cv2.imwrite(str(root / "right" / f"s{i}.png"), right[..., ::-1])
+        np.save(root / "disparity" / f"s{i}.npy", label)
+    cfg = _cfg(shards, tmp_path / "run", synthetic=str(root), synthetic_weight=0.3, spatial=False, augment=False)
+    stream, _ = training_stream(cfg)
+    samples = [s for _, s in zip(range(200), stream.iterate())]
+    synthetic = [s for s in samples if s["key"] in ("s0", "s1", "s2")]
+    assert 0.2 < len(synthetic) / len(samples) < 0.4
+    for s in synthetic:  # the folder's label (11 px), not a curated one (6 px)
+        assert torch.all(s["disparity"][s["valid"]] == 11.0)
+    plain, curated = training_stream(_cfg(shards, tmp_path / "r2"))
+    assert plain is curated  # no --synthetic: the shards alone
+    summary = train(cfg)
+    assert summary["step"] == 2 and json.loads((tmp_path / "run" / "run.json").read_text())["synthetic_weight"] == 0.3
+    with pytest.raises(ValueError, match="synthetic_weight"):
+        _cfg(shards, tmp_path / "r3", synthetic=str(root), synthetic_weight=1.0)

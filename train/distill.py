@@ -379,6 +379,18 @@ class HiddenTeacher(nn.Module):
         return [h[:, self.kept] for h in hs.states]
 
 
+def training_stream(cfg: DistillConfig) -> tuple[CuratedShards | MixedStream, CuratedShards]:
+    """``(stream, curated)``: the curated shards, or with ``cfg.synthetic`` a
+    :class:`train.loader.MixedStream` drawing each sample from the synthetic set with
+    probability ``synthetic_weight`` (same augmentation, crop and seed)."""
+    curated = CuratedShards(cfg.shards, supervision=cfg.supervision, augment=cfg.augment_config(),
+                            shuffle_buffer=cfg.shuffle_buffer, seed=cfg.seed)
+    if not cfg.synthetic:
+        return curated, curated
+    synthetic = StereoFolderDataset(cfg.synthetic).stream(augment=cfg.augment_config(), seed=cfg.seed)
+    return MixedStream([curated, synthetic], [1 - cfg.synthetic_weight, cfg.synthetic_weight], seed=cfg.seed), curated
+
+
 class DistillModule(nn.Module):
     """The trained parameters: the student and, with a feature teacher, the 1×1
     projections of its features (one module, so DDP and the optimizer see both)."""
@@ -645,18 +657,13 @@ def _train(cfg: DistillConfig, env: DistEnv, device: torch.device, on_progress) 
     torch.manual_seed(cfg.seed)  # identical initialisation on every rank
 
     # Inputs first: a bad path fails before anything is built or written.
-    curated = CuratedShards(cfg.shards, supervision=cfg.supervision, augment=cfg.augment_config(),
-                            shuffle_buffer=cfg.shuffle_buffer, seed=cfg.seed)
+    stream, curated = training_stream(cfg)
     readers = env.world_size * logical_workers(cfg.num_workers)
     if len(curated.urls) < readers:
         raise ValueError(
             f"{len(curated.urls)} shard(s) for {readers} readers ({env.world_size} rank(s) x "
             f"{logical_workers(cfg.num_workers)} worker(s)); every reader needs a shard: use fewer --num-workers"
         )
-    stream = curated
-    if cfg.synthetic:
-        synthetic = StereoFolderDataset(cfg.synthetic).stream(augment=cfg.augment_config(), seed=cfg.seed)
-        stream = MixedStream([curated, synthetic], [1 - cfg.synthetic_weight, cfg.synthetic_weight], seed=cfg.seed)
     teacher = load_feature_teacher(cfg.feature_teacher).to(device) if cfg.feature_teacher else None
 
     if cfg.init:
