@@ -7,12 +7,12 @@ Blocks:
 - ``summary``: the end-of-run summary ``sde curate`` prints for that same
   demo output (re-run on it: nothing is redone, the summary is the real one);
 - ``report``: ``benchmarks/bench_report.py`` (time and peak memory of
-  ``sde report`` over S shards' sidecars; S = ``--report-shards``, 10,000).
+  ``sde report`` over 10,000 sidecars of 100 rows and 1,000 of 1,000 rows).
 
-Usage: python benchmarks/readme_figures.py [--only demo,summary,report] [--report-json FILE] [--report-shards N]
+Usage: python benchmarks/readme_figures.py [--only demo,summary,report] [--report-json FILE,FILE]
 
-``--report-json`` uses a bench_report output already measured instead of
-re-running it (minutes on 2 cores). Prints which blocks changed; exits 1 if
+``--report-json`` uses bench_report outputs already measured instead of
+re-running them (minutes on 2 cores). Prints which blocks changed; exits 1 if
 a marker pair is missing.
 """
 
@@ -76,22 +76,32 @@ def summary_block(demo_out: Path) -> str:
     return "```text\n$ sde curate demo-out/input/clip.mp4 --out demo-out/shards ...   # the demo's run\n" + shown.rstrip() + "\n```"
 
 
+REPORT_RUNS = ((10_000, 100), (1_000, 1_000))  # (shards, rows): the issue's 10k sidecars; 1M frames in default-size shards
+
+
 def report_block(args, work: Path) -> str:
     if args.report_json:
-        r = json.loads(Path(args.report_json).read_text())
+        runs = [json.loads(Path(f).read_text()) for f in args.report_json.split(",")]
     else:
-        res = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "bench_report.py"), "--shards",
-                              str(args.report_shards), "--work", str(work / "bench-report")],
-                             cwd=ROOT, capture_output=True, text=True, timeout=3600)
-        if res.returncode:
-            raise SystemExit(res.stderr)
-        r = json.loads(res.stdout)
-    return (f"`python benchmarks/bench_report.py` ({r['shards']:,} shards' sidecars × {r['rows_per_shard']} rows = "
-            f"{r['frames']:,} frames, plus three real shards with their rejected tars; {r['machine']['cpus']} shared "
-            f"CPU cores): `sde report` takes **{r['report_s_median']:.1f} s** (the whole command with imports "
-            f"{r['command_wall_s_median']:.1f} s), peak RSS **{r['peak_rss_mib_median']:.0f} MiB** (imports "
-            f"included); the page is {r['html_mb']:.2f} MB with {r['thumbnails']} thumbnails. Median of "
-            f"{len(r['runs'])} runs.")
+        runs = []
+        for shards, rows in REPORT_RUNS:
+            res = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "bench_report.py"), "--shards", str(shards),
+                                  "--rows", str(rows), "--work", str(work / "bench-report")],
+                                 cwd=ROOT, capture_output=True, text=True, timeout=3600)
+            if res.returncode:
+                raise SystemExit(res.stderr)
+            runs.append(json.loads(res.stdout))
+    lines = [f"`python benchmarks/bench_report.py [--shards S --rows R]` (generated sidecars with the real schema, "
+             f"plus three real shards with their rejected tars; {runs[0]['machine']['cpus']} shared CPU cores; "
+             f"median of {len(runs[0]['runs'])} runs; peak RSS includes ~100 MiB of imports):", "",
+             "| sidecars × rows | frames | `sde report` | whole command | peak RSS | page |", "|---|---|---|---|---|---|"]
+    for r in runs:
+        lines.append(f"| {r['shards']:,} × {r['rows_per_shard']:,} | {r['frames']:,} | **{r['report_s_median']:.1f} s** | "
+                     f"{r['command_wall_s_median']:.1f} s | **{r['peak_rss_mib_median']:.0f} MiB** | "
+                     f"{r['html_mb']:.2f} MB, {r['thumbnails']} thumbnails |")
+    lines += ["", "Most of the time is the ~2 ms it takes to open and read each parquet file: the same frames in "
+              "shards of the default 1,000 frames report several times faster."]
+    return "\n".join(lines)
 
 
 def rewrite(text: str, name: str, body: str) -> tuple[str, bool]:
@@ -106,8 +116,8 @@ def rewrite(text: str, name: str, body: str) -> tuple[str, bool]:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--only", default="demo,summary,report", help="comma-separated blocks to regenerate")
-    ap.add_argument("--report-json", default=None, help="a bench_report.py output to use instead of re-running it")
-    ap.add_argument("--report-shards", type=int, default=10_000)
+    ap.add_argument("--report-json", default=None,
+                    help="bench_report.py outputs (comma-separated) to use instead of re-running it")
     ap.add_argument("--work", type=Path, default=None)
     args = ap.parse_args()
     only = [b.strip() for b in args.only.split(",") if b.strip()]
