@@ -22,15 +22,16 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-import pyarrow.dataset as ds
 
 from .config import CurateConfig
 from .frames import FrameReadError, SourceReadError, iter_frames
+from .outputs import OutputFolder
 from .panel import PanelError, caption_band, gate_panel, mask_overlay, stored_panel
 from .plan import PLAN_FILE, WorkPlan
 from .rectify import CalibrationError, Rectifier, check_rectification, load_calibration, shift_right_image
 from .shards import StoredSampleError, find_frame, read_tar_sample
 from .sources import SourceSpec
+from .storage import local_file
 
 SHEET_COLUMNS = 4
 SHEET_TILE_WIDTH = 320
@@ -41,8 +42,8 @@ class FrameViewError(RuntimeError):
 
 
 def _read_json(out_dir: Path, name: str) -> dict:
-    try:
-        return json.loads((Path(out_dir) / name).read_text(encoding="utf-8"))
+    try:  # a local folder or a URL (read in place)
+        return json.loads(OutputFolder(out_dir).read_text(name))
     except FileNotFoundError:
         raise FrameViewError(f"{out_dir}: no {name} (not a curation output, or the run is unfinished)") from None
     except ValueError as exc:
@@ -94,7 +95,7 @@ def decode_frame(out_dir: Path, row: dict, *, with_previous: bool = False):
     previous = frames[first].left if first != idx and first in frames else None
     if spec.calib is not None:
         try:
-            rectifier = Rectifier.from_calibration(load_calibration(spec.calib, warn=False))
+            rectifier = Rectifier.from_calibration(load_calibration(local_file(spec.calib), warn=False))
             left, right = rectifier.rectify(left, right)
             if previous is not None:
                 previous = rectifier.rectify(previous, previous)[0]
@@ -156,10 +157,11 @@ def contact_sheet(out_dir: Path | str, reason: str, limit: int = 16) -> tuple[np
     out_dir = Path(out_dir)
     if limit < 1:
         raise FrameViewError(f"--limit must be >= 1, got {limit}")
-    files = sorted(str(p) for p in out_dir.glob("shard-*.frames.parquet"))
+    folder = OutputFolder(out_dir)
+    files = folder.names("shard-*.frames.parquet")
     if not files:
-        raise FrameViewError(f"{out_dir}: no shard-*.frames.parquet files")
-    table = ds.dataset(files, format="parquet").to_table(columns=["key", "status", "reason_code"])
+        raise FrameViewError(f"{folder}: no shard-*.frames.parquet files")
+    table = folder.dataset(files).to_table(columns=["key", "status", "reason_code"])
     rows = table.to_pylist()
     matching = [r["key"] for r in rows if (r["status"] == "kept" if reason == "kept" else r["reason_code"] == reason)]
     if not matching:

@@ -150,3 +150,16 @@ def test_folder_listing_and_a_missing_output(s3, outputs):
     assert validate_output(missing)["problems"] == [f"{missing}: no index.json (run unfinished, or not a curation output)"]
     res = runner.invoke(app, ["stats", missing])
     assert res.exit_code != 0 and "no shard-*.frames.parquet" in res.output
+
+
+def test_inspect_draws_a_stored_frame_of_a_remote_output(s3, outputs, tmp_path):
+    local, url = outputs
+    key = next(iter_stored_samples(local))["__key__"]
+    res = runner.invoke(app, ["inspect", url, key, "-o", str(tmp_path / "remote.png")])
+    assert res.exit_code == 0, res.output
+    assert runner.invoke(app, ["inspect", str(local), key, "-o", str(tmp_path / "local.png")]).exit_code == 0
+    assert (tmp_path / "remote.png").read_bytes() == (tmp_path / "local.png").read_bytes()
+    res = runner.invoke(app, ["inspect", url, "--reason", "kept", "--limit", "2", "-o", str(tmp_path / "sheet.png")])
+    assert res.exit_code == 0, res.output
+    missing = runner.invoke(app, ["inspect", f"s3://{BUCKET}/no-such-run", key, "-o", str(tmp_path / "x.png")])
+    assert missing.exit_code == 1 and "no shard-*.frames.parquet" in missing.output
