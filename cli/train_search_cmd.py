@@ -161,7 +161,7 @@ def prune(
     out: Path = typer.Option(..., "--out", "-o", help="Run folder: pruned/ (config.json with the new widths + model.safetensors + prune.json) and prune_summary.json."),
     ratio: float = typer.Option(0.6, "--ratio", help="Fraction of the refiner's prunable channels to remove (global ranking), in [0, 1)."),
     round_to: int = typer.Option(8, "--round-to", help="Round every pruned width to a multiple of this (hardware-friendly); widths at or below it stay."),
-    retrain_steps: int = typer.Option(2000, "--retrain-steps", help="Steps of refiner-only retraining after pruning (0 = none)."),
+    retrain_steps: int = typer.Option(2000, "--retrain-steps", help="Steps of a short in-process refiner-only retraining (constant lr, no checkpoints; 0 = none). The full retrain is `sde train distill --init OUT/pruned --train-only refiner --hidden-teacher REFERENCE --no-init-loss` (schedule, resume, AMP, augmentation), as `sde train recipe` runs it."),
     importance_batches: int = typer.Option(16, "--importance-batches", help="Batches whose Taylor importance is accumulated (full model, all iterations)."),
     val_shards: Optional[str] = typer.Option(None, "--val-shards", help="Held-out shards for the EPE before/after (same syntax as --shards)."),
     val_batches: int = typer.Option(8, "--val-batches", help="Held-out batches for the EPE report (0 = skip)."),

@@ -108,3 +108,12 @@ def test_cli_recipe_validates_before_writing(shards, tmp_path):
     result = CliRunner().invoke(train_app, ["recipe", "--shards", str(shards), "--out", str(tmp_path / "r"),
                                             "--budget-fraction", "1.5"])
     assert result.exit_code == 2 and "budget_fraction" in result.output
+
+
+def test_every_recipe_and_distill_option_is_documented():
+    import typer.main
+
+    commands = typer.main.get_command(train_app).commands
+    for name in ("recipe", "distill"):
+        undocumented = [p.name for p in commands[name].params if not getattr(p, "help", None)]
+        assert not undocumented and commands[name].help, name
