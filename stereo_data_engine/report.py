@@ -9,8 +9,9 @@ be mailed.
 Scale: the frames sidecars are read for the columns the page needs only
 (:data:`COLUMNS`), each turned into compact arrays as it is read
 (:class:`FrameSet`: numbers, string codes; keys and reasons only for the
-rows shown); a thumbnail is read by indexing its tar's member headers and seeking to the
-member's bytes, never by extracting or reading the tar through.
+rows shown); a thumbnail is read by indexing its tar's member headers and
+seeking to the member's bytes, never by extracting or reading the tar
+through.
 """
 
 from __future__ import annotations
@@ -30,13 +31,13 @@ import pyarrow.parquet as pq
 
 from . import svgplot
 from .conventions import MaskFlag, decode_disparity
+from .masks import REASON_LOW_CONSISTENCY as LOW_CONSISTENCY
 from .panel import colorize_disparity
 from .shards import StoredSampleError, open_binary, stored_tar_name, tar_member_index
 from .stats import label
 
 GALLERY = 8  # thumbnails per gallery
 THUMB_W = 180  # px of each of the three tiles of a thumbnail
-LOW_CONSISTENCY = "low_consistency"
 # Histograms: column, plan option holding its threshold, the side that is kept.
 HISTOGRAMS = (
     ("consistent_fraction", "min_consistent", "above"),
@@ -56,8 +57,10 @@ class ReportError(RuntimeError):
 # -- reading ------------------------------------------------------------------
 
 def read_options(out_dir: Path) -> dict:
-    """The run's options (thresholds) from ``plan.json``, else ``index.json``; ``{}`` when neither is readable."""
-    for name in ("plan.json", "index.json"):
+    """The run's options (thresholds) from ``index.json`` (small), else
+    ``plan.json`` (a run still going; ~270 bytes per source); ``{}`` when
+    neither is readable."""
+    for name in ("index.json", "plan.json"):
         path = Path(out_dir) / name
         try:
             return dict(json.loads(path.read_text())["options"])
