@@ -48,7 +48,8 @@ class _LineColumn(ProgressColumn):
         self.owner = owner
 
     def render(self, task) -> Text:
-        return Text(self.owner.line())
+        # One line however narrow the terminal: the least useful field (shards) is last, cut first.
+        return Text(self.owner.line(), no_wrap=True, overflow="ellipsis")
 
 
 class FrameProgress:
@@ -74,7 +75,7 @@ class FrameProgress:
         self.started = time.monotonic()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
-        self._progress = Progress(BarColumn(), _LineColumn(self), console=console,
+        self._progress = Progress(BarColumn(bar_width=16), _LineColumn(self), console=console,
                                   transient=False, refresh_per_second=2) if self.tty else None
         self._task = None
 
