@@ -3,8 +3,12 @@
 :func:`label_frame` takes one decoded pair through the gates, the
 rectification check, the three backends, normals and masks, and returns a
 :class:`FrameResult`: always a parquet row, plus the encoded sample when the
-frame is kept. A rejected frame carries one reason; a broken frame (a backend
-failure, a bad map) is an ``error`` row. Bugs are not caught here.
+frame is kept (or, with ``--keep-rejected``, rejected after the models). A
+rejected frame carries one reason; a broken frame (a backend failure, a bad
+map) is an ``error`` row. Bugs are not caught here. The keep decision is made
+from the quantised maps the sample stores, so ``sde refilter`` can re-decide
+exactly (:func:`keep_decision`, :func:`decision_metadata`, :func:`flag_members`
+are what it shares with this module).
 
 :func:`process_shard` streams the segments of one shard through it and
 writes the shard's files.
