@@ -397,7 +397,7 @@ def finish_frame(p: PendingFrame, cfg: CurateConfig, identities: dict) -> FrameR
             **flag_members(masks, p.teacher.lr_consistent is not None),
         }
         if codes is not None:
-            members.update({name: encode_png(code, blocks=True) for name, code in codes.members().items()})
+            members.update({name: encode_png(code) for name, code in codes.members().items()})
     ctx, h, w = p.ctx, row["height"], row["width"]
     if fixed_reason is not None:
         normal_check = "mono_fit_rejected"

@@ -108,26 +108,20 @@ def encode_image(image_rgb: np.ndarray, fmt: str, jpeg_quality: int = 95) -> byt
 # README "Engine CPU per frame"): SGBM disp.png 12.3 -> 7.8 ms for +15%
 # bytes with Sub (the left neighbour predicts a disparity well; None doubles
 # the size), mask.png 3.5 -> 1.4 ms for +5% bytes with None (flags are runs
-# of equal bytes already). Maps constant over blocks of rows (the plane maps,
-# one value per 4x4 cell) take Up at the default strategy: 3 of 4 rows are
-# zeros after it, angle.png 123 -> 31 kB at 2.5 ms. The pixels stored are
-# the same.
+# of equal bytes already). The pixels stored are the same.
 _PNG_PARAMS = {
     2: [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE,
         cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_SUB],
     1: [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE,
         cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_NONE],
-    "blocks": [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_UP],
 }
 
 
-def encode_png(array: np.ndarray, *, blocks: bool = False) -> bytes:
-    """uint8 or uint16 (H, W) → single-channel PNG bytes. ``blocks``: the
-    map is constant over blocks of rows (cell maps upsampled), which
-    compresses best with another filter."""
+def encode_png(array: np.ndarray) -> bytes:
+    """uint8 or uint16 (H, W) → single-channel PNG bytes."""
     if array.ndim != 2 or array.dtype not in (np.uint8, np.uint16):
         raise ValueError(f"expected uint8/uint16 (H, W), got {array.dtype} {array.shape}")
-    ok, buf = cv2.imencode(".png", array, _PNG_PARAMS["blocks" if blocks else array.dtype.itemsize])
+    ok, buf = cv2.imencode(".png", array, _PNG_PARAMS[array.dtype.itemsize])
     if not ok:
         raise RuntimeError("OpenCV failed to encode a PNG")
     return buf.tobytes()
