@@ -125,7 +125,8 @@ def curate(
     try:
         with progress:
             summary = run_curation(specs, cfg, out, threads_per_worker=threads_per_worker,
-                                   on_plan=on_plan, on_shard_done=on_shard_done, on_frame=progress.on_frame)
+                                   on_plan=on_plan, on_shard_done=on_shard_done, on_frame=progress.on_frame,
+                                   on_start=progress.on_start)
     except (BackendConfigError, PlanMismatchError, SourceError) as exc:
         _fail(str(exc))
     except CurationError as exc:  # e.g. the output is full: finished shards are kept, re-run to go on

@@ -59,7 +59,7 @@ class FrameProgress:
     at each redraw); elsewhere (a cluster
     job's log) one plain line every ``every_s`` seconds, from a timer thread,
     so the log shows the run is alive even while no frame finishes. Use as a
-    context manager; feed it :meth:`on_plan`, :meth:`on_frame` and
+    context manager; feed it :meth:`on_plan`, :meth:`on_start`, :meth:`on_frame` and
     :meth:`on_shard_done` (safe from any thread)."""
 
     def __init__(self, console: Console, every_s: float = 2.0):
@@ -88,6 +88,13 @@ class FrameProgress:
             self.shards_total = len(plan.shards)
             self.shards_done = len(plan.shards) - todo
             self.planned = None if None in planned else sum(planned)
+        self._update()
+
+    def on_start(self, tally) -> None:
+        """The driver's tally before this run's first frame (resumed shards counted)."""
+        with self.lock:
+            self._tally = tally
+            self._take()
         self._update()
 
     def on_frame(self, event, tally) -> None:

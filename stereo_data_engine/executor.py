@@ -89,14 +89,16 @@ def run_curation(
     on_shard_done: Callable[[dict], None] | None = None,
     on_plan: Callable[[WorkPlan, int], None] | None = None,
     on_frame: Callable[[FrameEvent, FrameTally], None] | None = None,
+    on_start: Callable[[FrameTally], None] | None = None,
 ) -> RunSummary:
     """Curate ``sources`` into ``out_dir`` (a folder or an fsspec URL; see
     :mod:`~stereo_data_engine.run_state` for resume and faults).
 
     ``on_plan(plan, shards_to_run)``, ``on_shard_done(stats)`` and
     ``on_frame(event, tally)`` (each frame entering a stage or written, with
-    the run's frames done of planned, kept, rejected and errors so far) let
-    the CLI draw progress without this module knowing about terminals. Raises
+    the run's frames done of planned, kept, rejected and errors so far) and
+    ``on_start(tally)`` (once, before any shard runs: the frames of the
+    shards already done, when resuming) let the CLI draw progress without this module knowing about terminals. Raises
     :class:`~stereo_data_engine.run_state.OutputFullError` when the output medium fills,
     :class:`~stereo_data_engine.plan.PlanMismatchError` for an OUT holding
     another run, and re-raises bugs from workers."""
@@ -119,6 +121,8 @@ def run_curation(
     if on_plan:
         on_plan(plan, len(todo))
     book = ShardBook(plan, cfg, store, todo, results, on_shard_done, on_frame)
+    if on_start:
+        on_start(book.tally)
     if todo:
         if cfg.executor == "ray":
             from .ray_executor import run_on_ray

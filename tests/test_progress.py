@@ -47,6 +47,10 @@ def test_a_log_gets_periodic_plain_lines_with_every_field_frame_by_frame(pairs, 
     assert int(last.group(3)) >= 1 and last.group(4) == "0" and last.group(7, 8) == ("1", "1")
     assert last.group(5) != "?" and float(last.group(5)) > 0 and last.group(6) == "0s"
     assert "\x1b[" not in res.stderr  # plain text for a log
+    again = _sde(["curate", str(pairs), "--out", str(tmp_path / "out"), "--progress-every", "0.05"], {})
+    lines = [LINE.search(line) for line in again.stderr.splitlines() if line.startswith("curate: ")]
+    assert again.returncode == 0 and lines and "already done (resuming)" in again.stderr
+    assert all(m.group(1, 2, 7, 8) == ("10", "10", "1", "1") for m in lines), again.stderr  # resumed frames count
 
 
 def test_a_terminal_gets_a_live_bar_with_the_same_fields(pairs, tmp_path):
