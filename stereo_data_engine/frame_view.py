@@ -88,7 +88,9 @@ def decode_frame(out_dir: Path, row: dict, *, with_previous: bool = False):
                 raise FrameViewError(f"{row['key']}: frame {item.frame_index} of {spec.path} does not decode ({item.reason})")
             frames[item.frame_index] = item
     except SourceReadError as exc:
-        raise FrameViewError(f"{row['key']}: source {spec.path} cannot be read ({exc})") from None
+        hint = "" if "://" in spec.path or Path(spec.path).is_absolute() else \
+            "; the run named it relative to the folder it ran in: run sde inspect from there"
+        raise FrameViewError(f"{row['key']}: source {spec.path} cannot be read ({exc}){hint}") from None
     if idx not in frames:
         raise FrameViewError(f"{row['key']}: source {spec.path} has no frame {idx} (changed since the run?)")
     left, right = frames[idx].left, frames[idx].right
