@@ -1,12 +1,15 @@
 """Reference vs searched vs searched-and-pruned student: latency and held-out EPE; prints JSON.
 
-    python benchmarks/bench_search_prune.py [--config tiny|default] [--device cpu|cuda]
+    python benchmarks/bench_search_prune.py [--config heavy|tiny-heavy|default|tiny] [--device cpu|cuda]
 
 What it does, end to end and on synthetic data with exact ground truth
 (:mod:`stereo_data_engine.synthetic`, ray-cast scenes; held-out scenes use other seeds):
 
 1. a reference model of ``--config`` is trained briefly (``--reference-steps``) so
-   that its blocks compute something; a real run starts from a distilled checkpoint;
+   that its blocks compute something; a real run starts from a distilled checkpoint.
+   The default, ``heavy``, is the method's search reference: the student with a
+   teacher-like cost filter (APC Kd = 17, residual 3D blocks, a disparity
+   transformer), which the search cuts down (``default`` is already light: little to remove);
 2. blockwise search (:func:`train.search.run_search`) over a reduced space (the
    cheapest variants of each kind, or ``--full-space``), candidates timed at
    ``--search-time-size`` inside the full model, trained ``--search-steps`` each;
@@ -63,7 +66,9 @@ from train.search import (
 
 def get_args_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--config", default="default", help="default (EdgeNeXt-small student), tiny (a fast check), or a config JSON")
+    p.add_argument("--config", default="heavy",
+                   help="heavy (the student with the heavy teacher-like filter, the search reference), tiny-heavy "
+                        "(the same structure, tiny: a fast check), default (the light student), tiny, or a config JSON")
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     p.add_argument("--height", type=int, default=480, help="latency input height")
     p.add_argument("--width", type=int, default=640, help="latency input width")
@@ -168,10 +173,10 @@ def latencies_ms(models: dict[str, StudentStereo], size: tuple[int, int], runs: 
 def main(args: argparse.Namespace) -> dict:
     device = torch.device(args.device)
     time_size = tuple(args.search_time_size or (args.height, args.width))
-    if args.config == "tiny":
-        config = StudentConfig.tiny()
-    elif args.config == "default":
-        config = StudentConfig.default()
+    named = {"tiny": StudentConfig.tiny, "default": StudentConfig.default, "heavy": StudentConfig.heavy,
+             "tiny-heavy": StudentConfig.tiny_heavy}
+    if args.config in named:
+        config = named[args.config]()
     else:
         config = StudentConfig.from_json(Path(args.config).read_text())
     torch.manual_seed(args.seed)

@@ -36,31 +36,22 @@ def _device(name: str) -> str:
 
 
 def _split_shards(shards: str, val_shards: Optional[str]) -> tuple[List[str], List[str]]:
-    """Training and held-out shard lists: ``--val-shards``, or the last tenth (at least
-    one) of ``--shards`` held out. Held-out data must not be seen in training."""
-    from train.loader import expand_shards
+    """Training and held-out shard lists (:func:`train.recipe.split_shards`: ``--val-shards``,
+    or the last tenth of ``--shards``); a usage error when they overlap or cannot be split."""
+    from train.recipe import split_shards
 
-    train = expand_shards(shards)
-    if val_shards is not None:
-        val = expand_shards(val_shards)
-        overlap = sorted(set(train) & set(val))
-        if overlap:
-            fail(f"--val-shards overlaps --shards ({overlap[:3]}...): held-out data must be unseen")
-        return train, val
-    if len(train) < 2:
-        fail("one shard only: give --val-shards, or curate at least two shards so one can be held out")
-    n_val = max(1, len(train) // 10)
-    return train[:-n_val], train[-n_val:]
+    try:
+        return split_shards(shards, val_shards)
+    except ValueError as err:
+        fail(str(err))
 
 
 def _fixed_batches(urls: List[str], count: int, batch_size: int, crop: Tuple[int, int], seed: int):
-    """``count`` batches of seeded crops, no photometric augmentation (the same every run,
-    so a resumed search sees the same data)."""
-    from train.loader import AugmentConfig, CuratedShards, make_loader
-    from train.search import take_batches
+    """``count`` batches of seeded crops, no augmentation (:func:`train.recipe.fixed_batches`:
+    the same every run, so a resumed search sees the same data)."""
+    from train.recipe import fixed_batches
 
-    stream = CuratedShards(urls, augment=AugmentConfig.off(crop=crop), shuffle_buffer=0, seed=seed)
-    return take_batches(make_loader(stream, batch_size), count)
+    return fixed_batches(urls, count, batch_size, tuple(crop), seed)
 
 
 def _reference(path: Path):

@@ -154,16 +154,17 @@ class RecipeConfig:
 
 def split_shards(shards: str, val_shards: str | None) -> tuple[list[str], list[str]]:
     """Training and held-out shard lists: ``val_shards`` (must not overlap), or the
-    last tenth (at least one) of ``shards``."""
+    last tenth (at least one) of ``shards`` (held-out data is never trained on).
+    Messages name the options (``--shards``, ``--val-shards``) of every command using it."""
     train_urls = expand_shards(shards)
     if val_shards is not None:
         val = expand_shards(val_shards)
         overlap = sorted(set(train_urls) & set(val))
         if overlap:
-            raise ValueError(f"val_shards overlaps shards ({overlap[:3]}...): held-out data must be unseen")
+            raise ValueError(f"--val-shards overlaps --shards ({overlap[:3]}...): held-out data must be unseen")
         return train_urls, val
     if len(train_urls) < 2:
-        raise ValueError("one shard only: give val_shards, or curate at least two shards so one can be held out")
+        raise ValueError("one shard only: give --val-shards, or curate at least two shards so one can be held out")
     n_val = max(1, len(train_urls) // 10)
     return train_urls[:-n_val], train_urls[-n_val:]
 
