@@ -23,7 +23,8 @@ import pyarrow.parquet as pq
 
 import schemas
 
-from .masks import PLANE_MEMBERS, PlaneCodes
+from .conventions import MaskFlag
+from .masks import PLANE_MEMBERS, PlaneCodes, frame_fractions, masks_from_stored
 from .outputs import HashingReader, OutputFolder
 from .writer import FRAMES_SCHEMA, TMP_SUFFIX
 
@@ -100,12 +101,17 @@ def _check_tar(folder: OutputFolder, name: str, expected: dict[str, str | None] 
                 kinds += [(k, cv2.IMREAD_UNCHANGED, np.uint16, PlaneCodes.grid_shape(size, cell)) for k in planes]
             elif planes:
                 problems.append(f"{name}: {key}.json has plane maps but plane_cell_px {cell!r}")
+            decoded: dict[str, np.ndarray] = {}
             for kind, flags, dtype, size in kinds:
                 img = cv2.imdecode(np.frombuffer(members[kind], np.uint8), flags)
                 if img is None:
                     problems.append(f"{name}: {key} {kind} does not decode")
                 elif img.dtype != dtype or img.shape[:2] != size:
                     problems.append(f"{name}: {key} {kind} is {img.dtype} {img.shape[1]}x{img.shape[0]}, expected {np.dtype(dtype)} {size[1]}x{size[0]}")
+                else:
+                    decoded[kind] = img
+            if "mask.png" in decoded and all(k in decoded for k in PLANE_KINDS) and planes:
+                problems += _decision_problems(name, key, meta, decoded)
     keys = set(samples)
     if expected is not None and keys != set(expected):
         extra, lost = sorted(keys - set(expected)), sorted(set(expected) - keys)
@@ -114,6 +120,27 @@ def _check_tar(folder: OutputFolder, name: str, expected: dict[str, str | None] 
         if lost:
             problems.append(f"{name}: {what} frames missing from the tar: {', '.join(lost[:5])}")
     return problems, len(samples), digest
+
+
+def _decision_problems(name: str, key: str, meta: dict, decoded: dict[str, np.ndarray]) -> list[str]:
+    """The stored decision follows from the stored maps: ``mask.png``'s
+    normal-consistent bit and ``consistent_fraction`` are what the rule
+    gives at the sample's own thresholds (what ``sde refilter`` relies on)."""
+    try:
+        planes = PlaneCodes.from_members({k: decoded[k] for k in PLANE_KINDS}, cell_px=meta["plane_cell_px"],
+                                         shape=decoded["mask.png"].shape)
+        masks = masks_from_stored(decoded["mask.png"], planes, lr_checked=meta.get("lr_consistent_fraction") is not None,
+                                  threshold_deg=float(meta["normal_threshold_deg"]),
+                                  tolerance_px=float(meta["normal_tolerance_px"]),
+                                  max_residual_px=float(meta["normal_residual_px"]))
+    except (KeyError, TypeError, ValueError) as exc:
+        return [f"{name}: {key}: the stored maps cannot be re-decided ({exc})"]
+    stored = (decoded["mask.png"] & MaskFlag.NORMAL_CONSISTENT) > 0
+    if not np.array_equal(masks.normal_consistent, stored):
+        return [f"{name}: {key} mask.png's normal-consistent bit does not follow from its plane maps at its thresholds"]
+    if frame_fractions(masks).consistent_fraction != meta.get("consistent_fraction"):
+        return [f"{name}: {key}.json consistent_fraction {meta.get('consistent_fraction')!r} does not follow from its maps"]
+    return []
 
 
 def _check_file(folder: OutputFolder, name: str, digest: str | None, entry: dict, stats: dict,

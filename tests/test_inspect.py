@@ -158,4 +158,8 @@ def test_stored_mask_must_follow_from_the_stored_maps(curated, tmp_path):
             tf.addfile(m, io.BytesIO(data))
     code, output = _inspect(copy, key, "-o", tmp_path / "d.png")
     assert code == 1 and "does not follow from its stored plane maps" in output
+    from stereo_data_engine.validate import validate_output
+
+    problems = validate_output(copy)["problems"]
+    assert any(f"{key} mask.png's normal-consistent bit does not follow" in p for p in problems), problems
     assert json.loads((copy / "index.json").read_text())["num_rejected_samples"] >= 1
