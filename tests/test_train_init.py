@@ -174,3 +174,24 @@ def test_synthetic_ground_truth_is_mixed_in_with_its_weight(shards, tmp_path):
     assert summary["step"] == 2 and json.loads((tmp_path / "run" / "run.json").read_text())["synthetic_weight"] == 0.3
     with pytest.raises(ValueError, match="synthetic_weight"):
         _cfg(shards, tmp_path / "r3", synthetic=str(root), synthetic_weight=1.0)
+
+
+def test_stereo_feature_teacher_is_the_checkpoints_own_pyramid(shards, trained, tmp_path):
+    """torch:CKPT distils a stereo network's own features. A student initialised from the
+    same checkpoint with frozen features matches them exactly (zero feature loss); a
+    fresh student does not, and learns with loss = disparity + 0.1 x features."""
+    from train.feature_teacher import load_feature_teacher
+
+    teacher = load_feature_teacher(f"torch:{trained}")
+    assert teacher.channels == dict(zip((4, 8, 16, 32), load_student(trained).config.feature_channels))
+    assert not any(p.requires_grad for p in teacher.parameters()) and not teacher.train().training
+    same = dict(student="default", init=str(trained), train_only=("refiner",), feature_teacher=f"torch:{trained}")
+    train(_cfg(shards, tmp_path / "same", **same))
+    records = [json.loads(line) for line in (tmp_path / "same" / "metrics.jsonl").read_text().splitlines()]
+    assert all(r["loss_feat"] == pytest.approx(0.0, abs=1e-9) for r in records)
+    train(_cfg(shards, tmp_path / "fresh", feature_teacher=f"torch:{trained}"))
+    records = [json.loads(line) for line in (tmp_path / "fresh" / "metrics.jsonl").read_text().splitlines()]
+    assert all(r["loss_feat"] > 0 for r in records)
+    assert all(r["loss"] == pytest.approx(r["loss_disp"] + 0.1 * r["loss_feat"], rel=1e-5) for r in records)
+    with pytest.raises(FileNotFoundError, match="not a student checkpoint folder"):
+        load_feature_teacher(f"torch:{tmp_path / 'missing'}")
