@@ -11,7 +11,8 @@ Scale: the frames sidecars are read for the columns the page needs only
 (:class:`FrameSet`: numbers, string codes; keys and reasons only for the
 rows shown); a thumbnail is read by indexing its tar's member headers and
 seeking to the member's bytes, never by extracting or reading the tar
-through.
+through. The output may be a local folder or an fsspec URL: everything is
+read through :class:`~stereo_data_engine.outputs.OutputFolder`.
 """
 
 from __future__ import annotations
@@ -27,13 +28,13 @@ import cv2
 import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
-import pyarrow.parquet as pq
 
 from . import svgplot
 from .conventions import MaskFlag, decode_disparity
 from .masks import REASON_LOW_CONSISTENCY as LOW_CONSISTENCY
 from .panel import colorize_disparity
-from .shards import StoredSampleError, open_binary, stored_tar_name, tar_member_index
+from .outputs import OutputFolder
+from .shards import StoredSampleError, stored_tar_name, tar_member_index
 from .stats import label
 
 GALLERY = 8  # thumbnails per gallery
@@ -56,14 +57,13 @@ class ReportError(RuntimeError):
 
 # -- reading ------------------------------------------------------------------
 
-def read_options(out_dir: Path) -> dict:
+def read_options(folder: OutputFolder) -> dict:
     """The run's options (thresholds) from ``index.json`` (small), else
     ``plan.json`` (a run still going; ~270 bytes per source); ``{}`` when
     neither is readable."""
     for name in ("index.json", "plan.json"):
-        path = Path(out_dir) / name
         try:
-            return dict(json.loads(path.read_text())["options"])
+            return dict(json.loads(folder.read_text(name))["options"])
         except (OSError, ValueError, KeyError, TypeError):
             continue
     return {}
@@ -74,17 +74,17 @@ class TarReader:
     tar's header index (:func:`~stereo_data_engine.shards.tar_member_index`)
     is built once, on first use."""
 
-    def __init__(self, out_dir: Path):
-        self.out_dir = Path(out_dir)
+    def __init__(self, folder: OutputFolder | Path | str):
+        self.folder = folder if isinstance(folder, OutputFolder) else OutputFolder(folder)
         self.index: dict[str, dict[str, dict[str, tuple[int, int]]]] = {}
 
     def has(self, tar_name: str) -> bool:
-        return (self.out_dir / tar_name).is_file()
+        return self.folder.exists(tar_name)
 
     def _where(self, tar_name: str, key: str) -> dict[str, tuple[int, int]] | None:
         if tar_name not in self.index:
             try:
-                self.index[tar_name] = tar_member_index(self.out_dir / tar_name)
+                self.index[tar_name] = tar_member_index(self.folder.where(tar_name))
             except (OSError, tarfile.TarError, StoredSampleError):
                 self.index[tar_name] = {}
         where = self.index[tar_name].get(key)
@@ -96,16 +96,10 @@ class TarReader:
     def sample(self, tar_name: str, key: str) -> dict[str, bytes] | None:
         """Members of sample ``key`` in ``tar_name`` (extension -> bytes), or
         None when the tar or the sample is not there or cannot be read."""
-        path = self.out_dir / tar_name
         where = self._where(tar_name, key)
         if where is None:
             return None
-        members = {}
-        with open_binary(path) as fh:
-            for ext, (offset, size) in sorted(where.items()):
-                fh.seek(offset)
-                members[ext] = fh.read(size)
-        return members
+        return {ext: self.folder.read_range(tar_name, offset, size) for ext, (offset, size) in sorted(where.items())}
 
 
 def thumbnail(members: dict[str, bytes], width: int = THUMB_W) -> bytes | None:
@@ -158,8 +152,9 @@ class FrameSet:
     ``codes[c]``: int32 (N,) into ``names[c]`` (-1 null) for :data:`CODED`;
     ``file_index``, ``row_in_file``: int32 (N,), where each row came from."""
 
-    def __init__(self, files: list[str], values: dict, codes: dict, names: dict, file_index, row_in_file):
-        self.files, self.values, self.codes, self.names = files, values, codes, names
+    def __init__(self, folder: OutputFolder, files: list[str], values: dict, codes: dict, names: dict, file_index,
+                 row_in_file):
+        self.folder, self.files, self.values, self.codes, self.names = folder, files, values, codes, names
         self.file_index, self.row_in_file = file_index, row_in_file
         self._rows: dict[int, dict[str, list]] = {}
 
@@ -179,7 +174,7 @@ class FrameSet:
         """Every column the page shows for row ``i`` (reads its sidecar's key and reason)."""
         f = int(self.file_index[i])
         if f not in self._rows:
-            t = pq.ParquetFile(self.files[f]).read(columns=ROW_COLUMNS, use_threads=False)
+            t = self.folder.read_parquet(self.files[f], ROW_COLUMNS)
             self._rows[f] = {c: t.column(c).to_pylist() for c in ROW_COLUMNS}
         r = int(self.row_in_file[i])
         out = {c: self._rows[f][c][r] for c in ROW_COLUMNS}
@@ -197,7 +192,7 @@ COLUMNS = NUMERIC + CODED + ROW_COLUMNS  # every column the report reads; ROW_CO
 _WIDE = {"shard_id", "frame_index", "timestamp_s"}  # float64; the fractions and px fit float32
 
 
-def load_frames(out_dir: Path) -> FrameSet:
+def load_frames(folder: OutputFolder) -> FrameSet:
     """Read the :data:`NUMERIC` and :data:`CODED` columns of every sidecar
     (a few threads; each file turned into compact arrays as it arrives, so
     memory stays near the arrays' size, ~60 bytes per frame).
@@ -208,15 +203,15 @@ def load_frames(out_dir: Path) -> FrameSet:
     from concurrent.futures import ThreadPoolExecutor
     import os
 
-    files = sorted(str(p) for p in Path(out_dir).glob("shard-*.frames.parquet"))
+    files = folder.names("shard-*.frames.parquet")
     if not files:
-        raise ReportError(f"{out_dir}: no shard-*.frames.parquet files (not a curation output, or nothing finished)")
+        raise ReportError(f"{folder}: no shard-*.frames.parquet files (not a curation output, or nothing finished)")
 
-    def one(path: str):
+    def one(name: str):
         try:
-            t = pq.ParquetFile(path, read_dictionary=CODED).read(columns=NUMERIC + CODED, use_threads=False)
+            t = folder.read_parquet(name, NUMERIC + CODED, read_dictionary=CODED)
         except (pa.ArrowInvalid, OSError, KeyError) as exc:
-            raise ReportError(f"{path}: unreadable frames sidecar ({exc})") from None
+            raise ReportError(f"{folder.where(name)}: unreadable frames sidecar ({exc})") from None
         vals = {c: pc.fill_null(pc.cast(t.column(c), pa.float64()), float("nan")).to_numpy()
                 .astype(np.float64 if c in _WIDE else np.float32) for c in NUMERIC}
         coded = {}
@@ -242,7 +237,7 @@ def load_frames(out_dir: Path) -> FrameSet:
                 codes[c].append(lut[idx])  # -1 (null) picks the trailing -1
             file_index.append(np.full(n, f, np.int32))
             rows.append(np.arange(n, dtype=np.int32))
-    return FrameSet(files, {c: np.concatenate(v) for c, v in values.items()},
+    return FrameSet(folder, files, {c: np.concatenate(v) for c, v in values.items()},
                     {c: np.concatenate(v) for c, v in codes.items()}, {c: list(m) for c, m in ids.items()},
                     np.concatenate(file_index), np.concatenate(rows))
 
@@ -349,23 +344,23 @@ def _gallery(title: str, note: str, rows: list[dict], reader: TarReader, tar_of)
             f'<div class="gallery">{"".join(parts)}</div>'), n
 
 
-def build_report(out_dir: Path, *, seed: int = 0, per_gallery: int = GALLERY) -> tuple[str, dict]:
+def build_report(out_dir: Path | str, *, seed: int = 0, per_gallery: int = GALLERY) -> tuple[str, dict]:
     """The page's HTML and a summary of what it holds (counts, thumbnails).
 
     Raises:
         ReportError: ``out_dir`` holds no frames sidecars (not a curation output).
     """
-    out_dir = Path(out_dir)
-    frames = load_frames(out_dir)
-    opts = read_options(out_dir)
+    folder = OutputFolder(out_dir)  # a local folder or an fsspec URL
+    frames = load_frames(folder)
+    opts = read_options(folder)
     code_of = frames.codes["reason_code"]
     is_frame = frames.values["frame_index"] >= 0
     kept, rejected, error = (frames.equals("status", v) for v in ("kept", "rejected", "error"))
     total = int(is_frame.sum())
     hours = footage_hours(frames)
-    reader = TarReader(out_dir)
+    reader = TarReader(folder)
     shard_ids = frames.values["shard_id"]
-    rejected_tars = sorted(p.name for p in out_dir.glob("rejected-*.tar"))
+    rejected_tars = folder.names("rejected-*.tar")
     low_consistency = frames.equals("reason_code", LOW_CONSISTENCY)
 
     def tar_of(row: dict) -> str:
@@ -465,14 +460,16 @@ def build_report(out_dir: Path, *, seed: int = 0, per_gallery: int = GALLERY) ->
         galleries.append(section)
         n_thumbs += n
 
+    shown_at = folder.location if folder.remote else str(folder.local.resolve())
+    title_name = shown_at.rstrip("/").rsplit("/", 1)[-1]
     made = datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
     threshold_list = ", ".join(f"{k} {opts[k]}" for k in ("min_consistent", "min_valid", "max_sky", "max_vertical_error",
                                                           "max_disparity") if k in opts)
     page = f"""<!DOCTYPE html>
 <html lang="en"><head><meta charset="utf-8"><meta name="viewport" content="width=device-width, initial-scale=1">
-<title>curation report: {html.escape(out_dir.name)}</title><style>{CSS}</style><script>{SCRIPT}</script></head>
+<title>curation report: {html.escape(title_name)}</title><style>{CSS}</style><script>{SCRIPT}</script></head>
 <body><main>
-<h1>curation report</h1><p class="sub">{html.escape(str(out_dir.resolve()))} · made {made} · thresholds: {html.escape(threshold_list or "unknown (no plan.json)")}</p>
+<h1>curation report</h1><p class="sub">{html.escape(shown_at)} · made {made} · thresholds: {html.escape(threshold_list or "unknown (no plan.json)")}</p>
 <div class="cards">{cards}</div>
 <h2>rejections and errors</h2>{reasons}
 <h2>distributions (frames that reached the masks), with the run's thresholds</h2><div class="charts">{"".join(hists)}</div>
@@ -487,11 +484,18 @@ def build_report(out_dir: Path, *, seed: int = 0, per_gallery: int = GALLERY) ->
     return page, info
 
 
-def write_report(out_dir: Path, output: Path | None = None, *, seed: int = 0) -> dict:
-    """Write the page to ``output`` (default ``OUT/report.html``) under a
-    temporary name first; returns :func:`build_report`'s summary plus ``path``."""
+def write_report(out_dir: Path | str, output: Path | None = None, *, seed: int = 0) -> dict:
+    """Write the page to ``output`` (default ``OUT/report.html``; for an
+    output at a URL, ``report.html`` uploaded there) under a temporary name
+    first; returns :func:`build_report`'s summary plus ``path``."""
     page, info = build_report(out_dir, seed=seed)
-    output = Path(output) if output is not None else Path(out_dir) / "report.html"
+    folder = OutputFolder(out_dir)
+    if output is None and folder.remote:
+        from .storage import OutputStore
+
+        OutputStore(folder.location).write_bytes("report.html", page.encode("utf-8"))
+        return {**info, "path": folder.where("report.html")}
+    output = Path(output) if output is not None else folder.local / "report.html"
     output.parent.mkdir(parents=True, exist_ok=True)
     tmp = output.with_name(output.name + ".tmp")
     tmp.write_text(page, encoding="utf-8")
