@@ -210,3 +210,18 @@ def test_under_ci_a_missing_chromium_fails_the_browser_test(tmp_path):
                          cwd=Path(__file__).resolve().parents[1], env=env, capture_output=True, text=True, timeout=300)
     assert res.returncode == 1 and "chromium is not installed" in res.stdout, res.stdout[-3000:]
     assert " skipped" not in res.stdout.splitlines()[-1]
+
+
+def test_svg_histogram_counts_every_value_and_places_the_threshold():
+    from stereo_data_engine import svgplot
+
+    rng = np.random.default_rng(0)
+    values = np.r_[rng.uniform(0, 1, 500), np.nan, np.inf]
+    svg = svgplot.histogram(values, threshold=0.25, keep="above", bins=20, lo=0.0, hi=1.0, width=360)
+    counts = [int(c) for c in re.findall(r"<title>[^:<]*: (\d+)</title>", svg)]
+    assert sum(counts) == 500  # NaN and inf left out, nothing lost at the edges
+    x1 = float(re.search(r'<line x1="([\d.]+)"[^>]*class="threshold"', svg).group(1))
+    assert abs(x1 - (40 + (360 - 50) * 0.25)) < 0.2  # left margin 40, plot width 310
+    assert "keep ≥ 0.25" in svg
+    bars = svgplot.hbars([("b", 3), ("a", 1)])
+    assert bars.index(">b<") < bars.index(">a<")
