@@ -655,9 +655,10 @@ def process_shard(unit: ShardUnit, plan: WorkPlan, backends: Backends, cfg: Cura
                 return
             emit(item.ref.key, item.row["frame_index"], "finish")
             result = finish_frame(item, cfg, identities)
-            writer.add_row(result.row)
             if result.sample is not None:  # a rejected frame has one only with --keep-rejected
-                writer.add_sample(result.sample, rejected=result.row["status"] != FrameStatus.KEPT.value)
+                result.row["sample_tar"] = writer.add_sample(
+                    result.sample, rejected=result.row["status"] != FrameStatus.KEPT.value)
+            writer.add_row(result.row)
             emit(item.ref.key, result.row["frame_index"], WRITTEN, result.row)
 
         if serial:

@@ -290,10 +290,11 @@ def refilter_shard(run: SourceRun, shard_index: int, cfg: CurateConfig, dst: Pat
                 writer.add_row(row if run.cfg.keep_rejected else redecide_unstored_row(row, cfg, run.cfg))
                 continue
             new_row, sample = redecide_sample(row, raw, cfg)
-            writer.add_row(new_row)
             is_rejected = new_row["status"] != FrameStatus.KEPT.value
+            new_row["sample_tar"] = None
             if not is_rejected or cfg.keep_rejected:  # as curate: rejected samples only with --keep-rejected
-                writer.add_sample(sample, rejected=is_rejected)
+                new_row["sample_tar"] = writer.add_sample(sample, rejected=is_rejected)
+            writer.add_row(new_row)
         for stream, what in ((kept, "shard"), (rejected, "rejected")):
             extra = next(stream, None)
             if extra is not None:

@@ -218,7 +218,12 @@ def find_frame(out_dir: Path | str, key: str) -> dict:
         raise StoredSampleError(f"{folder}: no frame with key {key}")
     row = table.to_pylist()[0]
     row["stored"] = None
-    if row["status"] == "kept":
+    named = row.get("sample_tar")
+    if named is not None:  # the writer's record; only this shard's own two names are trusted
+        if named not in (stored_tar_name(row["shard_id"], "kept"), stored_tar_name(row["shard_id"], "rejected")):
+            raise StoredSampleError(f"{folder}: frame {key} names sample tar {named!r}, not one of its shard's")
+        row["stored"] = named
+    elif row["status"] == "kept":
         row["stored"] = stored_tar_name(row["shard_id"], "kept")
     elif row["status"] == "rejected":
         name = stored_tar_name(row["shard_id"], "rejected")

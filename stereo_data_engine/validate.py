@@ -184,7 +184,7 @@ def validate_output(out_dir: Path | str, *, decode_images: bool = True) -> dict:
         stats = json.loads(folder.read_text(stats_name))
         problems += _schema_problems(stats, "shard_stats.schema.json", stats_name)
         rows = None
-        columns = ["key", "status", "reason", "reason_code", "valid_fraction"]
+        columns = ["key", "status", "reason", "reason_code", "valid_fraction", "sample_tar"]
         try:
             with folder.open(pq_name, random_access=True) as fh:
                 schema = pq.ParquetFile(fh).schema_arrow  # the footer only
@@ -228,6 +228,13 @@ def validate_output(out_dir: Path | str, *, decode_images: bool = True) -> dict:
                                     ("rejected_tar", "rejected_bytes", "rejected_sha256"))
             problems += tar_problems
             samples_checked += n
+        # Each row names the tar holding its sample (or none).
+        holder = {k: tar_name for k in kept}
+        if rejected_name is not None:
+            holder.update({k: rejected_name for k in stored})
+        wrong = [r["key"] for r in rows if r["sample_tar"] != holder.get(r["key"])]
+        if wrong:
+            problems.append(f"{pq_name}: sample_tar does not name the tar holding the sample of {', '.join(wrong[:5])}")
     for name in folder.names():
         if name.endswith(TMP_SUFFIX):
             problems.append(f"{name}: stray temporary file")

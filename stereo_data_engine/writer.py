@@ -232,11 +232,14 @@ class ShardWriter:
             raise KeyError(f"frame row has columns not in the schema: {sorted(unknown)}")
         self.rows.append(row)
 
-    def add_sample(self, sample: Sample, rejected: bool = False) -> None:
-        """Append a sample to the shard tar, or (``rejected``) to the rejected tar."""
+    def add_sample(self, sample: Sample, rejected: bool = False) -> str:
+        """Append a sample to the shard tar, or (``rejected``) to the rejected
+        tar; returns that tar's name (the row's ``sample_tar``)."""
         if rejected and self._rejected is None:
             raise ValueError(f"{sample.key}: a rejected sample, but this writer keeps no rejected frames")
-        (self._rejected if rejected else self._kept).add(sample)
+        stream = self._rejected if rejected else self._kept
+        stream.add(sample)
+        return stream.final.name
 
     def discard(self) -> None:
         for q in self.paths.values():
