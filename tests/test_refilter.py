@@ -234,3 +234,17 @@ def test_plane_codes_round_trip_and_the_stored_rule_equals_compute_masks():
         assert np.array_equal(encode_mask_flags(again), flags)
         want = frame_fractions(ref)
         assert frame_fractions(again, num_checked=want.num_checked) == want
+
+
+def test_without_a_mono_the_valid_and_sky_rules_refilter_exactly(clip, tmp_path):
+    """No mono: no plane maps, the check skipped; --min-valid still re-decides
+    from mask.png alone, both ways."""
+    src = curate(clip, tmp_path / "src", mono="none", keep_rejected=True, min_valid=0.842)
+    for min_valid in (0.3, 0.845):
+        dst, fresh = tmp_path / f"dst-{min_valid}", tmp_path / f"fresh-{min_valid}"
+        summary = refilter_output(src, dst, {"min_valid": min_valid})
+        curate(clip, fresh, mono="none", keep_rejected=True, min_valid=min_valid)
+        assert tar_digests(dst) == tar_digests(fresh) and decisions(dst) == decisions(fresh)
+        assert (summary.newly_kept if min_valid < 0.842 else summary.newly_rejected) > 0
+    assert not any(n.endswith(("angle.png", "planedev.png", "planeres.png"))
+                   for raw in iter_stored_samples(src, "kept") for n in raw)
