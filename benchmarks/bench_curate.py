@@ -101,10 +101,15 @@ def _stage_cpu(clip, teacher: str, frames: int) -> dict:
     from stereo_data_engine.config import CurateConfig
     from stereo_data_engine.plan import make_plan
     from stereo_data_engine.sources import resolve_sources
-    from stereo_data_engine.unit_runner import build_worker_backends, tune_malloc
+    from stereo_data_engine.unit_runner import build_worker_backends
 
+    try:  # as a worker does (absent from older checkouts this script may be run against)
+        from stereo_data_engine.unit_runner import tune_malloc
+    except ImportError:
+        tune_malloc = None  # noqa: N806
     cv2.setNumThreads(1)
-    tune_malloc()
+    if tune_malloc is not None:
+        tune_malloc()
     cfg = CurateConfig(stride=1, fov_deg=clip.rig.fov_deg, teacher=teacher, mono=f"files:{clip.mono_dir}",
                        mono_output="inverse", samples_per_shard=frames, max_frames=frames,
                        min_consistent=0.0 if teacher == "sgbm" else 0.6)
@@ -261,7 +266,12 @@ def main() -> None:
     ap.add_argument("--model-frames", type=int, default=4, help="frames of the model-teacher clip")
     ap.add_argument("--reps", type=int, default=3, help="runs of each length for the CPU figures (best is kept)")
     ap.add_argument("--cpu-only", action="store_true", help="only the CPU-per-frame and SGBM-vs-hand-loop figures")
+    ap.add_argument("--markdown", type=Path, default=None,
+                    help="print the README's CPU table from a JSON this script printed, and exit")
     args = ap.parse_args()
+    if args.markdown is not None:
+        print(cpu_markdown(json.loads(args.markdown.read_text())))
+        return
     work = args.out or Path(tempfile.mkdtemp(prefix="sde-bench-"))
     work.mkdir(parents=True, exist_ok=True)
 
@@ -316,6 +326,32 @@ def main() -> None:
             "wall_s": run["wall_s"],
         }
     print(json.dumps(result, indent=1))
+
+
+def cpu_markdown(cpu: dict) -> str:
+    """The README's "Engine CPU per frame" table from the ``cpu`` and
+    ``sgbm_vs_hand_loop`` figures (``--markdown``)."""
+    c, h = cpu["cpu"], cpu["sgbm_vs_hand_loop"]
+    st = c["stages_in_process"]["ms_per_frame"]
+    order = ("decode", "prepare", "sky", "normals", "masks", "encode", "write", "other")
+    names = {"prepare": "gates + rectification check", "normals": "normals (mono fit + local planes)",
+             "masks": "masks + keep decision", "other": "the rest (finish_frame, queues)"}
+    lines = [
+        "| figure | CPU ms per frame |",
+        "|---|---|",
+        f"| whole run, start-up differenced out (teacher and mono: `files:`) | {c['whole_run_ms_per_frame']:.1f} |",
+        f"| models (the `files:` map reads) | {c['models_ms_per_frame']:.1f} |",
+        f"| **engine** (whole run minus models) | **{c['engine_ms_per_frame']:.1f}** "
+        f"({c['engine_ms_per_frame_without_sky']:.1f} without the sky heuristic) |",
+        "| by stage (one shard in-process, one thread) | "
+        + " · ".join(f"{names.get(k, k)} {st[k]:.1f}" for k in order) + " |",
+        f"| cores per GPU, teacher at 50 / 500 ms per frame | {c['cores_per_gpu']['teacher_50ms']:.2f} / "
+        f"{c['cores_per_gpu']['teacher_500ms']:.2f} |",
+        f"| default SGBM teacher: whole run / hand-written loop ({h['frames']} frames) | "
+        f"{h['ratio_incl_startup']:.2f}x with start-up, {h['ratio_excl_startup']:.2f}x without "
+        f"({h['engine_ms_per_frame']:.0f} ms per frame) |",
+    ]
+    return "\n".join(lines)
 
 
 def _cpu_section(clip, work: Path, args) -> dict:
