@@ -144,8 +144,9 @@ def recipe(
     shards: str = typer.Option(..., "--shards", help="Curated shards (same syntax as distill). The last tenth is held out unless --val-shards is given."),
     out: Path = typer.Option(..., "--out", "-o", help="Run folder: recipe.json, distill/, search/, prune/, finetune/, export/student.onnx, summary.json. Re-running resumes at the first unfinished stage."),
     val_shards: Optional[str] = typer.Option(None, "--val-shards", help="Held-out shards for the search's delta-error and every stage's EPE; must not overlap --shards."),
-    preset: str = typer.Option("full", "--preset", help="full (the GPU recipe, defaults below) or tiny (the whole chain in about a minute on a CPU; for trying it out)."),
+    preset: str = typer.Option("full", "--preset", help="full (the GPU recipe, defaults below) or tiny (the whole chain in one to two minutes on a CPU; for trying it out)."),
     reference: Optional[str] = typer.Option(None, "--reference", help="Config of the heavy reference trained first (default: heavy; tiny preset: tiny-heavy)."),
+    backbone_weights: Optional[Path] = typer.Option(None, "--backbone-weights", help="Local timm weights of the reference's backbone (.safetensors or weights-only .pt/.pth)."),
     feature_teacher: Optional[str] = typer.Option(None, "--feature-teacher", help="Feature teacher of the distill stage: torch:CKPT or hf:DIR (see distill)."),
     distill_steps: Optional[int] = typer.Option(None, "--distill-steps", help="Steps of the reference's distillation (full: 100000)."),
     finetune_steps: Optional[int] = typer.Option(None, "--finetune-steps", help="Steps of the pruning retrain (full: 20000)."),
@@ -168,7 +169,8 @@ def recipe(
 
     if preset not in ("full", "tiny"):
         fail(f"--preset must be full or tiny, got {preset!r}")
-    given = {"reference": reference, "feature_teacher": feature_teacher, "distill_steps": distill_steps,
+    given = {"reference": reference, "backbone_weights": str(backbone_weights) if backbone_weights else None,
+             "feature_teacher": feature_teacher, "distill_steps": distill_steps,
              "finetune_steps": finetune_steps, "search_steps": search_steps, "budget_fraction": budget_fraction,
              "budget_ms": budget_ms, "prune_ratio": prune_ratio, "batch_size": batch_size, "num_workers": num_workers,
              "device": device}

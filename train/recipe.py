@@ -58,7 +58,8 @@ class RecipeConfig:
 
     Data: ``shards``, ``val_shards`` (held out; default the last tenth of ``shards``).
     Stage 1: ``reference`` (student config spec of the heavy reference),
-    ``feature_teacher`` (``torch:CKPT`` or ``hf:DIR``), ``distill_steps``.
+    ``backbone_weights`` (local timm weights of its backbone), ``feature_teacher``
+    (``torch:CKPT`` or ``hf:DIR``), ``distill_steps``.
     Shared by both trainer stages: ``crop``, ``batch_size``, ``lr``, ``warmup_steps``.
     Search: ``search_steps`` per candidate, ``budget_fraction`` (Δτ = −fraction × the
     searched blocks' reference time) or ``budget_ms``, ``search_restriction`` (as a
@@ -72,6 +73,7 @@ class RecipeConfig:
     out: str
     val_shards: str | None = None
     reference: str = "heavy"
+    backbone_weights: str | None = None
     feature_teacher: str | None = None
     distill_steps: int = 100_000
     crop: tuple[int, int] = (320, 736)
@@ -125,7 +127,7 @@ class RecipeConfig:
 
     @staticmethod
     def tiny(shards: str, out: str, **kw) -> "RecipeConfig":
-        """The whole chain in about a minute on a CPU: the tiny heavy reference, a few
+        """The whole chain in one to two minutes on a CPU: the tiny heavy reference, a few
         steps per stage, one candidate in seven of the nine blocks, small timing inputs."""
         base = dict(
             shards=shards, out=out, reference="tiny-heavy", distill_steps=30, crop=(48, 64), batch_size=2, lr=2e-3,
@@ -221,7 +223,8 @@ def run_recipe(cfg: RecipeConfig, log: Log = _quiet) -> dict:
         return {"student": summary["student"], "steps": summary["step"], "metrics": summary["metrics"]}
 
     def stage_distill() -> dict:
-        return trainer("distill", student=cfg.reference, feature_teacher=cfg.feature_teacher, steps=cfg.distill_steps)
+        return trainer("distill", student=cfg.reference, backbone_weights=cfg.backbone_weights,
+                       feature_teacher=cfg.feature_teacher, steps=cfg.distill_steps)
 
     def stage_search() -> dict:
         settings = SearchSettings(
