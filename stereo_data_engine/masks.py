@@ -116,8 +116,10 @@ def _hsv_of_mean(rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """float32 (..., 3) RGB 0-255 -> hue (degrees, [0, 360)), saturation
     ([0, 1], ``(max - min) / max``) and value (0-255)."""
     r, g, b = rgb[..., 0], rgb[..., 1], rgb[..., 2]
-    v = rgb.max(axis=-1)
-    c = v - rgb.min(axis=-1)
+    # Pairwise, not rgb.max(axis=-1): numpy reduces a length-3 last axis
+    # element by element (4 ms of the sky heuristic's 9 at 540x960).
+    v = np.maximum(np.maximum(r, g), b)
+    c = v - np.minimum(np.minimum(r, g), b)
     safe = np.where(c > 0, c, np.float32(1.0))
     hue = np.where(v == r, ((g - b) / safe) % 6.0, np.where(v == g, (b - r) / safe + 2.0, (r - g) / safe + 4.0))
     hue = np.where(c > 0, hue * np.float32(60.0), np.float32(0.0))
