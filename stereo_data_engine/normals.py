@@ -611,12 +611,18 @@ class _PlaneGrid:
         gu, gv = b * inv_a, c * inv_a
         fx, skew, cx = K[0]
         fy, cy = K[1, 1], K[1, 2]
-        n = np.empty((self.hc, self.wc, 3), dtype=np.float64)
-        n[..., 0] = -fx * gu
-        n[..., 1] = -fy * gv - skew * gu
-        n[..., 2] = gu * (self.xc - cx) + gv * (self.yc - cy) - 1.0
-        n /= np.linalg.norm(n, axis=-1, keepdims=True)
-        return n.astype(np.float32)
+        n0 = -fx * gu
+        n1 = -fy * gv - skew * gu
+        n2 = gu * (self.xc - cx) + gv * (self.yc - cy) - 1.0
+        # The norm by components (the same sum, in the same order, as
+        # np.linalg.norm over the last axis, which numpy reduces element by
+        # element when that axis has length 3: half this function's time).
+        norm = np.sqrt(n0 * n0 + n1 * n1 + n2 * n2)
+        n = np.empty((self.hc, self.wc, 3), dtype=np.float32)
+        for k, comp in enumerate((n0, n1, n2)):
+            np.divide(comp, norm, out=comp)
+            n[..., k] = comp
+        return n
 
     def upsample(self, a: np.ndarray, h: int, w: int) -> np.ndarray:
         """Each pixel gets its cell's value."""
