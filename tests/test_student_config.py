@@ -96,3 +96,22 @@ def test_lists_become_tuples():
     config = dataclasses.replace(StudentConfig.tiny(), feature_channels=[16, 16, 24, 32])
     assert config.feature_channels == (16, 16, 24, 32)
     hash(config)  # frozen and hashable
+
+
+def test_heavy_search_reference_is_built_from_the_teacher_block_kinds():
+    """The search reference: APC with Kd = 17, residual 3D blocks and a disparity transformer
+    (8 blocks + the transformer), everything else the default student's."""
+
+    from stereo_data_engine.student.model import StudentStereo
+
+    heavy, default = StudentConfig.heavy(), StudentConfig.default()
+    kinds = [b.kind for b in heavy.cost_filter]
+    assert set(kinds) == {"apc", "res3d", "disp_transformer"} and kinds.count("disp_transformer") == 1
+    assert len(kinds) == 9 and all(b.disp_kernel == 17 for b in heavy.cost_filter if b.kind == "apc")
+    assert dataclasses.replace(heavy, cost_filter=default.cost_filter) == default
+    assert StudentConfig.from_json(heavy.to_json()) == heavy
+    count = lambda c: sum(p.numel() for p in StudentStereo(c).cost_filter.parameters())  # noqa: E731
+    assert count(heavy) > 3 * count(default)
+    tiny_heavy = StudentConfig.tiny_heavy()
+    assert [b.kind for b in tiny_heavy.cost_filter] == kinds
+    assert dataclasses.replace(tiny_heavy, cost_filter=StudentConfig.tiny().cost_filter) == StudentConfig.tiny()
