@@ -163,3 +163,12 @@ def test_inspect_draws_a_stored_frame_of_a_remote_output(s3, outputs, tmp_path):
     assert res.exit_code == 0, res.output
     missing = runner.invoke(app, ["inspect", f"s3://{BUCKET}/no-such-run", key, "-o", str(tmp_path / "x.png")])
     assert missing.exit_code == 1 and "no shard-*.frames.parquet" in missing.output
+
+
+def test_report_of_a_remote_output(s3, outputs, tmp_path):
+    local, url = outputs
+    res = runner.invoke(app, ["report", url, "-o", str(tmp_path / "remote.html"), "--json"])
+    assert res.exit_code == 0, res.output
+    assert runner.invoke(app, ["report", str(local), "-o", str(tmp_path / "local.html")]).exit_code == 0
+    remote_page = (tmp_path / "remote.html").read_text()
+    assert "thumbnails" in res.output and remote_page.count("<img") == (tmp_path / "local.html").read_text().count("<img") > 0
