@@ -36,7 +36,7 @@ def _train_group() -> None:
 def distill(
     shards: str = typer.Option(..., "--shards", help="Curated shards: a brace pattern (OUT/shard-{000000..000099}.tar), a glob, a curation folder, or URLs joined by '::'."),
     out: Path = typer.Option(..., "--out", "-o", help="Run folder: run.json, metrics.jsonl, checkpoints/, student/."),
-    feature_teacher: Optional[str] = typer.Option(None, "--feature-teacher", help="Features distilled into the student's: torch:CKPT, a stereo model in the student checkpoint format (the method's choice: the stereo teacher's own features), or hf:DIR, a local Depth Anything V2 transformers folder (fallback; never downloaded)."),
+    feature_teacher: Optional[str] = typer.Option(None, "--feature-teacher", help="Features distilled into the student's (the method: the stereo teacher's own): torch:CKPT, a stereo model in the student checkpoint format; onnx:FILE, an ONNX stereo teacher (inputs left, right) with an extra output named features; or hf:DIR, a local Depth Anything V2 transformers folder (fallback; never downloaded)."),
     feature_weight: float = typer.Option(0.1, "--feature-weight", help="lambda of the feature term, sum over strides of squared channel norms (the method: 0.1)."),
     config: str = typer.Option("default", "--config", help="Student: tiny, default (EdgeNeXt-small), heavy (default with the heavy teacher-like cost filter, the search reference), tiny-heavy, a config JSON, or a checkpoint folder whose config only is used (weights re-initialised; see --init)."),
     init: Optional[Path] = typer.Option(None, "--init", help="Start from this checkpoint folder's config AND weights (strict: a name or shape mismatch lists the tensors). Unlike --resume, a new run: fresh optimizer and schedule."),

@@ -195,3 +195,51 @@ def test_stereo_feature_teacher_is_the_checkpoints_own_pyramid(shards, trained, 
     assert all(r["loss"] == pytest.approx(r["loss_disp"] + 0.1 * r["loss_feat"], rel=1e-5) for r in records)
     with pytest.raises(FileNotFoundError, match="not a student checkpoint folder"):
         load_feature_teacher(f"torch:{tmp_path / 'missing'}")
+
+
+@pytest.mark.filterwarnings("ignore::DeprecationWarning")  # the TorchScript exporter, as train.export uses
+def test_onnx_stereo_teacher_features_output(shards, tmp_path):
+    """onnx:FILE with an extra 'features' output (the left image's, stride 4): both eyes'
+    features (the right's from the swapped pair), and a run that distils them."""
+    pytest.importorskip("onnxruntime")
+    from torch import nn
+
+    from train.feature_teacher import load_feature_teacher
+
+    class Teacher(nn.Module):  # a siamese feature network, a cost volume it feeds, a disparity
+        def __init__(self):
+            super().__init__()
+            self.feat = nn.Sequential(nn.Conv2d(3, 6, 3, padding=1), nn.ReLU(), nn.AvgPool2d(4))
+
+        def forward(self, left, right):
+            fl, fr = self.feat(left / 255), self.feat(right / 255)
+            disp = nn.functional.interpolate((fl * fr).sum(1, keepdim=True), scale_factor=4.0)
+            return disp, fl
+
+    torch.manual_seed(0)
+    net = Teacher().eval()
+    path = tmp_path / "teacher.onnx"
+    x = torch.rand(1, 3, 64, 96) * 255
+    torch.onnx.export(net, (x, x), str(path), input_names=["left", "right"], output_names=["disp", "features"],
+                      dynamic_axes={n: {0: "b", 2: "h", 3: "w"} for n in ("left", "right", "disp", "features")},
+                      opset_version=17, dynamo=False)
+    teacher = load_feature_teacher(f"onnx:{path}")
+    assert teacher.channels == {4: 6}
+    left, right = torch.rand(2, 3, 64, 96) * 255, torch.rand(2, 3, 64, 96) * 255
+    feats = teacher(torch.cat([left, right]))[4]
+    with torch.no_grad():
+        expected = torch.cat([net.feat(left / 255), net.feat(right / 255)])
+    torch.testing.assert_close(feats, expected, rtol=1e-4, atol=1e-5)
+    summary = train(_cfg(shards, tmp_path / "run", feature_teacher=f"onnx:{path}"))
+    records = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    assert all(r["loss_feat"] > 0 for r in records)
+    from stereo_data_engine.student.checkpoint import load_training_state
+
+    assert set(load_training_state(summary["checkpoint"])["projections"]) == {"4.weight", "4.bias"}  # 16 -> 6
+    disp_only = tmp_path / "disp_only.onnx"
+    torch.onnx.export(net, (x, x), str(disp_only), input_names=["left", "right"], output_names=["disp"],
+                      opset_version=17, dynamo=False)  # 'features' exported under a generated name
+    with pytest.raises(ValueError, match="no output named 'features'"):
+        load_feature_teacher(f"onnx:{disp_only}")
+    with pytest.raises(FileNotFoundError, match="no such ONNX file"):
+        load_feature_teacher(f"onnx:{tmp_path / 'none.onnx'}")

@@ -664,7 +664,7 @@ def _train(cfg: DistillConfig, env: DistEnv, device: torch.device, on_progress) 
             f"{len(curated.urls)} shard(s) for {readers} readers ({env.world_size} rank(s) x "
             f"{logical_workers(cfg.num_workers)} worker(s)); every reader needs a shard: use fewer --num-workers"
         )
-    teacher = load_feature_teacher(cfg.feature_teacher).to(device) if cfg.feature_teacher else None
+    teacher = load_feature_teacher(cfg.feature_teacher, str(device)).to(device) if cfg.feature_teacher else None
 
     if cfg.init:
         student = init_student(cfg.init)

@@ -3,6 +3,9 @@
 ``torch:CKPT`` — a stereo network in the student checkpoint format (config +
 weights; e.g. the heavy reference of ``sde train recipe``): its own feature
 pyramid is the target, as the method distils the stereo teacher's features.
+``onnx:FILE`` — an ONNX stereo teacher (inputs ``left``, ``right``: float32
+[B, 3, H, W] RGB 0–255, the curation teacher's convention) with an extra output
+named ``features`` [B, C, H/s, W/s]: the left image's features at one stride s.
 ``hf:DIR`` — Depth Anything V2's neck (the fallback when no stereo teacher in a
 loadable form is at hand).
 """
@@ -12,6 +15,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -89,9 +93,73 @@ class StereoFeatureTeacher(nn.Module):
         return dict(zip(self.strides, feats))
 
 
-def load_feature_teacher(spec: str) -> FeatureTeacher | StereoFeatureTeacher:
-    """``torch:CKPT`` -> :class:`StereoFeatureTeacher`; ``hf:DIR`` -> :class:`FeatureTeacher`
-    (DIR is a local transformers folder, never downloaded)."""
+class OnnxFeatureTeacher(nn.Module):
+    """The ``features`` output of an ONNX stereo teacher (module doc), for both eyes.
+
+    The left image's features come from the pair (left, right); the right image's
+    from (right, left): the feature network of a stereo model runs on each image
+    alone (shared weights), before the two meet in the cost volume, so swapping
+    the inputs gives the right view's features. The stride is read off the first
+    output (``H / h``, one of 4, 8, 16, 32). Runs in onnxruntime; no gradient.
+    """
+
+    def __init__(self, path: Path, device: str = "cpu") -> None:
+        super().__init__()
+        import onnxruntime as ort
+
+        from stereo_data_engine.backends.device import onnx_providers
+
+        self.path = path
+        self.session = ort.InferenceSession(str(path), providers=onnx_providers(device))
+        inputs = [i.name for i in self.session.get_inputs()]
+        outputs = {o.name: o for o in self.session.get_outputs()}
+        if sorted(inputs) != ["left", "right"]:
+            raise ValueError(f"feature teacher {path}: inputs {inputs}, expected left and right")
+        if "features" not in outputs:
+            raise ValueError(f"feature teacher {path}: no output named 'features' (outputs {sorted(outputs)})")
+        channels = outputs["features"].shape[1]
+        if not isinstance(channels, int):
+            raise ValueError(f"feature teacher {path}: the channel count of 'features' must be static")
+        self.stride: int | None = None
+        self.channels = {self._probe(): channels}
+        self.strides = tuple(self.channels)
+
+    def _probe(self) -> int:
+        x = np.zeros((1, 3, 64, 64), np.float32)
+        (feat,) = self.session.run(["features"], {"left": x, "right": x})
+        stride = 64 // feat.shape[-1]
+        if stride not in (4, 8, 16, 32) or feat.shape[-2] * stride != 64:
+            raise ValueError(f"feature teacher {self.path}: 'features' is {feat.shape[-2:]} for a 64x64 input, "
+                             "not at stride 4, 8, 16 or 32")
+        self.stride = stride
+        return stride
+
+    def train(self, mode: bool = True) -> "OnnxFeatureTeacher":
+        return super().train(False)
+
+    @torch.no_grad()
+    def forward(self, images: torch.Tensor) -> dict[int, torch.Tensor]:
+        """(2B, 3, H, W): left images first, then right -> ``{stride: (2B, C, H/s, W/s)}``."""
+        b = images.shape[0] // 2
+        x = images.detach().float().cpu().numpy()
+        left, right = x[:b], x[b:]
+        (fl,) = self.session.run(["features"], {"left": left, "right": right})
+        (fr,) = self.session.run(["features"], {"left": right, "right": left})
+        feats = torch.from_numpy(np.concatenate([fl, fr])).to(images.device)
+        return {self.stride: feats}
+
+
+def load_feature_teacher(spec: str, device: str = "cpu") -> FeatureTeacher | StereoFeatureTeacher | OnnxFeatureTeacher:
+    """``torch:CKPT`` -> :class:`StereoFeatureTeacher`; ``onnx:FILE`` -> :class:`OnnxFeatureTeacher`;
+    ``hf:DIR`` -> :class:`FeatureTeacher` (DIR is a local transformers folder, never downloaded)."""
+    if spec.startswith("onnx:") and len(spec) > 5:
+        path = Path(spec[5:]).expanduser()
+        if not path.is_file():
+            raise FileNotFoundError(f"feature teacher {path}: no such ONNX file")
+        try:
+            return OnnxFeatureTeacher(path, device)
+        except ImportError as exc:
+            raise ImportError(f"the onnx: feature teacher needs onnxruntime ({exc})") from exc
     if spec.startswith("torch:") and len(spec) > 6:
         from stereo_data_engine.student.checkpoint import CheckpointError, load_student
 
@@ -104,8 +172,8 @@ def load_feature_teacher(spec: str) -> FeatureTeacher | StereoFeatureTeacher:
             raise ValueError(f"feature teacher: {err}") from None
     if not spec.startswith("hf:") or len(spec) == 3:
         raise ValueError(
-            f"--feature-teacher must be torch:CKPT (a stereo checkpoint folder) or hf:DIR (a local Depth Anything V2 "
-            f"folder), got {spec!r}"
+            f"--feature-teacher must be torch:CKPT (a stereo checkpoint folder), onnx:FILE (a stereo teacher with a "
+            f"'features' output) or hf:DIR (a local Depth Anything V2 folder), got {spec!r}"
         )
     path = Path(spec[3:]).expanduser()
     if not path.is_dir():
