@@ -105,6 +105,7 @@ class OutputFolder:
             if not self.remote:
                 self._names = sorted(p.name for p in self.local.iterdir() if p.is_file()) if self.local.is_dir() else []
             else:
+                self.fs.invalidate_cache(self.root)  # a listing fsspec kept from before the run wrote
                 try:
                     entries = self.fs.ls(self.root, detail=True)
                 except FileNotFoundError:

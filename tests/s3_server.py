@@ -128,7 +128,10 @@ def loopback_s3() -> Iterator[tuple[object, FaultProxy]]:
 
     s3fs.S3FileSystem.clear_instance_cache()
     fs = s3fs.S3FileSystem()
-    fs.mkdir(BUCKET)
+    try:
+        fs.mkdir(BUCKET)
+    except FileExistsError:  # moto's backend is per process: a server started earlier made it
+        pass
     try:
         yield fs, proxy
     finally:
