@@ -54,6 +54,7 @@ from .masks import (
     masks_from_stored,
     reason_token,
 )
+from .outputs import OutputFolder
 from .pipeline import FIXED_REASONS, decision_metadata, flag_members, keep_decision
 from .plan import PLAN_FILE, PlanMismatchError, WorkPlan, plan_file_bytes
 from .run_state import clear_output, shard_file_names
@@ -132,11 +133,14 @@ def read_source_run(src: Path | str) -> SourceRun:
     """SRC's ``plan.json`` and ``index.json``; raises :class:`RefilterError`
     when SRC is not a finished curation (no index, failed shards)."""
     src = Path(src)
+    folder = OutputFolder(src)  # SRC may be an fsspec URL: read in place
+    name = PLAN_FILE
     try:
-        plan_obj = json.loads((src / PLAN_FILE).read_text(encoding="utf-8"))
-        index = json.loads((src / INDEX_FILE).read_text(encoding="utf-8"))
-    except FileNotFoundError as exc:
-        raise RefilterError(f"{src}: no {Path(exc.filename).name} (not a curation output, or the run is unfinished: "
+        plan_obj = json.loads(folder.read_text(PLAN_FILE))
+        name = INDEX_FILE
+        index = json.loads(folder.read_text(INDEX_FILE))
+    except FileNotFoundError:
+        raise RefilterError(f"{folder}: no {name} (not a curation output, or the run is unfinished: "
                             f"re-run its sde curate command first)") from None
     except ValueError as exc:
         raise RefilterError(f"{src}: plan.json or index.json is not JSON ({exc})") from None
@@ -267,8 +271,9 @@ def refilter_shard(run: SourceRun, shard_index: int, cfg: CurateConfig, dst: Pat
     started = time.perf_counter()
     unit = run.plan.shards[shard_index]
     src_paths = shard_paths(run.out_dir, unit.shard_id)
-    src_stats = json.loads(src_paths["stats"].read_text(encoding="utf-8"))
-    rows = pq.read_table(src_paths["frames"]).to_pylist()
+    folder = OutputFolder(run.out_dir)
+    src_stats = json.loads(folder.read_text(src_paths["stats"].name))
+    rows = folder.read_parquet(src_paths["frames"].name).to_pylist()
     kept = iter_tar_samples(src_paths["tar"])
     rejected = iter_tar_samples(src_paths["rejected"]) if run.cfg.keep_rejected else iter(())
 
@@ -369,8 +374,8 @@ def refilter_output(src: Path | str, dst: Path | str, changes: dict[str, float],
     src_kept = run.index["num_samples"]
     changed = Counter()
     for i, unit in enumerate(plan.shards):
-        before = {r["key"]: r["status"] for r in pq.read_table(shard_paths(src, unit.shard_id)["frames"],
-                                                               columns=["key", "status"]).to_pylist()}
+        before = {r["key"]: r["status"] for r in OutputFolder(src).read_parquet(
+            shard_paths(src, unit.shard_id)["frames"].name, ["key", "status"]).to_pylist()}
         after = {r["key"]: r["status"] for r in pq.read_table(shard_paths(dst, unit.shard_id)["frames"],
                                                               columns=["key", "status"]).to_pylist()}
         for k, s in after.items():

@@ -172,3 +172,16 @@ def test_report_of_a_remote_output(s3, outputs, tmp_path):
     assert runner.invoke(app, ["report", str(local), "-o", str(tmp_path / "local.html")]).exit_code == 0
     remote_page = (tmp_path / "remote.html").read_text()
     assert "thumbnails" in res.output and remote_page.count("<img") == (tmp_path / "local.html").read_text().count("<img") > 0
+
+
+def test_refilter_reads_a_remote_source_run(s3, outputs, tmp_path):
+    """Tightening --min-consistent of the s3:// run gives the same DST as
+    refiltering the local copy of it."""
+    local, url = outputs
+    for src, dst in ((url, tmp_path / "from-s3"), (str(local), tmp_path / "from-local")):
+        res = runner.invoke(app, ["refilter", src, "--out", str(dst), "--min-consistent", "0.9"])
+        assert res.exit_code == 0, res.output
+    tars = sorted(p.name for p in (tmp_path / "from-local").glob("shard-*.tar"))
+    assert tars and all((tmp_path / "from-s3" / n).read_bytes() == (tmp_path / "from-local" / n).read_bytes()
+                        for n in tars)
+    assert summarize(tmp_path / "from-s3") == summarize(tmp_path / "from-local")
