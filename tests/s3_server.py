@@ -13,6 +13,8 @@ import http.client
 import logging
 import os
 import re
+import shutil
+import tempfile
 import threading
 from contextlib import contextmanager
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
@@ -121,6 +123,8 @@ def loopback_s3() -> Iterator[tuple[object, FaultProxy]]:
         "AWS_ACCESS_KEY_ID": "testing", "AWS_SECRET_ACCESS_KEY": "testing", "AWS_DEFAULT_REGION": "us-east-1",
         "AWS_ENDPOINT_URL": f"http://127.0.0.1:{proxy.port}",
         "AWS_MAX_ATTEMPTS": "1",  # botocore's own retries off: the engine's retries are what is tested
+        # Remote sources and backends are cached per machine: here, per server.
+        "SDE_CACHE_DIR": tempfile.mkdtemp(prefix="sde-s3-cache-"),
     }
     saved = {k: os.environ.get(k) for k in env}
     os.environ.update(env)
@@ -138,6 +142,7 @@ def loopback_s3() -> Iterator[tuple[object, FaultProxy]]:
         proxy.stop()
         server.stop()
         s3fs.S3FileSystem.clear_instance_cache()
+        shutil.rmtree(env["SDE_CACHE_DIR"], ignore_errors=True)
         for k, v in saved.items():
             if v is None:
                 os.environ.pop(k, None)

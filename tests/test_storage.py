@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 from pathlib import Path
 
 import pyarrow.parquet as pq
@@ -109,7 +108,7 @@ def test_an_upload_that_keeps_failing_retries_the_shard(s3, clip, reference, tmp
     assert validate_output(copy)["ok"]
 
 
-def test_remote_sources_manifest_and_backend_folder(s3, clip, reference, tmp_path):
+def test_remote_sources_manifest_and_backend_folder(s3, clip, reference, tmp_path, monkeypatch):
     fs, _ = s3
     fs.put_file(str(clip.video), f"{BUCKET}/in/clip.mp4")
     fs.put(str(clip.mono_dir) + "/", f"{BUCKET}/in/mono", recursive=True)
@@ -118,11 +117,8 @@ def test_remote_sources_manifest_and_backend_folder(s3, clip, reference, tmp_pat
     assert [s.path for s in specs] == [f"s3://{BUCKET}/in/clip.mp4", f"s3://{BUCKET}/in/missing.mp4"]
     out = tmp_path / "out"
     cache = tmp_path / "cache"
-    os.environ["SDE_CACHE_DIR"] = str(cache)
-    try:
-        summary = run_curation(specs, _cfg(clip, mono=f"files:s3://{BUCKET}/in/mono", mono_output="inverse"), out)
-    finally:
-        del os.environ["SDE_CACHE_DIR"]
+    monkeypatch.setenv("SDE_CACHE_DIR", str(cache))
+    summary = run_curation(specs, _cfg(clip, mono=f"files:s3://{BUCKET}/in/mono", mono_output="inverse"), out)
     assert summary.exit_code == 1  # the missing one
     rows = [r for p in sorted(out.glob("*.frames.parquet")) for r in pq.read_table(p).to_pylist()]
     missing = [r for r in rows if r["source"].endswith("missing.mp4")]
