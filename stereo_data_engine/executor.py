@@ -29,7 +29,7 @@ from .local_executor import run_local
 from .plan import WorkPlan
 from .run_state import CurationError, ShardBook, clear_output, open_plan, scan_output
 from .sources import SourceSpec
-from .storage import OutputStore, StorageError, is_url
+from .storage import OutputStore, StorageError, is_url, source_cache_limit
 
 _PATHLESS_KINDS = ("sgbm", "none", "heuristic")
 
@@ -109,6 +109,7 @@ def run_curation(
         require_ray()  # before anything is written: the install hint
     store = OutputStore(out_dir)
     try:
+        source_cache_limit()  # SDE_SOURCE_CACHE_GB: a bad value stops the run before anything is written
         store.makedirs()
         if cfg.overwrite:
             clear_output(store)

@@ -169,3 +169,15 @@ def test_a_calibration_file_may_be_a_url(s3, clip, tmp_path, cache_dir):
     assert meta["shards"] and os.path.exists(local / meta["shards"][0]["tar"])
     missing = make_plan(list(resolve_sources([str(clip.video)], calib=f"s3://{BUCKET}/calib/none.json")), cfg)
     assert missing.shards[0].segments[0].error == f"source_unreadable: s3://{BUCKET}/calib/none.json: calibration file not found"
+
+
+def test_a_bad_source_cache_size_stops_the_run_before_it_starts(clip, tmp_path, monkeypatch):
+    monkeypatch.setenv("SDE_SOURCE_CACHE_GB", "lots")
+    out = tmp_path / "never"
+    from typer.testing import CliRunner
+
+    from cli.main import app
+
+    res = CliRunner().invoke(app, ["curate", str(clip.video), "--out", str(out), "--stride", "8"])
+    assert res.exit_code != 0 and "SDE_SOURCE_CACHE_GB='lots': not a number of GB" in res.output
+    assert not out.exists()
