@@ -25,9 +25,9 @@ Candidates are timed at the latency size by default: a block that is faster at a
 small input can be slower at 480x640 (measured: timed at 96x160 on a CPU, the
 search picked blocks that made the default student slower at 480x640).
 
-Run time on a 2-core CPU: ``--config tiny`` about 3 minutes, the default student
-15-20 minutes (most of it timing candidates at 480x640); on a GPU, seconds to
-minutes. The accuracy numbers of such short training are only indicative.
+Run time on a 2-core CPU: ``--config tiny`` about 3 minutes, ``tiny-heavy`` about
+16 minutes (shared machine), the default student 15-20 minutes, ``heavy`` longer
+(most of it timing candidates at 480x640); on a GPU, seconds to minutes. The accuracy numbers of such short training are only indicative.
 """
 
 from __future__ import annotations
