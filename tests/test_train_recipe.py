@@ -78,6 +78,9 @@ def test_the_recipe_writes_every_stage_and_chains_them(recipe_run):
     assert finetune["init"] == stages["prune"]["student"] and finetune["init_loss"] is False
     assert finetune["hidden_teacher"] == stages["search"]["student"] and finetune["train_only"] == ["refiner"]
     assert (run / "export" / "student.onnx").is_file() and stages["export"]["parity_max_abs_diff_px"] < 0.05
+    for stage in ("distill", "finetune"):  # validated on the held-out shard at every checkpoint
+        records = [json.loads(line) for line in (run / stage / "metrics.jsonl").read_text().splitlines()]
+        assert records[-1]["val_pixels"] > 0 and records[-1]["val_epe"] is not None
     assert set(summary["held_out_epe_px"]) == {"distill", "search", "prune", "finetune"}
     assert json.loads((run / "summary.json").read_text())["held_out_epe_px"] == summary["held_out_epe_px"]
 

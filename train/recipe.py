@@ -19,7 +19,9 @@ Each stage writes ``RUN/<stage>/stage.json`` last: a re-run skips stages that ha
 it and resumes the first that does not (distill and fine-tune from their newest
 checkpoint, search from its stored candidates and timings, prune and export from
 scratch: they are short). Held-out data (``val_shards``, else the last tenth of
-``shards``) is never trained on; it gives the search its Δerror and every stage its EPE.
+``shards``) is never trained on; it gives the search its Δerror, every stage its EPE
+and the two trainer stages their validation at every checkpoint (``val_epe`` in
+their ``metrics.jsonl``).
 """
 
 from __future__ import annotations
@@ -218,7 +220,8 @@ def run_recipe(cfg: RecipeConfig, log: Log = _quiet) -> dict:
     def trainer(stage: str, **kw) -> dict:
         dcfg = DistillConfig(shards=shards, out=str(run / stage), crop=cfg.crop, batch_size=cfg.batch_size,
                              lr=cfg.lr, warmup_steps=cfg.warmup_steps, num_workers=cfg.num_workers,
-                             log_every=cfg.log_every, ckpt_every=cfg.ckpt_every, device=device, seed=cfg.seed, **kw)
+                             log_every=cfg.log_every, ckpt_every=cfg.ckpt_every, device=device, seed=cfg.seed,
+                             val_shards="::".join(val_urls), val_every=cfg.ckpt_every, val_samples=16, **kw)
         summary = train(dcfg)
         return {"student": summary["student"], "steps": summary["step"], "metrics": summary["metrics"]}
 
