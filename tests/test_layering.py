@@ -1,4 +1,4 @@
-"""The import structure of the code: no circles, no upward imports, one stated purpose per module.
+"""The import structure of the code: no circles, no upward imports, one stated purpose per module, one map.
 
 The module graph is built from the source with :mod:`ast` (nothing is imported
 or run): every ``import`` and ``from ... import`` in ``stereo_data_engine/``,
@@ -10,23 +10,26 @@ The layers, lowest first (ARCHITECTURE.md draws the same picture). A module may
 import its own layer and the layers below it, never one above:
 
     core        conventions, map files, the student network and its checkpoint format
-    places      configuration, shard writer and reader, storage, sources
+    places      configuration, shard writer and reader, storage, reading outputs, sources
     stages      decode, rectify, backends, mono alignment, normals, masks; synthetic scenes
-    read-back   statistics, validation, the inspection panel
+    read-back   statistics, validation, the inspection panel, the HTML report
     unit        the work plan and one shard's work (pipeline, per-frame events)
-    run         the run's bookkeeping, executors (local, Ray), the index
+    run         the run's bookkeeping, executors (local, Ray), the index, refilter, frame views
     entry       ``sde demo``
     train-base  training data, losses, metrics, benchmark readers
     train       distillation, search, pruning, evaluation, export, benchmarks
     cli         the ``sde`` command line
 
 A new module must be placed in :data:`LAYERS` (the failure says so): where a
-file sits in the data flow is a decision, not an accident.
+file sits in the data flow is a decision, not an accident. And ARCHITECTURE.md,
+the map of the tree, must name it (with its one-line purpose) and name no file
+that does not exist.
 """
 
 from __future__ import annotations
 
 import ast
+import re
 from fnmatch import fnmatchcase
 from pathlib import Path
 
@@ -221,3 +224,45 @@ def test_every_module_states_its_purpose(module):
     assert doc, f"{file.relative_to(ROOT)} has no module docstring"
     first = doc.strip().splitlines()[0]
     assert len(first.split()) >= 4, f"{file.relative_to(ROOT)}: first docstring line {first!r} does not state a purpose"
+
+
+ARCHITECTURE = ROOT / "ARCHITECTURE.md"
+
+
+def _doc_name(module: str) -> str:
+    """How ARCHITECTURE.md names a module: curation files relative to ``stereo_data_engine/``
+    (``pipeline.py``, ``backends/sgbm.py``), the others from the repository root
+    (``train/search/run.py``); a package by its folder (``backends/``)."""
+    rel = MODULES[module].relative_to(ROOT)
+    if rel.parts[0] == "stereo_data_engine":
+        rel = rel.relative_to("stereo_data_engine")
+    if rel.name == "__init__.py":
+        return rel.parent.as_posix() + "/" if rel.parent.parts else ""
+    return rel.as_posix()
+
+
+def test_architecture_md_is_the_map_of_the_tree():
+    """ARCHITECTURE.md names every module (its one-line purpose is there) and only files that exist."""
+    text = ARCHITECTURE.read_text()
+    missing = sorted(
+        name for m in MODULES
+        if (name := _doc_name(m))
+        and not re.search(rf"(?<![\w/]){re.escape(name)}" + ("" if name.endswith("/") else r"(?![\w/])"), text)
+    )
+    assert not missing, f"ARCHITECTURE.md does not name: {missing}"
+    named = set(re.findall(r"(?<![\w/.])((?:[\w]+/)*\w+\.py)\b", text))
+    ghosts = sorted(n for n in named if not (ROOT / n).is_file() and not (ROOT / "stereo_data_engine" / n).is_file())
+    assert not ghosts, f"ARCHITECTURE.md names files that do not exist: {ghosts}"
+
+
+def test_architecture_md_draws_the_layers_of_this_test():
+    """The diagram's curation rows list exactly the modules :data:`LAYERS` puts in each layer."""
+    text = ARCHITECTURE.read_text()
+    for name, patterns in LAYERS:
+        if not all(p == "stereo_data_engine" or p.startswith("stereo_data_engine.") for p in patterns):
+            continue
+        row = re.search(rf"^\s+{re.escape(name)}\s+(.+)$", text, re.M)
+        assert row, f"ARCHITECTURE.md has no '{name}' row in its layer diagram"
+        drawn = {w.rstrip("/") for w in re.split(r"[,\s]+", row.group(1)) if w and w not in ("top", "bottom")}
+        wanted = {p.removeprefix("stereo_data_engine.") for p in patterns if "*" not in p and p != "stereo_data_engine"}
+        assert drawn == wanted, f"layer {name}: ARCHITECTURE.md draws {sorted(drawn)}, LAYERS has {sorted(wanted)}"
