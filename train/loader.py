@@ -1,5 +1,6 @@
-"""Training data: curated WebDataset shards (and plain stereo folders) as seeded,
-resumable streams of cropped, augmented samples.
+"""Training data: curated shards (and plain stereo folders) as seeded, resumable streams of samples.
+
+The samples are cropped and augmented (:mod:`train.augment`) WebDataset samples.
 
 Every sample that leaves a stream is a dict of tensors::
 
