@@ -57,6 +57,20 @@ def load(file, *args, **kwargs):
 
 
 cv2.imread, cv2.imdecode, np.load = imread, imdecode, load
+
+# SDE_TEST_KILL_ON_REPLACE=NAME: the worker kills itself (SIGKILL) just before
+# renaming a file into place as NAME -- a death at an exact point of the
+# shard's write sequence, with no frame in flight and no timing race.
+_replace, _kill_on = os.replace, os.environ.get("SDE_TEST_KILL_ON_REPLACE")
+
+
+def replace(src, dst, *args, **kwargs):
+    if _kill_on and os.path.basename(os.fspath(dst)) == _kill_on:
+        os.kill(os.getpid(), signal.SIGKILL)
+    return _replace(src, dst, *args, **kwargs)
+
+
+os.replace = replace
 '''
 
 

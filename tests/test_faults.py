@@ -123,18 +123,16 @@ def test_worker_killed_mid_shard_is_retried_to_identical_output(clip, reference,
     assert report["ok"], report["problems"]
 
 
-def test_shard_that_always_kills_its_worker_is_recorded_then_retried_alone(clip, reference, tmp_path):
+def test_shard_that_always_kills_its_worker_is_recorded_then_retried_alone(clip, reference, crash_hook, tmp_path,
+                                                                          monkeypatch):
     """Killed while its files are finished (every frame written, none in
-    flight): no frame can be blamed, so the shard fails as a whole."""
+    flight): no frame can be blamed, so the shard fails as a whole. The
+    worker dies for real (SIGKILL) just before its done marker lands, on every
+    attempt (the crash hook's rename trigger: no polling race)."""
     out = tmp_path / "out"
-    killer = Killer(out / "shard-000001.tar", times=2)  # renamed into place: every row written
-    killer.start()
-    try:
-        summary = _curate(clip, out, workers=1, max_retries=1)
-    finally:
-        killer.stop.set()
-        killer.join()
-    assert len(killer.killed) == 2
+    monkeypatch.setenv("SDE_TEST_KILL_ON_REPLACE", "shard-000001.stats.json")
+    summary = _curate(clip, out, workers=1, max_retries=1)
+    monkeypatch.delenv("SDE_TEST_KILL_ON_REPLACE")
     assert summary.failed_shards == (1,) and summary.exit_code == 1
     rows = _rows(out / "shard-000001.frames.parquet")
     assert [r["frame_index"] for r in rows] == [4, 5, 6, 7]  # every planned frame, once
