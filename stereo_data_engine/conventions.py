@@ -120,3 +120,14 @@ def intrinsics_from_fov(width: int, height: int, fov_deg: float) -> np.ndarray:
         [[fx, 0.0, (width - 1) / 2.0], [0.0, fx, (height - 1) / 2.0], [0.0, 0.0, 1.0]],
         dtype=np.float64,
     )
+
+
+def check_float_map(name: str, arr: np.ndarray) -> np.ndarray:
+    """``arr`` itself if it is a float ``(H, W)`` numpy array, else a clear ``TypeError``/``ValueError`` naming it."""
+    if not isinstance(arr, np.ndarray):
+        raise TypeError(f"{name} must be a numpy array, got {type(arr).__name__}")
+    if arr.ndim != 2:
+        raise ValueError(f"{name} must be (H, W), got shape {arr.shape}")
+    if not np.issubdtype(arr.dtype, np.floating):
+        raise TypeError(f"{name} must be a float (H, W) array, got dtype {arr.dtype}")
+    return arr

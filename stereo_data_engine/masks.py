@@ -2,9 +2,10 @@
 
 One frame goes through, in order:
 
-1. :func:`detect_sky_heuristic` (or a sky model) -> :class:`SkyOutput`
-   (``sky``, and ``undecided`` pixels the pipeline leaves unlabelled: it sets
-   the teacher disparity to ``NaN`` there before the masks);
+1. :func:`stereo_data_engine.sky.detect_sky_heuristic` (or a sky model) ->
+   :class:`~stereo_data_engine.sky.SkyOutput` (``sky``, and ``undecided``
+   pixels the pipeline leaves unlabelled: it sets the teacher disparity to
+   ``NaN`` there before the masks);
 2. :func:`compute_masks` -> :class:`FrameMasks` (teacher-valid,
    left-right consistent, sky, normal-consistent, mono-known, sky-undecided);
 3. :func:`frame_fractions` -> :class:`FrameFractions`;
@@ -26,12 +27,9 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from .conventions import RIGS, MaskFlag
+from .conventions import RIGS, MaskFlag, check_float_map
 
 __all__ = [
-    "SkyOutput",
-    "detect_sky_heuristic",
-    "robust_min_disparity",
     "sky_disparity",
     "FrameMasks",
     "compute_masks",
@@ -75,251 +73,6 @@ def _check_mask(name: str, mask: np.ndarray, shape: tuple[int, int]) -> np.ndarr
     if mask.shape != shape:
         raise ValueError(f"{name} must have shape {shape} (the disparity's), got {mask.shape}")
     return mask
-
-
-def _check_float_map(name: str, arr: np.ndarray) -> np.ndarray:
-    if not isinstance(arr, np.ndarray):
-        raise TypeError(f"{name} must be a numpy array, got {type(arr).__name__}")
-    if arr.ndim != 2:
-        raise ValueError(f"{name} must be (H, W), got shape {arr.shape}")
-    if not np.issubdtype(arr.dtype, np.floating):
-        raise TypeError(f"{name} must be a float (H, W) array, got dtype {arr.dtype}")
-    return arr
-
-
-# ---------------------------------------------------------------- sky
-
-
-@dataclass(frozen=True, eq=False)  # arrays: compare fields explicitly
-class SkyOutput:
-    """What a sky backend returns.
-
-    Attributes:
-        sky: ``bool (H, W)``, True for sky (positive evidence).
-        undecided: ``bool (H, W)`` or ``None``: smooth, top-connected,
-            far-or-unmatched pixels the detector cannot tell apart from sky
-            (a grey ceiling, a white wall, overcast sky). They are left
-            unlabelled (``MaskFlag.SKY_UNDECIDED``), never supervised.
-            Model backends have no undecided region (``None``).
-    """
-
-    sky: np.ndarray
-    undecided: np.ndarray | None = None
-
-    @staticmethod
-    def of(out: "SkyOutput | np.ndarray") -> "SkyOutput":
-        """A backend's return value (a bool mask or a :class:`SkyOutput`) as a :class:`SkyOutput`."""
-        return out if isinstance(out, SkyOutput) else SkyOutput(out, None)
-
-
-def _hsv_of_mean(rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """float32 (..., 3) RGB 0-255 -> hue (degrees, [0, 360)), saturation
-    ([0, 1], ``(max - min) / max``) and value (0-255)."""
-    r, g, b = rgb[..., 0], rgb[..., 1], rgb[..., 2]
-    # Pairwise, not rgb.max(axis=-1): numpy reduces a length-3 last axis
-    # element by element (4 ms of the sky heuristic's 9 at 540x960).
-    v = np.maximum(np.maximum(r, g), b)
-    c = v - np.minimum(np.minimum(r, g), b)
-    safe = np.where(c > 0, c, np.float32(1.0))
-    hue = np.where(v == r, ((g - b) / safe) % 6.0, np.where(v == g, (b - r) / safe + 2.0, (r - g) / safe + 4.0))
-    hue = np.where(c > 0, hue * np.float32(60.0), np.float32(0.0))
-    sat = np.where(v > 0, c / np.maximum(v, np.float32(1e-6)), np.float32(0.0))
-    return hue.astype(np.float32), sat.astype(np.float32), v.astype(np.float32)
-
-
-def robust_min_disparity(disparity: np.ndarray, percentile: float = 1.0, step: int = 2) -> float | None:
-    """The frame's robust minimum disparity: the ``percentile``-th percentile
-    of its finite values, on every ``step``-th row and column (``None`` when
-    there are none). Used as the "far" reference of
-    :func:`detect_sky_heuristic` when the pair's infinity disparity is unknown
-    (converged footage, or shifted by an unknown amount)."""
-    sample = disparity[::step, ::step]
-    finite = sample[np.isfinite(sample)]
-    return float(np.percentile(finite, percentile)) if finite.size else None
-
-
-def detect_sky_heuristic(
-    image_rgb: np.ndarray,
-    disparity: np.ndarray,
-    *,
-    infinity_disparity: float | None = None,
-    texture_threshold: float = 3.0,
-    max_sky_disparity: float = 1.0,
-    min_area_fraction: float = 0.01,
-    min_saturation: float = 0.1,
-    seed_saturation: float = 0.2,
-    hue_range_deg: tuple[float, float] = (180.0, 260.0),
-    cell_px: int = 4,
-    max_working_width: int = 1024,
-) -> SkyOutput:
-    """Classical sky detector: calls sky only on positive evidence.
-
-    Stereo that finds no match is *not* evidence of sky: a flat ceiling, a
-    white wall and overcast sky are all smooth, far-or-unmatched and touch
-    the top border. So the detector first finds those *candidate* regions,
-    then calls sky only the part that also looks like clear sky, and returns
-    the rest as ``undecided`` (left unlabelled by the pipeline).
-
-    Candidates: cells (``cell_px`` squares) that are
-
-    - *low texture*: the mean L1 Sobel gradient ``|g_x| + |g_y|`` of the grey
-      image (central-difference scale, grey levels 0-255 per pixel) over the
-      cell and its 8 neighbours (about 12x12 px) is below
-      ``texture_threshold`` (3.0 accepts sensor noise up to sigma ~4 levels;
-      foliage, ground and buildings are well above);
-    - *far or unmatched* for at least half of their pixels: no teacher
-      disparity (``NaN``) or one within ``max_sky_disparity`` px of the
-      reference: ``infinity_disparity`` when the caller knows the pair's
-      infinity, else the frame's robust minimum
-      (:func:`robust_min_disparity`, 1st percentile), which is right for any
-      convergence or shift but also calls the farthest matched surface "far";
-    - in an 8-connected component that touches the top image row and covers
-      at least ``min_area_fraction`` of the image.
-
-    Sky: candidate cells whose mean colour is clear-sky blue -- hue in
-    ``hue_range_deg`` (cyan to blue-violet), saturation ``(max - min) / max``
-    at least ``min_saturation`` (the cell mean removes camera noise, so a
-    neutral grey scores ~0; pale horizon blue ~0.14, deep blue 0.5+) -- and
-    at least as bright as the median of the frame's non-candidate cells (sky
-    is the light source; a blue-painted wall in shade is not sky), in
-    8-connected groups that hold at least one cell of ``seed_saturation``
-    (hysteresis: a pale horizon joins the saturated sky above it, while a
-    blue-grey ceiling under daylight white balance, ~0.15 everywhere, has
-    no seed); and of those cells only the pixels whose own colour is blue,
-    at half ``min_saturation`` (a cell straddling a low-contrast edge mixes
-    two colours).
-    Undecided: the rest of the candidate regions. Both are upsampled
-    (nearest) and intersected with the per-pixel far rule; near a skyline the
-    texture average is high, so the masks stop a few pixels short of it.
-
-    What it can tell apart: clear blue sky from grey, white or blue-grey
-    smooth surfaces (ceilings, walls, also under daylight white balance;
-    overcast or white sky), from smooth regions that do not touch the top,
-    from textured tops (trees, buildings), and from smooth near surfaces the
-    teacher matched. What it cannot: overcast or hazy sky from a grey
-    ceiling (both undecided: unlabelled, not supervised); a bright,
-    saturated-blue, smooth, top-touching surface (a blue-painted ceiling or
-    wall, far or unmatched) from sky (called sky); sky the teacher smeared
-    foreground disparity into (missed). For real footage use a segmentation
-    model: ``--sky hf:PATH`` (e.g. SegFormer/Mask2Former trained on ADE20K).
-
-    Args:
-        image_rgb: ``uint8 (H, W, 3)`` RGB left image.
-        disparity: ``float (H, W)`` teacher disparity of the stored pair,
-            ``NaN`` unknown.
-        infinity_disparity: px, the stored pair's disparity at infinity when
-            known (``sky_disparity_px``), else ``None`` (robust minimum).
-        texture_threshold: grey levels per pixel (of the working image).
-        max_sky_disparity: px, in the disparity's own units.
-        min_area_fraction: in ``[0, 1]``, of the whole image.
-        min_saturation: in ``[0, 1]``, to join sky.
-        seed_saturation: in ``[min_saturation, 1]``, to seed it.
-        hue_range_deg: ``(low, high)`` degrees, ``0 <= low < high <= 360``.
-        cell_px: cell size of the texture and colour averages and the
-            component analysis.
-        max_working_width: wider images are first reduced (area) by the
-            smallest integer factor that brings them to this width or less,
-            which bounds the cost on 4K frames.
-
-    Returns:
-        :class:`SkyOutput` with ``sky`` and ``undecided``, disjoint
-        ``bool (H, W)``.
-    """
-    if not isinstance(image_rgb, np.ndarray) or image_rgb.dtype != np.uint8 or image_rgb.ndim != 3 or image_rgb.shape[2] != 3:
-        raise ValueError(
-            f"image_rgb must be uint8 (H, W, 3), got "
-            f"{getattr(image_rgb, 'dtype', type(image_rgb).__name__)} {getattr(image_rgb, 'shape', '')}"
-        )
-    disparity = _check_float_map("disparity", disparity)
-    h, w = image_rgb.shape[:2]
-    if disparity.shape != (h, w):
-        raise ValueError(f"disparity must have the image's shape {(h, w)}, got {disparity.shape}")
-    if not texture_threshold > 0:
-        raise ValueError(f"texture_threshold must be > 0, got {texture_threshold}")
-    if not np.isfinite(max_sky_disparity):
-        raise ValueError(f"max_sky_disparity must be finite, got {max_sky_disparity}")
-    if infinity_disparity is not None and not np.isfinite(infinity_disparity):
-        raise ValueError(f"infinity_disparity must be finite or None, got {infinity_disparity}")
-    if not 0.0 <= min_area_fraction <= 1.0:
-        raise ValueError(f"min_area_fraction must be in [0, 1], got {min_area_fraction}")
-    if not 0.0 <= min_saturation <= seed_saturation <= 1.0:
-        raise ValueError(
-            f"min_saturation and seed_saturation must satisfy 0 <= min <= seed <= 1, got {min_saturation}, {seed_saturation}"
-        )
-    lo_hue, hi_hue = hue_range_deg
-    if not 0.0 <= lo_hue < hi_hue <= 360.0:
-        raise ValueError(f"hue_range_deg must be (low, high) with 0 <= low < high <= 360, got {hue_range_deg}")
-    if cell_px < 1 or max_working_width < 16:
-        raise ValueError(f"cell_px must be >= 1 and max_working_width >= 16, got {cell_px}, {max_working_width}")
-    if h < 3 or w < 3:
-        raise ValueError(f"image must be at least 3x3, got {(h, w)}")
-
-    work = np.ascontiguousarray(image_rgb)
-    if w > max_working_width:
-        k = -(-w // max_working_width)  # an integer factor: OpenCV's fast INTER_AREA path
-        work = cv2.resize(work, (max(3, w // k), max(3, h // k)), interpolation=cv2.INTER_AREA)
-    gray = cv2.cvtColor(work, cv2.COLOR_RGB2GRAY)
-    work_h, work_w = gray.shape
-    # L1 gradient |gx| + |gy| (central-difference scale, grey levels per
-    # pixel), stored as uint8 in quarter levels: int16 Sobel and saturating
-    # uint8 arithmetic are ~4x faster than float magnitudes, and values
-    # saturate only above 63 levels/px, far beyond any threshold.
-    gx = cv2.Sobel(gray, cv2.CV_16S, 1, 0, ksize=3, borderType=cv2.BORDER_REPLICATE)
-    gy = cv2.Sobel(gray, cv2.CV_16S, 0, 1, ksize=3, borderType=cv2.BORDER_REPLICATE)
-    quarter_levels = cv2.add(cv2.convertScaleAbs(gx, alpha=0.5), cv2.convertScaleAbs(gy, alpha=0.5))
-
-    grid = (max(1, -(-work_w // cell_px)), max(1, -(-work_h // cell_px)))  # (cols, rows) for cv2
-    texture = cv2.resize(quarter_levels, grid, interpolation=cv2.INTER_AREA).astype(np.float32)
-    texture = cv2.blur(texture, (3, 3), borderType=cv2.BORDER_REPLICATE)
-    texture *= np.float32(0.25)
-
-    reference = infinity_disparity if infinity_disparity is not None else robust_min_disparity(disparity)
-    # ~(d >= limit) is True for NaN and for far disparities alike.
-    limit = np.float32((reference if reference is not None else 0.0) + max_sky_disparity)
-    far = ~(disparity >= limit)
-    far_share = cv2.resize(far.view(np.uint8) * np.uint8(255), grid, interpolation=cv2.INTER_AREA)
-
-    min_cells = min_area_fraction * grid[0] * grid[1]
-    candidate = ((texture < texture_threshold) & (far_share >= 128)).astype(np.uint8)
-    count, labels, stats, _ = cv2.connectedComponentsWithStats(candidate, connectivity=8)
-    touching = np.unique(labels[0])
-    touching = touching[touching != 0]  # label 0 is the background
-    keep = np.zeros(count, dtype=bool)
-    keep[touching[stats[touching, cv2.CC_STAT_AREA] >= min_cells]] = True
-    region = keep[labels]
-
-    # Positive evidence: the cell's mean colour (noise averaged away) is blue
-    # and as bright as the rest of the frame.
-    mean_rgb = cv2.resize(work, grid, interpolation=cv2.INTER_AREA).astype(np.float32)
-    hue, sat, val = _hsv_of_mean(mean_rgb)
-    rest = val[~region]
-    bright_enough = val >= (np.float32(np.median(rest)) if rest.size else np.float32(0.0))
-    blue = region & (hue >= lo_hue) & (hue <= hi_hue) & (sat >= np.float32(min_saturation)) & bright_enough
-    count, groups = cv2.connectedComponents(blue.view(np.uint8), connectivity=8)
-    seeded = np.zeros(count, dtype=bool)
-    seeded[np.unique(groups[blue & (sat >= np.float32(seed_saturation))])] = True
-    seeded[0] = False  # label 0 is the background
-    sky_cells = seeded[groups]
-    undecided_cells = region & ~sky_cells
-
-    def to_work(cells: np.ndarray) -> np.ndarray:
-        return cv2.resize(cells.view(np.uint8), (work_w, work_h), interpolation=cv2.INTER_NEAREST).view(bool)
-
-    # Cells straddling a low-contrast edge (sky over a beige wall) mix both
-    # colours: keep only pixels that are themselves sky-coloured (half the
-    # cell saturation: camera noise moves a pixel's saturation by ~0.03).
-    # (OpenCV's uint8 HSV: ~10x faster than float; hue in 1/256 turns, saturation in 1/255.)
-    px_hsv = cv2.cvtColor(work, cv2.COLOR_RGB2HSV_FULL)
-    px_hue = px_hsv[..., 0]
-    blue_px = (px_hue >= np.uint8(np.ceil(lo_hue * 256 / 360))) & (px_hue <= np.uint8(min(255, np.floor(hi_hue * 256 / 360))))
-    blue_px &= px_hsv[..., 1] >= np.uint8(np.ceil(0.5 * min_saturation * 255))
-    # Both masks in one uint8 code (bit 0 sky, bit 1 candidate region), resized to full size once.
-    code = (to_work(sky_cells) & blue_px).view(np.uint8) | (to_work(region).view(np.uint8) << np.uint8(1))
-    if (work_h, work_w) != (h, w):
-        code = cv2.resize(code, (w, h), interpolation=cv2.INTER_NEAREST)
-    sky = (code & np.uint8(1)).view(bool) & far
-    undecided = (code >> np.uint8(1)).view(bool) & far & ~sky
-    return SkyOutput(sky, undecided)
 
 
 # ---------------------------------------------------------------- masks
@@ -442,7 +195,7 @@ def compute_masks(
     Returns:
         :class:`FrameMasks`.
     """
-    disparity = _check_float_map("disparity", disparity)
+    disparity = check_float_map("disparity", disparity)
     shape = disparity.shape
     if not 0.0 < threshold_deg < 180.0:
         raise ValueError(f"threshold_deg must be in (0, 180), got {threshold_deg}")
@@ -463,7 +216,7 @@ def compute_masks(
         consistent = np.zeros(shape, bool)
         known = np.zeros(shape, bool)
     else:
-        angle = _check_float_map("normal_angle_deg", normal_angle_deg)
+        angle = check_float_map("normal_angle_deg", normal_angle_deg)
         if angle.shape != shape:
             raise ValueError(f"normal_angle_deg must have shape {shape}, got {angle.shape}")
         if mono_known is None:
@@ -473,11 +226,11 @@ def compute_masks(
         skipped = False
         deviation = residual = None
         if plane_deviation_px is not None:
-            deviation = _check_float_map("plane_deviation_px", plane_deviation_px)
+            deviation = check_float_map("plane_deviation_px", plane_deviation_px)
             if deviation.shape != shape:
                 raise ValueError(f"plane_deviation_px must have shape {shape}, got {deviation.shape}")
         if plane_residual_px is not None:
-            residual = _check_float_map("plane_residual_px", plane_residual_px)
+            residual = check_float_map("plane_residual_px", plane_residual_px)
             if residual.shape != shape:
                 raise ValueError(f"plane_residual_px must have shape {shape}, got {residual.shape}")
         agree = normal_agreement(angle, deviation, residual, threshold_deg=threshold_deg,
@@ -539,7 +292,7 @@ PLANE_MEMBERS = {"angle.png": 10.0, "planedev.png": 100.0, "planeres.png": 100.0
 
 
 def _quantise(x: np.ndarray, steps_per_unit: float) -> np.ndarray:
-    x = _check_float_map("plane map", x)
+    x = check_float_map("plane map", x)
     code = np.multiply(x, steps_per_unit, dtype=np.float64)  # in place from here: same codes, a third of the time
     np.rint(code, out=code)
     np.clip(code, 0, PLANE_CODE_MAX, out=code)
@@ -587,7 +340,7 @@ class PlaneCodes:
         if not (isinstance(cell_px, int) and cell_px >= 1):
             raise ValueError(f"cell_px must be an integer >= 1, got {cell_px!r}")
         scales = list(PLANE_MEMBERS.values())
-        maps = [_check_float_map(n, m) for n, m in zip(PLANE_MEMBERS, (angle_deg, deviation_px, residual_px))]
+        maps = [check_float_map(n, m) for n, m in zip(PLANE_MEMBERS, (angle_deg, deviation_px, residual_px))]
         if len({m.shape for m in maps}) != 1:
             raise ValueError(f"plane maps differ in shape: {[m.shape for m in maps]}")
         codes = [_quantise(m[::cell_px, ::cell_px], k) for m, k in zip(maps, scales)]
@@ -937,7 +690,7 @@ def label_disparity(disparity: np.ndarray, masks: FrameMasks, *, sky_disparity_p
     Returns:
         ``float32 (H, W)``.
     """
-    disparity = _check_float_map("disparity", disparity)
+    disparity = check_float_map("disparity", disparity)
     if not isinstance(masks, FrameMasks):
         raise TypeError(f"masks must be FrameMasks, got {type(masks).__name__}")
     if disparity.shape != masks.shape:

@@ -39,7 +39,6 @@ from .masks import (
     FrameMasks,
     KeepThresholds,
     PlaneCodes,
-    SkyOutput,
     compute_masks,
     decide_keep,
     encode_mask_flags,
@@ -48,6 +47,7 @@ from .masks import (
     reason_token,
     sky_disparity,
 )
+from .sky import SkyOutput
 from .plan import ShardUnit, WorkPlan
 from .rectify import (
     CalibrationError,
@@ -122,7 +122,7 @@ class PendingFrame:
     teacher: TeacherOutput | None = None
     disparity: np.ndarray | None = None  # float32 (H, W), NaN unknown
     sky: np.ndarray | None = None
-    sky_undecided: np.ndarray | None = None  # bool (H, W): left unlabelled (see masks.SkyOutput)
+    sky_undecided: np.ndarray | None = None  # bool (H, W): left unlabelled (see sky.SkyOutput)
     sky_disparity_px: float | None = None  # infinity in the stored pair; None = unknown (sky unsupervised)
     mono: MonoOutput | None = None
 

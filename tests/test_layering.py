@@ -50,7 +50,7 @@ LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
     )),
     ("stages", (
         "stereo_data_engine.frames", "stereo_data_engine.rectify", "stereo_data_engine.align",
-        "stereo_data_engine.normals", "stereo_data_engine.masks",
+        "stereo_data_engine.normals", "stereo_data_engine.sky", "stereo_data_engine.masks",
         "stereo_data_engine.backends", "stereo_data_engine.backends.*",
         "stereo_data_engine.synthetic", "stereo_data_engine.synthetic.*",
     )),

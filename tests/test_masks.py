@@ -18,14 +18,13 @@ from stereo_data_engine.masks import (
     compute_masks,
     decide_keep,
     decode_mask_flags,
-    detect_sky_heuristic,
     encode_mask_flags,
     frame_fractions,
     label_disparity,
     reason_token,
     sky_disparity,
-    SkyOutput,
 )
+from stereo_data_engine.sky import SkyOutput, detect_sky_heuristic
 from scenes_sky import default_teacher_disparity, iou, outdoor_scene, room_with_ceiling
 from scenes_texture import textured_room
 

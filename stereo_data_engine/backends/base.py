@@ -15,7 +15,7 @@ from typing import Literal, Protocol
 
 import numpy as np
 
-from ..masks import SkyOutput  # noqa: F401 - the sky backends' return type, defined with the heuristic
+from ..sky import SkyOutput  # noqa: F401 - the sky backends' return type, defined with the heuristic
 
 
 class BackendError(RuntimeError):

@@ -1,9 +1,9 @@
 """``--sky heuristic``: the embedded classical sky detector as a backend.
 
 The detection rule itself is the pure function
-:func:`stereo_data_engine.masks.detect_sky_heuristic`; this wrapper only
+:func:`stereo_data_engine.sky.detect_sky_heuristic`; this wrapper only
 gives it the backend interface and an identity for the metadata. It returns
-a :class:`~stereo_data_engine.masks.SkyOutput`: sky where there is positive
+a :class:`~stereo_data_engine.sky.SkyOutput`: sky where there is positive
 evidence (clear-sky colour), and *undecided* smooth, top-connected,
 far-or-unmatched regions (a grey ceiling, a white wall, overcast sky) that
 the pipeline leaves unlabelled. "Far" is judged against the stored pair's
@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..masks import SkyOutput, detect_sky_heuristic
+from ..sky import SkyOutput, detect_sky_heuristic
 from .base import BackendIdentity, FrameRef
 
 
