@@ -270,11 +270,17 @@ class DistillConfig:
 
     @staticmethod
     def from_dict(data: typing.Mapping) -> "DistillConfig":
-        known = {f.name for f in dataclasses.fields(DistillConfig)}
-        unknown = sorted(set(data) - known)
-        if unknown:
-            raise ValueError(f"unknown DistillConfig key(s) {unknown}")
-        return DistillConfig(**data)
+        return config_from_dict(DistillConfig, data)
+
+
+def config_from_dict(cls, data: typing.Mapping):
+    """``cls(**data)`` for a config dataclass, refusing keys it does not have
+    (a typo in a saved config must not be silently dropped)."""
+    known = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - known)
+    if unknown:
+        raise ValueError(f"unknown {cls.__name__} key(s) {unknown}")
+    return cls(**data)
 
 
 # --- model ------------------------------------------------------------------------------

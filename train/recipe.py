@@ -38,7 +38,7 @@ import torch
 
 from stereo_data_engine.student.checkpoint import load_student
 
-from .distill import DistillConfig, train
+from .distill import DistillConfig, config_from_dict, train
 from .distributed import resolve_device
 from .loader import AugmentConfig, CuratedShards, expand_shards, make_loader
 
@@ -149,11 +149,7 @@ class RecipeConfig:
 
     @staticmethod
     def from_dict(data: typing.Mapping) -> "RecipeConfig":
-        known = {f.name for f in dataclasses.fields(RecipeConfig)}
-        unknown = sorted(set(data) - known)
-        if unknown:
-            raise ValueError(f"unknown RecipeConfig key(s) {unknown}")
-        return RecipeConfig(**data)
+        return config_from_dict(RecipeConfig, data)
 
 
 def split_shards(shards: str, val_shards: str | None) -> tuple[list[str], list[str]]:
