@@ -137,16 +137,22 @@ def compute_masks(
     tolerance_px: float = 0.0,
     plane_residual_px: np.ndarray | None = None,
     max_residual_px: float = float("inf"),
+    planes: "PlaneCodes | None" = None,
 ) -> FrameMasks:
     """Build the masks of a frame.
 
-    Typical use (what the pipeline does)::
+    Typical use (what the pipeline does: the check decided from the stored,
+    quantised per-cell maps, so ``sde refilter`` re-decides exactly)::
 
-        planes = compare_local_planes(disparity, aligned_mono, K, window_px=28, exclude=sky)
-        masks = compute_masks(disparity, teacher.lr_consistent, sky, planes.angle_deg,
+        cmp = compare_local_planes(disparity, aligned_mono, K, window_px=28, exclude=sky)
+        codes = PlaneCodes.from_cells(cmp.angle_cells, cmp.deviation_cells, cmp.residual_cells,
+                                      cell_px=cmp.cell_px, shape=cmp.shape)
+        masks = compute_masks(disparity, teacher.lr_consistent, sky, None, planes=codes,
                               threshold_deg=30.0, mono_known=np.isfinite(aligned_mono),
-                              plane_deviation_px=planes.deviation_px, tolerance_px=0.5,
-                              plane_residual_px=planes.residual_px, max_residual_px=1.0)
+                              tolerance_px=0.5, max_residual_px=1.0)
+
+    or, with per-pixel maps, ``compute_masks(disparity, lr, sky, cmp.angle_deg,
+    plane_deviation_px=cmp.deviation_px, plane_residual_px=cmp.residual_px, ...)``.
 
     Args:
         disparity: ``float (H, W)`` teacher disparity, ``NaN`` unknown.
@@ -187,7 +193,11 @@ def compute_masks(
             a pixel is consistent only where it is below ``max_residual_px``
             (``NaN`` fails): the labels of its cell must sit on their local
             plane as the mono's do, whatever the normals say.
-        max_residual_px: ``> 0``, used with ``plane_residual_px`` only.
+        max_residual_px: ``> 0``, used with ``plane_residual_px`` or ``planes``.
+        planes: the check's quantised per-cell maps (:class:`PlaneCodes`)
+            instead of ``normal_angle_deg`` and the plane maps (pass one or
+            the other); ``mono_known`` is then required. Same masks as the
+            per-pixel maps of :meth:`PlaneCodes.maps`.
 
     Consistent pixels are always teacher-valid, not sky and not undecided;
     a pixel where either normal (or plane) is unknown is not consistent.
@@ -209,7 +219,21 @@ def compute_masks(
     else:
         lr, lr_checked = _check_mask("lr_consistent", lr_consistent, shape) & teacher_valid, True
 
-    if normal_angle_deg is None:
+    if planes is not None:
+        if normal_angle_deg is not None or plane_deviation_px is not None or plane_residual_px is not None:
+            raise ValueError("pass planes or the per-pixel maps (normal_angle_deg, plane_*_px), not both")
+        if not isinstance(planes, PlaneCodes):
+            raise TypeError(f"planes must be PlaneCodes, got {type(planes).__name__}")
+        if planes.shape != shape:
+            raise ValueError(f"planes are of a {planes.shape} frame, disparity is {shape}")
+        if mono_known is None:
+            raise ValueError("planes need mono_known (where the aligned mono is known)")
+        known = _check_mask("mono_known", mono_known, shape).copy()
+        skipped = False
+        agree = planes.agreement(threshold_deg=threshold_deg, tolerance_px=tolerance_px,
+                                 max_residual_px=max_residual_px)
+        consistent = agree & ~sky & teacher_valid
+    elif normal_angle_deg is None:
         if mono_known is not None or plane_deviation_px is not None or plane_residual_px is not None:
             raise ValueError("mono_known or plane maps given without normal_angle_deg; pass both or neither")
         skipped = True
@@ -346,6 +370,23 @@ class PlaneCodes:
         codes = [_quantise(m[::cell_px, ::cell_px], k) for m, k in zip(maps, scales)]
         return cls(*codes, cell_px=cell_px, shape=maps[0].shape)
 
+    @classmethod
+    def from_cells(cls, angle_deg: np.ndarray, deviation_px: np.ndarray, residual_px: np.ndarray, *,
+                   cell_px: int, shape: tuple[int, int]) -> "PlaneCodes":
+        """Per-cell float maps (``float (ceil(H / c), ceil(W / c))``, ``NaN``
+        unknown: :class:`~stereo_data_engine.normals.PlaneComparison`'s
+        ``*_cells``) of a frame of ``shape`` (H, W) -> codes; the same codes
+        as :meth:`quantise` of their per-pixel maps, without building those."""
+        if not (isinstance(cell_px, int) and cell_px >= 1):
+            raise ValueError(f"cell_px must be an integer >= 1, got {cell_px!r}")
+        expected = cls.grid_shape(shape, cell_px)
+        maps = [check_float_map(n, m) for n, m in zip(PLANE_MEMBERS, (angle_deg, deviation_px, residual_px))]
+        if any(m.shape != expected for m in maps):
+            raise ValueError(f"per-cell plane maps of a {tuple(shape)} frame must be {expected}, "
+                             f"got {[m.shape for m in maps]}")
+        codes = [_quantise(m, k) for m, k in zip(maps, PLANE_MEMBERS.values())]
+        return cls(*codes, cell_px=cell_px, shape=(int(shape[0]), int(shape[1])))
+
     def maps(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``float32 (H, W)`` angle (deg), deviation (px), residual (px); ``NaN`` unknown."""
         h, w, c = *self.shape, self.cell_px
@@ -355,6 +396,21 @@ class PlaneCodes:
             cells = _dequantise(code, k)
             out.append(np.ascontiguousarray(np.repeat(np.repeat(cells, c, axis=0), c, axis=1)[:h, :w]))
         return tuple(out)
+
+    def agreement(self, *, threshold_deg: float, tolerance_px: float, max_residual_px: float) -> np.ndarray:
+        """``bool (H, W)``: :func:`normal_agreement` of :meth:`maps` under
+        these thresholds, decided per cell and then spread to the cell's
+        pixels (the same result, without three full-resolution maps)."""
+        cells = [_dequantise(code, k) for code, k in zip((self.angle, self.deviation, self.residual),
+                                                          PLANE_MEMBERS.values())]
+        agree = normal_agreement(*cells, threshold_deg=threshold_deg, tolerance_px=tolerance_px,
+                                 max_residual_px=max_residual_px)
+        h, w, c = *self.shape, self.cell_px
+        if c == 1:
+            return np.ascontiguousarray(agree[:h, :w])
+        full = cv2.resize(agree.view(np.uint8), (agree.shape[1] * c, agree.shape[0] * c),
+                          interpolation=cv2.INTER_NEAREST)  # integer factor: each cell's value repeated exactly
+        return np.ascontiguousarray(full[:h, :w]).view(bool)
 
     def members(self) -> dict[str, np.ndarray]:
         """Member name -> ``uint16`` per-cell code (what the sample stores as 16-bit PNGs)."""
@@ -412,9 +468,8 @@ def masks_from_stored(
     else:
         if planes.shape != shape:
             raise ValueError(f"plane maps of a {planes.shape} frame and mask {shape} differ in shape")
-        angle, deviation, residual = planes.maps()
-        consistent = normal_agreement(angle, deviation, residual, threshold_deg=threshold_deg,
-                                      tolerance_px=tolerance_px, max_residual_px=max_residual_px) & ~sky & valid
+        consistent = planes.agreement(threshold_deg=threshold_deg, tolerance_px=tolerance_px,
+                                      max_residual_px=max_residual_px) & ~sky & valid
         skipped = False
     return FrameMasks(
         teacher_valid=valid,

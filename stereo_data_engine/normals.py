@@ -378,31 +378,65 @@ def plane_grid(window_px: int) -> tuple[int, int]:
 
 @dataclass(frozen=True, eq=False)  # arrays: compare fields explicitly
 class PlaneComparison:
-    """Teacher and mono local planes compared, per pixel (full resolution).
+    """Teacher and mono local planes compared, one value per cell.
+
+    Every quantity is constant over a ``cell_px`` x ``cell_px`` cell of the
+    fit (pixel ``(y, x)`` takes cell ``(y // cell_px, x // cell_px)``), so the
+    comparison is kept per cell; the ``*_deg``/``*_px`` properties give the
+    per-pixel (full-resolution) maps on demand. Curation quantises the cells
+    directly (:meth:`stereo_data_engine.masks.PlaneCodes.from_cells`): the
+    full-resolution maps are never built on its path.
 
     Attributes:
-        angle_deg: ``float32 (H, W)`` angle between the two planes' normals,
-            ``NaN`` where the plane of the pixel's cell is unknown.
-        deviation_px: ``float32 (H, W)`` how far apart the two planes tilt
-            over the window: ``R * |grad d_teacher - grad d_mono|`` with ``R``
-            half the effective window, in disparity px; ``NaN`` where unknown.
-        residual_px: ``float32 (H, W)`` how differently the two maps depart
-            from their planes in the pixel's cell: ``|r_teacher - r_mono|``
+        angle_cells: ``float32 (Hc, Wc)``, ``Hc = ceil(H / cell_px)``: angle
+            between the two planes' normals in degrees, ``NaN`` where the
+            cell's plane is unknown.
+        deviation_cells: ``float32 (Hc, Wc)`` how far apart the two planes
+            tilt over the window: ``R * |grad d_teacher - grad d_mono|`` with
+            ``R`` half the effective window, in disparity px; ``NaN`` unknown.
+        residual_cells: ``float32 (Hc, Wc)`` how differently the two maps
+            depart from their planes in the cell: ``|r_teacher - r_mono|``
             with ``r`` the cell's mean minus its window's plane, in disparity
             px; ``NaN`` where unknown. A labelled blob, strip or caption whose
             disparity is off by a few px from the surface around it moves
             ``r_teacher`` but not ``r_mono``, even when its normal looks right
             (a constant offset on a fronto-parallel surface).
-        known: ``bool (H, W)``, both planes known (same support for both).
+        known_cells: ``bool (Hc, Wc)``, both planes known (same support).
+        shape: ``(H, W)`` of the maps compared.
         cell_px, window_px: the fit's grid (see :func:`plane_grid`).
     """
 
-    angle_deg: np.ndarray
-    deviation_px: np.ndarray
-    residual_px: np.ndarray
-    known: np.ndarray
+    angle_cells: np.ndarray
+    deviation_cells: np.ndarray
+    residual_cells: np.ndarray
+    known_cells: np.ndarray
+    shape: tuple[int, int]
     cell_px: int
     window_px: int
+
+    def _full(self, cells: np.ndarray) -> np.ndarray:
+        h, w, c = *self.shape, self.cell_px
+        return np.ascontiguousarray(np.repeat(np.repeat(cells, c, axis=0), c, axis=1)[:h, :w])
+
+    @property
+    def angle_deg(self) -> np.ndarray:
+        """``float32 (H, W)``: :attr:`angle_cells` per pixel."""
+        return self._full(self.angle_cells)
+
+    @property
+    def deviation_px(self) -> np.ndarray:
+        """``float32 (H, W)``: :attr:`deviation_cells` per pixel."""
+        return self._full(self.deviation_cells)
+
+    @property
+    def residual_px(self) -> np.ndarray:
+        """``float32 (H, W)``: :attr:`residual_cells` per pixel."""
+        return self._full(self.residual_cells)
+
+    @property
+    def known(self) -> np.ndarray:
+        """``bool (H, W)``: :attr:`known_cells` per pixel."""
+        return self._full(self.known_cells)
 
 
 def compare_local_planes(
@@ -475,14 +509,9 @@ def compare_local_planes(
     angle[~known] = np.nan
     deviation[~known] = np.nan
     residual[~known] = np.nan
-    h, w = d.shape
     return PlaneComparison(
-        angle_deg=grid.upsample(angle, h, w),
-        deviation_px=grid.upsample(deviation, h, w),
-        residual_px=grid.upsample(residual, h, w),
-        known=grid.upsample(known.view(np.uint8), h, w).view(bool),
-        cell_px=cell,
-        window_px=cell * (2 * radius + 1),
+        angle_cells=angle, deviation_cells=deviation, residual_cells=residual, known_cells=known,
+        shape=d.shape, cell_px=cell, window_px=cell * (2 * radius + 1),
     )
 
 

@@ -333,7 +333,7 @@ def finish_frame(p: PendingFrame, cfg: CurateConfig, identities: dict) -> FrameR
     if p.result is not None:
         return p.result
     disparity, sky, K, row = p.disparity, p.sky, p.K, p.row
-    angle = mono_known = deviation = residual = codes = None
+    mono_known = codes = None
     fixed_reason = None  # a mono-fit rejection: decided before the keep rule
     # Normals use the disparity of the stored pair. For shifted (converged)
     # footage the parallel-rig disparity is that plus an unknown constant, so
@@ -360,16 +360,15 @@ def finish_frame(p: PendingFrame, cfg: CurateConfig, identities: dict) -> FrameR
                 aligned = apply_scale_shift(inverse, fit)  # <= 0 where the fit puts a pixel beyond infinity: unknown
                 planes = nrm.compare_local_planes(disparity, aligned, K, window_px=cfg.normal_window_px, exclude=sky)
                 # Decide from what is stored: re-deciding from the PNGs is then exact.
-                codes = PlaneCodes.quantise(planes.angle_deg, planes.deviation_px, planes.residual_px, planes.cell_px)
-                angle, deviation, residual = codes.maps()
+                codes = PlaneCodes.from_cells(planes.angle_cells, planes.deviation_cells, planes.residual_cells,
+                                              cell_px=planes.cell_px, shape=planes.shape)
                 mono_known = np.isfinite(aligned) & (aligned > 0)
     if fixed_reason is not None and not cfg.keep_rejected:
         return p.close(FrameStatus.REJECTED, fixed_reason)
 
-    masks = compute_masks(disparity, p.teacher.lr_consistent, sky, angle, threshold_deg=cfg.normal_threshold_deg,
-                          mono_known=mono_known, sky_undecided=p.sky_undecided,
-                          plane_deviation_px=deviation, tolerance_px=cfg.normal_tolerance_px,
-                          plane_residual_px=residual, max_residual_px=cfg.normal_residual_px)
+    masks = compute_masks(disparity, p.teacher.lr_consistent, sky, None, threshold_deg=cfg.normal_threshold_deg,
+                          mono_known=mono_known, sky_undecided=p.sky_undecided, planes=codes,
+                          tolerance_px=cfg.normal_tolerance_px, max_residual_px=cfg.normal_residual_px)
     fr = frame_fractions(masks)
     label = label_disparity(disparity, masks, sky_disparity_px=p.sky_disparity_px)
     if fixed_reason is None:  # the row of a mono-fit rejection is the same with or without --keep-rejected
