@@ -97,6 +97,35 @@ def encode_disparity(disparity: np.ndarray, disp_scale: float = DEFAULT_DISP_SCA
     return code.astype(np.uint16)
 
 
+def code_percentiles(code: np.ndarray, percentiles: tuple[float, ...], disp_scale: float = DEFAULT_DISP_SCALE
+                     ) -> list[float] | None:
+    """Percentiles (``numpy.percentile``'s default linear rule) of the
+    labels a ``disp.png`` stores: the non-zero codes of ``code`` (``uint16
+    (H, W)``, :func:`encode_disparity`), in px. ``None`` when nothing is
+    labelled.
+
+    From a histogram of the 65536 codes: exact for the stored labels (in
+    1/``disp_scale`` px steps), and a tenth of the cost of partitioning the
+    float labels of a frame."""
+    if code.dtype != np.uint16:
+        raise ValueError(f"code must be uint16, got {code.dtype}")
+    hist = np.bincount(code.reshape(-1), minlength=65536)
+    hist[0] = 0
+    cum = np.cumsum(hist)
+    n = int(cum[-1])
+    if n == 0:
+        return None
+    out = []
+    for q in percentiles:
+        pos = q / 100.0 * (n - 1)
+        k = int(np.floor(pos))
+        frac = pos - k
+        lo = int(np.searchsorted(cum, k, side="right"))  # the code of the k-th smallest label (0-based)
+        hi = int(np.searchsorted(cum, min(k + 1, n - 1), side="right"))
+        out.append((lo + (hi - lo) * frac) / disp_scale)
+    return out
+
+
 def decode_disparity(code: np.ndarray, disp_scale: float = DEFAULT_DISP_SCALE) -> np.ndarray:
     """``uint16`` ``(H, W)`` → float32 disparity with NaN where the code is 0."""
     if code.dtype != np.uint16:

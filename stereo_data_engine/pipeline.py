@@ -31,7 +31,7 @@ from . import normals as nrm
 from .align import REASON_MONO_FIT_FAILED, apply_scale_shift, fit_problem, fit_scale_shift
 from .backends import Backends, BackendError, FrameRef, MonoOutput, TeacherOutput
 from .config import CurateConfig
-from .conventions import SCHEMA_VERSION, FrameStatus, encode_disparity, intrinsics_from_fov, sample_key
+from .conventions import SCHEMA_VERSION, FrameStatus, code_percentiles, encode_disparity, intrinsics_from_fov, sample_key
 from .frame_events import ABSENT, WRITTEN, FrameEvent, reason_examples
 from .frames import FrameReadError, SourceReadError, StereoFrame, frame_change, iter_frames, sharpness_score, thumbnail
 from .masks import (
@@ -371,9 +371,11 @@ def finish_frame(p: PendingFrame, cfg: CurateConfig, identities: dict) -> FrameR
                           tolerance_px=cfg.normal_tolerance_px, max_residual_px=cfg.normal_residual_px)
     fr = frame_fractions(masks)
     label = label_disparity(disparity, masks, sky_disparity_px=p.sky_disparity_px)
+    # Sky is stored as 0 ("no label or sky"); its value is the metadata's sky_disparity_px.
+    disp_code = encode_disparity(np.where(masks.sky, np.float32(np.nan), label), cfg.disp_scale)
     if fixed_reason is None:  # the row of a mono-fit rejection is the same with or without --keep-rejected
-        labelled = label[np.isfinite(label) & (label > 0) & ~masks.sky]
-        p5, p50, p95 = (np.percentile(labelled, [5, 50, 95]).tolist() if labelled.size else (None, None, None))
+        # Percentiles of the stored labels (1/disp_scale px steps), from the code's histogram.
+        p5, p50, p95 = code_percentiles(disp_code, (5.0, 50.0, 95.0), cfg.disp_scale) or (None, None, None)
         row.update(
             valid_fraction=fr.valid_fraction, lr_consistent_fraction=fr.lr_consistent_fraction,
             sky_fraction=fr.sky_fraction, consistent_fraction=fr.consistent_fraction,
@@ -391,8 +393,7 @@ def finish_frame(p: PendingFrame, cfg: CurateConfig, identities: dict) -> FrameR
         members = {
             f"left.{ext}": encode_image(p.left, ext, cfg.jpeg_quality),
             f"right.{ext}": encode_image(p.right, ext, cfg.jpeg_quality),
-            # Sky is stored as 0 ("no label or sky"); its value is the metadata's sky_disparity_px.
-            "disp.png": encode_png(encode_disparity(np.where(masks.sky, np.float32(np.nan), label), cfg.disp_scale)),
+            "disp.png": encode_png(disp_code),
             **flag_members(masks, p.teacher.lr_consistent is not None),
         }
         if codes is not None:

@@ -55,3 +55,27 @@ def test_png_members_round_trip_exactly(dtype):
     a[10:30] = 7  # runs, as in flags and disparities
     back = cv2.imdecode(np.frombuffer(encode_png(a), np.uint8), cv2.IMREAD_UNCHANGED)
     assert back.dtype == dtype and np.array_equal(back, a)
+
+
+@pytest.mark.parametrize("n_labelled", [1, 2, 7, 5000])
+def test_label_percentiles_from_the_code_histogram_equal_numpy_on_the_stored_labels(n_labelled):
+    from stereo_data_engine.conventions import code_percentiles, decode_disparity, encode_disparity
+
+    rng = np.random.default_rng(n_labelled)
+    d = np.full((60, 100), np.nan, np.float32)
+    idx = rng.choice(d.size, n_labelled, replace=False)
+    d.reshape(-1)[idx] = rng.gamma(2.0, 8.0, n_labelled).astype(np.float32) + 0.05
+    code = encode_disparity(d, 64.0)
+    stored = decode_disparity(code, 64.0)
+    stored = stored[np.isfinite(stored)].astype(np.float64)
+    qs = (0.0, 5.0, 50.0, 95.0, 100.0)
+    got = code_percentiles(code, qs, 64.0)
+    np.testing.assert_allclose(got, np.percentile(stored, qs), rtol=0, atol=1e-9)
+
+
+def test_label_percentiles_of_an_unlabelled_frame_are_none():
+    from stereo_data_engine.conventions import code_percentiles
+
+    assert code_percentiles(np.zeros((8, 8), np.uint16), (5.0, 50.0), 64.0) is None
+    with pytest.raises(ValueError, match="uint16"):
+        code_percentiles(np.zeros((8, 8), np.float32), (5.0,), 64.0)
