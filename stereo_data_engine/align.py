@@ -151,12 +151,22 @@ def fit_scale_shift(
     scale, shift = _best_start(p, t, trim_steps)
     iterations = 0
     c = np.inf
+    # Buffers reused across iterations (the loop is the fit's cost): each
+    # step is the same arithmetic, in the same order, as the plain numpy
+    # expression in its comment, so the fit is unchanged to the last bit.
+    r, abs_r, weights = np.empty_like(p), np.empty_like(p), np.empty_like(p)
     for iterations in range(1, max_iters + 1):
-        r = t - (scale * p + shift)
-        sigma = max(_MAD_TO_SIGMA * float(np.median(np.abs(r))), sigma_floor)
+        np.multiply(p, scale, out=r)
+        r += shift
+        np.subtract(t, r, out=r)  # r = t - (scale * p + shift)
+        np.abs(r, out=abs_r)
+        sigma = max(_MAD_TO_SIGMA * _median_destroying(abs_r), sigma_floor)
         c = tukey_c * sigma
-        u = r / c
-        weights = np.clip(1.0 - u * u, 0.0, None) ** 2
+        np.divide(r, c, out=weights)  # u = r / c
+        weights *= weights
+        np.subtract(1.0, weights, out=weights)
+        np.clip(weights, 0.0, None, out=weights)
+        weights *= weights  # weights = clip(1 - u * u, 0, None) ** 2
         new_scale, new_shift = _weighted_line(p, t, weights)
         change = abs(new_scale - scale) * p_mag + abs(new_shift - shift)
         size = abs(new_scale) * p_mag + abs(new_shift)
@@ -165,13 +175,14 @@ def fit_scale_shift(
             break
 
     abs_r = np.abs(t - (scale * p + shift))
+    inliers = np.count_nonzero(abs_r < c)
     t5, t95 = np.percentile(t, [5.0, 95.0])
     p5, p95 = np.percentile(p, [5.0, 95.0])
     return ScaleShiftFit(
         scale=float(scale),
         shift=float(shift),
-        residual_px=float(np.median(abs_r)),
-        inlier_fraction=float(np.count_nonzero(abs_r < c)) / p.size,
+        residual_px=_median_destroying(abs_r),
+        inlier_fraction=float(inliers) / p.size,
         num_pixels=int(p.size),
         iterations=iterations,
         target_spread=float(t95 - t5),
@@ -297,6 +308,19 @@ def _usable_samples(
         prediction.reshape(-1)[index].astype(np.float64),
         target.reshape(-1)[index].astype(np.float64),
     )
+
+
+def _median_destroying(a: np.ndarray) -> float:
+    """``np.median`` of a finite float64 ``(N,)`` array, reordering ``a`` in
+    place (no copy): the same value, the mean of the two middle elements
+    for even ``N``."""
+    n = a.size
+    half = n // 2
+    if n % 2:
+        a.partition(half)
+        return float(a[half])
+    a.partition((half - 1, half))
+    return float((a[half - 1] + a[half]) / 2.0)
 
 
 def _weighted_line(p: np.ndarray, t: np.ndarray, w: np.ndarray | None = None) -> tuple[float, float]:
