@@ -32,7 +32,7 @@ def test_clean_data_exact():
     assert fit.shift == pytest.approx(SHIFT, abs=1e-4)
     assert fit.residual_px < 1e-4
     assert fit.inlier_fraction == 1.0
-    assert fit.num_pixels == H * W
+    assert fit.num_pixels == len(range(0, H * W, -(-(H * W) // 8192)))  # the default: every k-th pixel, <= 8192
     np.testing.assert_allclose(apply_scale_shift(inverse, fit), _target(inverse), rtol=1e-5, atol=1e-4)
 
 
@@ -76,7 +76,7 @@ def test_non_finite_values_are_ignored():
     inverse = inverse.copy()
     inverse[:, ::7] = np.nan
     usable = np.isfinite(target) & np.isfinite(inverse)
-    fit = fit_scale_shift(inverse, target)
+    fit = fit_scale_shift(inverse, target, max_samples=H * W)
     assert fit.num_pixels == usable.sum()
     assert fit.scale == pytest.approx(SCALE, rel=1e-5)
     assert fit.shift == pytest.approx(SHIFT, abs=1e-4)
@@ -90,7 +90,7 @@ def test_valid_mask_excludes_pixels():
     valid = np.ones(target.shape, bool)
     valid[:40] = False
     target[:40] = -999.0  # garbage that only the mask removes
-    fit = fit_scale_shift(inverse, target, valid, max_iters=1, trim_steps=0)
+    fit = fit_scale_shift(inverse, target, valid, max_iters=1, trim_steps=0, max_samples=H * W)
     assert fit.num_pixels == valid.sum()
     assert fit.scale == pytest.approx(SCALE, rel=1e-5)
 
