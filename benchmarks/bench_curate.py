@@ -22,10 +22,13 @@ monocular maps through ``files:``, heuristic sky) and reports
   engine's CPU per frame, and the cores one GPU needs for a teacher at 50 ms
   and at 500 ms per frame (``engine ms / teacher ms``);
 - the default SGBM teacher's whole run (``sgbm_vs_hand_loop``): CPU of the
-  ``sde curate`` process tree over the CPU of a careful hand-written loop
-  on the same frames (OpenCV decode, SGBM on the pair and on the mirrored
-  pair with the engine's matcher and search ranges, JPEG + PNG encoding),
-  with and without start-up.
+  ``sde curate`` process tree with default options (``--mono none``; only
+  ``--min-consistent 0``, so every frame is encoded as in the loop) over the
+  CPU of a careful hand-written loop on the same frames (OpenCV decode, SGBM
+  on the pair and on the mirrored pair with the engine's matcher and search
+  ranges, JPEG + PNG encoding), with and without start-up, best of
+  ``--reps``; ``sgbm_with_mono_vs_hand_loop`` is the same run with the
+  ``files:`` mono (normals and plane maps on top of the loop's work).
 
 Usage: python benchmarks/bench_curate.py [--frames 48] [--short 16] [--out DIR] [--reps 3]
 """
@@ -53,14 +56,15 @@ STAGES = ("decode", "rectify", "teacher", "mono", "sky", "normals", "encode")
 
 
 def _curate(clip, out: Path, workers: int, shards: int, frames: int, teacher: str = "sgbm", threads: int = 1,
-            extra: tuple[str, ...] = ()) -> dict:
+            extra: tuple[str, ...] = (), mono: bool = True) -> dict:
     """Run `sde curate` in a child process; returns wall seconds, peak RSS
     (MiB) and the CPU seconds of the whole process tree (wait4 counts the
-    workers the CLI waited for)."""
+    workers the CLI waited for). ``mono=False``: the default ``--mono none``."""
     cmd = [
         sys.executable, "-m", "cli.main", "curate", str(clip.video), "--out", str(out), "--overwrite",
-        "--stride", "1", "--fov-deg", str(clip.rig.fov_deg), "--mono", f"files:{clip.mono_dir}",
-        "--mono-output", "inverse", "--samples-per-shard", str(max(1, -(-frames // shards))),
+        "--stride", "1", "--fov-deg", str(clip.rig.fov_deg),
+        *(("--mono", f"files:{clip.mono_dir}", "--mono-output", "inverse") if mono else ()),
+        "--samples-per-shard", str(max(1, -(-frames // shards))),
         "--workers", str(workers), "--threads-per-worker", str(threads), "--teacher", teacher,
         # SGBM's labels of the synthetic clip miss the default 0.6 on some
         # frames; every frame is encoded so the stages cost the same per frame.
@@ -199,7 +203,7 @@ def _stage_cpu(clip, teacher: str, frames: int) -> dict:
             "total_ms_per_frame": round(1000.0 * total / n, 2)}
 
 
-def _cpu_per_frame(clip, work: Path, frames: int, short: int, reps: int, teacher: str) -> dict:
+def _cpu_per_frame(clip, work: Path, frames: int, short: int, reps: int, teacher: str, mono: bool = True) -> dict:
     """Process-tree CPU seconds of `sde curate` at two run lengths (best of
     ``reps`` each), differenced: start-up excluded."""
     runs = {}
@@ -207,7 +211,7 @@ def _cpu_per_frame(clip, work: Path, frames: int, short: int, reps: int, teacher
         best = None
         for r in range(reps):
             got = _curate(clip, work / f"cpu-{n}", workers=1, shards=1, frames=frames, teacher=teacher,
-                          extra=("--max-frames", str(n)))
+                          extra=("--max-frames", str(n)), mono=mono)
             best = got if best is None or got["cpu_s"] < best["cpu_s"] else best
         runs[n] = best
     per = (runs[frames]["cpu_s"] - runs[short]["cpu_s"]) / (frames - short)
@@ -347,10 +351,16 @@ def cpu_markdown(cpu: dict) -> str:
         + " · ".join(f"{names.get(k, k)} {st[k]:.1f}" for k in order) + " |",
         f"| cores per GPU, teacher at 50 / 500 ms per frame | {c['cores_per_gpu']['teacher_50ms']:.2f} / "
         f"{c['cores_per_gpu']['teacher_500ms']:.2f} |",
-        f"| default SGBM teacher: whole run / hand-written loop ({h['frames']} frames) | "
+        f"| default SGBM teacher, default options: whole run / hand-written loop ({h['frames']} frames) | "
         f"{h['ratio_incl_startup']:.2f}x with start-up, {h['ratio_excl_startup']:.2f}x without "
-        f"({h['engine_ms_per_frame']:.0f} ms per frame) |",
+        f"({h['engine_ms_per_frame']:.0f} vs {h['hand_loop_ms_per_frame']:.0f} ms per frame) |",
     ]
+    m = cpu.get("sgbm_with_mono_vs_hand_loop")
+    if m is not None:
+        lines.append(
+            f"| the same with a mono model (`files:`; normals and plane maps on top) | "
+            f"{m['ratio_incl_startup']:.2f}x with start-up, {m['ratio_excl_startup']:.2f}x without "
+            f"({m['engine_ms_per_frame']:.0f} ms per frame) |")
     return "\n".join(lines)
 
 
@@ -371,23 +381,30 @@ def _cpu_section(clip, work: Path, args) -> dict:
         "stages_in_process": stages,
         "cores_per_gpu": {f"teacher_{t}ms": round(engine / t, 2) for t in (50, 500)},
     }
-    sg = _cpu_per_frame(clip, work, args.frames, args.short, args.reps, "sgbm")
-    full = _curate(clip, work / "sgbm-full", workers=1, shards=1, frames=args.frames)
-    hand_s = _hand_loop(clip, work / "sgbm-full", args.frames)
-    kept = ds.dataset(sorted(str(p) for p in (work / "sgbm-full").glob("shard-*.frames.parquet")),
-                      format="parquet").to_table().num_rows
-    return {
-        "cpu": cpu,
-        "sgbm_vs_hand_loop": {
+    out = {"cpu": cpu}
+    # The default run (--mono none: the hand loop has no mono either), then
+    # the same with the files: mono (normals, plane maps) on top.
+    for name, mono in (("sgbm_vs_hand_loop", False), ("sgbm_with_mono_vs_hand_loop", True)):
+        sg = _cpu_per_frame(clip, work, args.frames, args.short, args.reps, "sgbm", mono=mono)
+        best = None
+        for _ in range(args.reps):
+            run = _curate(clip, work / "sgbm-full", workers=1, shards=1, frames=args.frames, mono=mono)
+            best = run if best is None or run["cpu_s"] < best["cpu_s"] else best
+        hand_s = min(_hand_loop(clip, work / "sgbm-full", args.frames) for _ in range(args.reps))
+        kept = ds.dataset(sorted(str(p) for p in (work / "sgbm-full").glob("shard-*.frames.parquet")),
+                          format="parquet").to_table().num_rows
+        out[name] = {
+            "options": ("defaults (--mono none; --min-consistent 0 has no effect without a mono)" if not mono
+                        else "--mono files: (simulated mono), --min-consistent 0"),
             "frames": kept,
-            "engine_cpu_s": round(full["cpu_s"], 2),
+            "engine_cpu_s": round(best["cpu_s"], 2),
             "hand_loop_cpu_s": round(hand_s, 2),
-            "ratio_incl_startup": round(full["cpu_s"] / hand_s, 3),
-            "ratio_excl_startup": round((full["cpu_s"] - sg["startup_cpu_s"]) / hand_s, 3),
+            "ratio_incl_startup": round(best["cpu_s"] / hand_s, 3),
+            "ratio_excl_startup": round((best["cpu_s"] - sg["startup_cpu_s"]) / hand_s, 3),
             "engine_ms_per_frame": round(sg["cpu_ms_per_frame"], 1),
-        },
-    }
-
+            "hand_loop_ms_per_frame": round(1000.0 * hand_s / max(kept, 1), 1),
+        }
+    return out
 
 if __name__ == "__main__":
     main()
