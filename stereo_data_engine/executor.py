@@ -29,7 +29,7 @@ from .local_executor import run_local
 from .plan import WorkPlan
 from .run_state import CurationError, ShardBook, clear_output, open_plan, scan_output
 from .sources import SourceSpec
-from .storage import OutputStore, StorageError, is_url, source_cache_limit
+from .storage import OutputStore, StorageError, is_url, remote_source_mode, source_cache_limit
 
 _PATHLESS_KINDS = ("sgbm", "none", "heuristic")
 
@@ -110,6 +110,7 @@ def run_curation(
     store = OutputStore(out_dir)
     try:
         source_cache_limit()  # SDE_SOURCE_CACHE_GB: a bad value stops the run before anything is written
+        remote_source_mode()  # SDE_REMOTE_SOURCES: likewise
         store.makedirs()
         if cfg.overwrite:
             clear_output(store)

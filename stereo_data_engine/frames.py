@@ -3,7 +3,9 @@
 Video is decoded with OpenCV's FFmpeg backend one frame at a time (never a
 whole video in memory); frames between samples are ``grab()``-bed, not
 converted; a shard that starts mid-video seeks there and verifies the seek
-by timestamp (:func:`_open_at`). Packed layouts are split into eyes here, so
+by timestamp (:func:`_open_at`). A remote video is decoded by the same
+backend from a stream of ranged reads, so a shard fetches about its own
+segment's bytes (:func:`iter_frames`). Packed layouts are split into eyes here, so
 everything downstream sees two ``(H, W, 3)`` uint8 RGB images. Image files
 are read as bytes and decoded by ``cv2.imdecode`` (any file name; 16-bit
 data scaled by its real bit depth; alpha dropped, grey made 3-channel). An
@@ -17,6 +19,7 @@ near-duplicate check (static camera) and the blur check.
 from __future__ import annotations
 
 import errno
+import logging
 import math
 import os
 import tempfile
@@ -29,6 +32,8 @@ import cv2
 import numpy as np
 
 from .sources import SourceSpec, display_path, is_symlink_loop, list_image_pairs
+
+log = logging.getLogger(__name__)
 
 
 class SourceReadError(RuntimeError):
@@ -105,6 +110,32 @@ def _open_video(path: str) -> cv2.VideoCapture:
     if not cap.isOpened():
         raise SourceReadError(f"{shown}: cannot open as video (unreadable, truncated or not a video file)")
     return cap
+
+
+class _StreamUnusable(Exception):
+    """A remote source cannot be decoded from a stream here (why: ``str()``);
+    the caller falls back to a whole copy."""
+
+
+def _open_stream(stream) -> cv2.VideoCapture:
+    """A capture decoding ``stream`` (a :class:`~stereo_data_engine.storage.RemoteStream`)
+    from its start, by OpenCV's FFmpeg backend through a custom I/O context
+    (OpenCV >= 4.11). Raises :class:`SourceReadError` when the object cannot
+    be fetched, :class:`_StreamUnusable` when FFmpeg cannot open the stream."""
+    stream.error = None
+    stream.seek(0)
+    cap = cv2.VideoCapture(stream, cv2.CAP_FFMPEG, [])
+    if not cap.isOpened():
+        cap.release()
+        if isinstance(stream.error, (FileNotFoundError, PermissionError)):
+            raise SourceReadError(f"{display_path(stream.url)}: cannot fetch ({stream.error})")
+        raise _StreamUnusable(f"reading failed: {stream.error}" if stream.error is not None
+                              else "FFmpeg cannot open it as a stream")
+    return cap
+
+
+def _capture(path: str, stream=None) -> cv2.VideoCapture:
+    return _open_video(path) if stream is None else _open_stream(stream)
 
 
 def eye_size_for_layout(frame_w: int, frame_h: int, layout: str, path: str = "") -> tuple[int, int]:
@@ -211,24 +242,29 @@ class VideoProbe:
 def probe_remote_video(url: str) -> VideoProbe | None:
     """Probe a remote video through a file object with ranged reads.
 
-    Decoder choice: PyAV (FFmpeg's demuxer on a Python file object) for the
-    probe only, since OpenCV opens paths, not file objects; the pixels are
-    still decoded by OpenCV's FFmpeg backend from the cached local file, the
-    decoder of a local run, so a remote run's samples are byte-identical to
-    a local run's. The values are those OpenCV reports: ``nb_frames`` of the
+    Library choice: PyAV (FFmpeg's demuxer on a Python file object) for the
+    probe only, since it reads the header without decoding a frame; the
+    pixels are decoded by OpenCV's FFmpeg backend (see :func:`iter_frames`),
+    the decoder of a local run, so a remote run's samples are
+    byte-identical to a local run's. The values are those OpenCV reports: ``nb_frames`` of the
     first video stream, its average frame rate (else FFmpeg's guess), the
     coded width and height. ``None`` (the caller fetches the file) when the
-    container does not state the frame count, or the stream is rotated
-    (OpenCV would report the rotated size)."""
+    container does not state the frame count, the stream is rotated
+    (OpenCV would report the rotated size), or ranged reads fail (an HTTP
+    server without range requests)."""
     import av
 
-    from .storage import open_remote
+    from .storage import REMOTE_READ_BLOCK, RemoteStream
 
     shown = display_path(url)
-    with open_remote(url) as fh:
+    with RemoteStream(url, block_size=REMOTE_READ_BLOCK, max_blocks=64) as fh:
         try:
             container = av.open(fh, mode="r")
         except (av.FFmpegError, ValueError) as exc:
+            if isinstance(fh.error, (FileNotFoundError, PermissionError)):
+                raise fh.error
+            if fh.error is not None:
+                return None  # ranged reads failed (a server without them): the caller fetches the file
             raise SourceReadError(f"{shown}: cannot open as video (unreadable, truncated or not a video file: {exc})") from None
         try:
             if not container.streams.video:
@@ -264,21 +300,32 @@ def _remote_pair_count(url: str) -> int:
     """Pairs of a remote image-pair folder, by listing ``left/`` and
     ``right/`` (the names :func:`~stereo_data_engine.sources.list_image_pairs`
     would pair; nothing is fetched)."""
+    return len(_remote_image_pairs(url)[1])
+
+
+def _remote_image_pairs(url: str) -> tuple[object, list[tuple[str, str | None, str | None]]]:
+    """(fsspec filesystem, [(file name, left path or None, right path or
+    None)]) of a remote image-pair folder, sorted by name as
+    :func:`~stereo_data_engine.sources.list_image_pairs` sorts a local one
+    (None: that eye has no file of the name)."""
     from .sources import IMAGE_EXTENSIONS
     from .storage import filesystem, normalize_location
 
     fs, root = filesystem(normalize_location(url))
     exts = set(IMAGE_EXTENSIONS)
-    names: set[str] = set()
+    sides: list[dict[str, str]] = []
     try:
         for side in ("left", "right"):
+            found = {}
             for entry in fs.ls(f"{root.rstrip('/')}/{side}", detail=True):
                 name = entry["name"].rstrip("/").rsplit("/", 1)[-1]
                 if entry.get("type") == "file" and os.path.splitext(name)[1].lower() in exts:
-                    names.add(name)
+                    found[name] = entry["name"]
+            sides.append(found)
     except OSError as exc:
         raise SourceReadError(f"{display_path(url)}: cannot list ({exc})") from None
-    return len(names)
+    lefts, rights = sides
+    return fs, [(n, lefts.get(n), rights.get(n)) for n in sorted(set(lefts) | set(rights))]
 
 
 def _probe_local(spec: SourceSpec) -> SourceInfo:
@@ -312,7 +359,23 @@ def _probe_local(spec: SourceSpec) -> SourceInfo:
 
 def first_pair_size(spec: SourceSpec) -> tuple[int, int] | None:
     """(width, height) of the first readable left image of an image-pair
-    folder (a local path), decoding that one image; None if there is none."""
+    folder (a local path or a URL: only that image is fetched), decoding
+    that one image; None if there is none."""
+    from .storage import is_url
+
+    if is_url(spec.path):
+        fs, pairs = _remote_image_pairs(spec.path)
+        for name, left, _ in pairs:
+            if left is None:
+                continue
+            try:
+                img, _ = _decode_image_data(fs.cat_file(left), _remote_shown(spec.path, "left", name))
+            except (ImageReadError, FileNotFoundError):
+                continue
+            except OSError as exc:
+                raise SourceReadError(f"{display_path(spec.path)}: cannot fetch ({exc})") from None
+            return img.shape[1], img.shape[0]
+        return None
     for left, _ in list_image_pairs(Path(spec.path)):
         try:
             img, _ = _decode_image(left)
@@ -349,14 +412,99 @@ def iter_frames(
     A video that ends before ``expected_end`` (the frame count the plan was
     made from) yields one :class:`FrameReadError` with reason
     ``truncated: ...`` for the first missing frame, then stops.
+
+    Remote sources (``SDE_REMOTE_SOURCES=stream``, the default) are read
+    where they lie, only the parts this range needs: an image-pair folder
+    one pair of files at a time; a video by OpenCV's FFmpeg backend from a
+    :class:`~stereo_data_engine.storage.RemoteStream` (ranged reads), which
+    seeks to the range's first frame as in a local file, so a shard that
+    starts mid-video fetches the container header, its own frames and the
+    frames back to their keyframe, not the file. Decoder choice: OpenCV's
+    FFmpeg for local and remote alike (OpenCV >= 4.11 decodes from a Python
+    stream), so a remote run's samples are byte-identical to a local run's
+    and the timestamp-verified seek (:func:`_open_at`) is the same code;
+    PyAV could read the stream too, but would be a second decoder whose
+    frames (colour conversion, seeking) need not match OpenCV's. FFmpeg's
+    own HTTP reader on a signed URL was not used: it needs a signing
+    filesystem (S3, GCS) and issues open-ended range requests. A video
+    already in the machine's source cache (planning fetches containers
+    that do not state their frame count) is read from there. Where the
+    stream cannot work -- OpenCV older than 4.11, a server without ranged
+    reads, a container FFmpeg cannot open from a stream -- the source is
+    fetched whole into the cache as with ``SDE_REMOTE_SOURCES=cache``, with
+    one warning per source per process.
     """
     if len(frame_indices) == 0:
         return
+    from .storage import is_url, remote_source_mode
+
+    if (is_url(spec.path) or bool(spec.right and is_url(spec.right))) and remote_source_mode() == "stream":
+        if spec.kind == "image-folder":
+            yield from _iter_remote_image_pairs(spec, frame_indices)
+            return
+        streamed = _iter_remote_video(spec, frame_indices, expected_end)
+        try:
+            first = next(streamed, None)
+        except _StreamUnusable as exc:
+            _warn_fallback(spec, str(exc))
+        else:
+            if first is not None:
+                yield first
+                yield from streamed
+            return
     with local_source(spec) as local:
         if local.kind == "image-folder":
             yield from _iter_image_pairs(local, frame_indices)
         else:
             yield from _iter_video(local, frame_indices, expected_end)
+
+
+_WARNED: set[str] = set()  # sources this process warned about falling back to a whole copy
+
+
+def _warn_fallback(spec: SourceSpec, why: str) -> None:
+    shown = display_path(spec.path)
+    if shown not in _WARNED:
+        _WARNED.add(shown)
+        log.warning("%s: cannot stream the source (%s); fetching it whole into this machine's source cache instead",
+                    shown, why)
+
+
+def _iter_remote_video(spec: SourceSpec, frame_indices: range,
+                       expected_end: int | None) -> Iterator[StereoFrame | FrameReadError]:
+    """:func:`_iter_video` on remote files through
+    :class:`~stereo_data_engine.storage.RemoteStream` (or the machine's
+    cached copy when it holds one). Raises :class:`_StreamUnusable` before
+    its first item when streaming cannot work here."""
+    from .storage import RemoteStream, StorageError, cached_source, is_url
+
+    with ExitStack() as stack:
+        paths = [spec.path] + ([spec.right] if spec.right else [])
+        try:
+            cached = [stack.enter_context(cached_source(p, fetch=False)) for p in paths]
+        except (FileNotFoundError, PermissionError) as exc:
+            raise SourceReadError(f"{display_path(spec.path)}: cannot fetch ({exc})") from None
+        if all(c is not None for c in cached):
+            local = replace(spec, path=str(cached[0]), right=str(cached[1]) if spec.right else None)
+            yield from _iter_video(local, frame_indices, expected_end)
+            return
+        stack.close()
+        if not hasattr(cv2, "IStreamReader"):
+            raise _StreamUnusable(f"OpenCV {cv2.__version__} cannot decode from a stream; 4.11 or later can")
+        streams = []
+        for p in paths:
+            if not is_url(p):
+                streams.append(None)
+                continue
+            try:
+                streams.append(stack.enter_context(RemoteStream(p)))
+            except (FileNotFoundError, PermissionError) as exc:
+                raise SourceReadError(f"{display_path(p)}: cannot fetch ({exc})") from None
+            except StorageError as exc:
+                raise _StreamUnusable(str(exc).split(": ", 1)[-1]) from None
+            except (OSError, ValueError) as exc:
+                raise _StreamUnusable(f"cannot open a stream: {exc}") from None
+        yield from _iter_video(spec, frame_indices, expected_end, streams)
 
 
 def _iter_image_pairs(spec: SourceSpec, frame_indices: range) -> Iterator[StereoFrame | FrameReadError]:
@@ -379,6 +527,57 @@ def _iter_image_pairs(spec: SourceSpec, frame_indices: range) -> Iterator[Stereo
             yield FrameReadError(
                 idx, None,
                 f"size_mismatch: {display_path(lp.name)} left {left.shape[1]}x{left.shape[0]} vs right "
+                f"{right.shape[1]}x{right.shape[0]}",
+                stem,
+            )
+            continue
+        yield StereoFrame(idx, None, left, right, stem)
+
+
+def _remote_shown(url: str, side: str, name: str) -> str:
+    """The URL of file ``name`` of eye ``side`` of the remote folder ``url``, for messages."""
+    from .storage import normalize_location
+
+    return display_path(f"{normalize_location(url).rstrip('/')}/{side}/{name}")
+
+
+def _iter_remote_image_pairs(spec: SourceSpec, frame_indices: range) -> Iterator[StereoFrame | FrameReadError]:
+    """:func:`_iter_image_pairs` of a remote folder: listed once, then only
+    the pairs of ``frame_indices`` fetched (both eyes' files at once),
+    decoded as a local pair is, messages naming the files' URLs. A file
+    gone since the listing is that frame's error; any other fetch failure
+    ends the source (:class:`SourceReadError`)."""
+    fs, pairs = _remote_image_pairs(spec.path)
+    for idx in frame_indices:
+        if idx >= len(pairs):
+            return
+        name, lp, rp = pairs[idx]
+        stem = Path(name).stem
+        if lp is None or rp is None:
+            missing = _remote_shown(spec.path, "left" if lp is None else "right", name)
+            yield FrameReadError(idx, None, f"missing_pair: {missing} has no partner", stem)
+            continue
+        got = fs.cat_ranges([lp, rp], None, None, on_error="return")  # concurrent on object stores; no globbing
+        data = []
+        for value, side in zip(got, ("left", "right")):
+            if isinstance(value, (FileNotFoundError, PermissionError)):
+                value = ImageReadError(f"unreadable_image: {_remote_shown(spec.path, side, name)}: {value}")
+            elif not isinstance(value, bytes):
+                raise SourceReadError(f"{display_path(spec.path)}: cannot fetch ({value})")
+            data.append(value)
+        try:
+            for value in data:
+                if isinstance(value, ImageReadError):
+                    raise value
+            left, right = _decode_pair(_decode_image_data(data[0], _remote_shown(spec.path, "left", name)),
+                                       _decode_image_data(data[1], _remote_shown(spec.path, "right", name)))
+        except ImageReadError as exc:
+            yield FrameReadError(idx, None, str(exc), stem)
+            continue
+        if left.shape != right.shape:
+            yield FrameReadError(
+                idx, None,
+                f"size_mismatch: {display_path(name)} left {left.shape[1]}x{left.shape[0]} vs right "
                 f"{right.shape[1]}x{right.shape[0]}",
                 stem,
             )
@@ -489,8 +688,11 @@ def _decode_image(path: Path) -> tuple[np.ndarray, int | None]:
     Colour: grey images become 3-channel, an alpha channel is dropped
     (OpenCV's IMREAD_COLOR); depth is kept (IMREAD_ANYDEPTH) so that 16-bit
     data can be scaled by its real bit depth."""
-    data = _read_bytes(path)
-    shown = display_path(path)
+    return _decode_image_data(_read_bytes(path), display_path(path))
+
+
+def _decode_image_data(data: bytes, shown: str) -> tuple[np.ndarray, int | None]:
+    """:func:`_decode_image` of a file's bytes (``shown``: its name for messages)."""
     if not data:
         raise ImageReadError(f"unreadable_image: {shown} is empty (0 bytes)")
     if data[:2] == b"\xff\xd8" and _jpeg_is_truncated(data):
@@ -518,7 +720,13 @@ def read_image_pair(left_path: Path, right_path: Path) -> tuple[np.ndarray, np.n
     depth for both eyes so that they keep the same brightness. Raises
     :class:`ImageReadError` (``unreadable_image: ...``/``unsupported_image: ...``).
     """
-    (left, sbit_l), (right, sbit_r) = _decode_image(left_path), _decode_image(right_path)
+    return _decode_pair(_decode_image(left_path), _decode_image(right_path))
+
+
+def _decode_pair(left_decoded: tuple[np.ndarray, int | None],
+                 right_decoded: tuple[np.ndarray, int | None]) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`read_image_pair` from the two :func:`_decode_image` results."""
+    (left, sbit_l), (right, sbit_r) = left_decoded, right_decoded
     if left.dtype == np.uint16 or right.dtype == np.uint16:
         wide = [img for img in (left, right) if img.dtype == np.uint16]
         sbits = [s for s in (sbit_l, sbit_r) if s is not None]
@@ -527,8 +735,9 @@ def read_image_pair(left_path: Path, right_path: Path) -> tuple[np.ndarray, np.n
     return _bgr_to_rgb(left), _bgr_to_rgb(right)
 
 
-def _open_at(path: str, first: int) -> cv2.VideoCapture:
-    """A capture of ``path`` whose next ``grab()`` returns frame ``first``,
+def _open_at(path: str, first: int, stream=None) -> cv2.VideoCapture:
+    """A capture of ``path`` (or of ``stream``, a remote file, see
+    :func:`_open_stream`) whose next ``grab()`` returns frame ``first``,
     counted as a decode from the start counts.
 
     OpenCV's frame seek (``CAP_PROP_POS_FRAMES``) turns the index into a
@@ -543,7 +752,7 @@ def _open_at(path: str, first: int) -> cv2.VideoCapture:
     verifies (variable frame rate, no frame rate) the frames are counted by
     a decode from the start: slower, still exact.
     """
-    cap = _open_video(path)
+    cap = _capture(path, stream)
     if first <= 0:
         return cap
     fps = cap.get(cv2.CAP_PROP_FPS) or 0.0
@@ -566,20 +775,26 @@ def _open_at(path: str, first: int) -> cv2.VideoCapture:
                 return cap  # decoded from before it to the end: the video stops before ``first`` (truncated)
             back = max(16, 4 * back)
     cap.release()
-    cap = _open_video(path)
+    cap = _capture(path, stream)
     for _ in range(first):  # count frames from the start
         if not cap.grab():
             break
     return cap
 
 
-def _iter_video(spec: SourceSpec, frame_indices: range, expected_end: int | None) -> Iterator[StereoFrame | FrameReadError]:
+def _iter_video(spec: SourceSpec, frame_indices: range, expected_end: int | None,
+                streams: list | None = None) -> Iterator[StereoFrame | FrameReadError]:
+    """Decode ``frame_indices`` of a video (``streams``: the left and right
+    files' :class:`~stereo_data_engine.storage.RemoteStream`, or None where
+    a file is local). A stream that fails mid-way (the object deleted, the
+    network gone) is a :class:`SourceReadError`, not a truncated video."""
     first = frame_indices.start
-    caps = [_open_at(spec.path, first)]
+    streams = streams or [None, None]
+    caps = [_open_at(spec.path, first, streams[0])]
     try:
         if spec.kind == "video-pair":
             assert spec.right is not None
-            caps.append(_open_at(spec.right, first))
+            caps.append(_open_at(spec.right, first, streams[1] if len(streams) > 1 else None))
         fps = caps[0].get(cv2.CAP_PROP_FPS) or 0.0
         pos = first
         for idx in frame_indices:
@@ -593,6 +808,9 @@ def _iter_video(spec: SourceSpec, frame_indices: range, expected_end: int | None
             pos += 1
             ts = idx / fps if fps > 0 else None
             if not ok or any(img is None for img in images):
+                for path, stream in zip((spec.path, spec.right), streams):
+                    if stream is not None and stream.error is not None:
+                        raise SourceReadError(f"{display_path(path)}: cannot fetch ({stream.error})")
                 if expected_end is not None and idx < expected_end:
                     yield FrameReadError(
                         idx, ts, f"truncated: decoding stopped at frame {idx} of {expected_end} expected"

@@ -16,12 +16,16 @@ times in place for transient errors; if it still fails the shard attempt
 fails (:class:`UploadError`) and the executor retries the shard.
 
 The input side: planning probes a remote video through a file object with
-ranged reads (:func:`open_remote`, see ``frames.probe_source``); a worker
-that decodes a remote source uses :func:`cached_source`, a copy fetched
-once per machine into a bounded cache (``SDE_CACHE_DIR``/sources, at most
-``SDE_SOURCE_CACHE_GB`` GB, least recently used first out), so the shards
-of one source on one machine fetch it once; the decoder (FFmpeg through
-OpenCV) then reads a local file, the same decoder as a local run.
+ranged reads (:class:`RemoteStream`, see ``frames.probe_source``). A worker
+streams the byte ranges of its shard's segment (``SDE_REMOTE_SOURCES=stream``,
+the default, :func:`remote_source_mode`): a video through
+:class:`RemoteStream`, a seekable stream of ranged reads that OpenCV's
+FFmpeg backend decodes from (see ``frames.iter_frames``), an image-pair
+folder one file per pair read. Where that is off or cannot work, it uses
+:func:`cached_source`, a copy fetched once per machine into a bounded
+cache (``SDE_CACHE_DIR``/sources, at most ``SDE_SOURCE_CACHE_GB`` GB, least
+recently used first out), so the shards of one source on one machine fetch
+it once; the decoder (FFmpeg through OpenCV) then reads a local file.
 :func:`local_copy` (a temporary copy for one ``with`` block) remains for
 ``SDE_SOURCE_CACHE_GB=0``. Backend paths and calibration files are fetched
 once into the cache too (:func:`localize`).
@@ -31,6 +35,7 @@ from __future__ import annotations
 
 import errno
 import hashlib
+import io
 import logging
 import os
 import posixpath
@@ -331,12 +336,104 @@ def source_cache_limit() -> int:
     return int(value * 1e9)
 
 
-def open_remote(url: str, block_size: int = REMOTE_READ_BLOCK):
-    """A seekable binary file object on a remote file for header reads
-    that jump (an MP4's index is often at the end): blocks of
-    ``block_size`` bytes, each fetched once by a ranged request and kept."""
-    fs, path = filesystem(normalize_location(url))
-    return fs.open(path, "rb", cache_type="blockcache", block_size=block_size, cache_options={"maxblocks": 64})
+REMOTE_SOURCE_MODES = ("stream", "cache")
+
+
+def remote_source_mode() -> str:
+    """How a worker reads a remote source (``SDE_REMOTE_SOURCES``):
+    ``stream`` (default) reads only the byte ranges of its segment,
+    ``cache`` fetches the whole source into the per-machine cache first."""
+    text = (os.environ.get("SDE_REMOTE_SOURCES") or "").strip()
+    if not text:
+        return "stream"
+    if text.lower() not in REMOTE_SOURCE_MODES:
+        raise StorageError(f"SDE_REMOTE_SOURCES={text!r}: must be one of {', '.join(REMOTE_SOURCE_MODES)}")
+    return text.lower()
+
+
+# Ranged reads of a streamed source: about 1/64 of the file per request,
+# 64 KiB to 8 MiB. A segment then costs its own bytes plus at most a few
+# blocks (the header's, the partial blocks at either end), and a whole
+# file at most ~64 requests below 512 MiB.
+STREAM_BLOCK_MIN = 1 << 16
+STREAM_BLOCK_MAX = 8 << 20
+STREAM_BLOCKS_PER_FILE = 64
+STREAM_MAX_BLOCKS = 8  # blocks kept per stream: the header's and the read position's (<= 64 MiB)
+
+
+def stream_block_size(size: int) -> int:
+    """Bytes per ranged read when streaming a file of ``size`` bytes
+    (a multiple of 64 KiB, see the constants above)."""
+    block = max(STREAM_BLOCK_MIN, min(STREAM_BLOCK_MAX, size // STREAM_BLOCKS_PER_FILE))
+    return block - block % STREAM_BLOCK_MIN
+
+
+class RemoteStream(io.BufferedIOBase):
+    """A remote file as a seekable, read-only binary stream of ranged reads
+    (blocks of :func:`stream_block_size`, the last few kept), for a decoder
+    that calls back into Python: OpenCV's ``VideoCapture`` on a stream.
+
+    Its ``read`` and ``seek`` never raise -- a Python exception inside a
+    native decoder's callback crashes the process -- so a failure (the
+    object deleted, the network down after fsspec's retries) ends the
+    stream like an end of file, and the exception is kept in
+    :attr:`error` for the caller to report once the decoder returns.
+    Opening (a missing object, a protocol without ranged reads) raises as
+    usual, before any decoder sees the stream.
+
+    A probe reads the container header in small blocks kept for its
+    jumps (an MP4's index is often at the end): ``block_size=``
+    :data:`REMOTE_READ_BLOCK`, ``max_blocks=64``."""
+
+    def __init__(self, url: str, block_size: int | None = None, max_blocks: int = STREAM_MAX_BLOCKS):
+        super().__init__()
+        self.url = normalize_location(url)
+        fs, path = filesystem(self.url)
+        size = int(fs.info(path)["size"])
+        self.block_size = block_size or stream_block_size(size)
+        self._fh = fs.open(path, "rb", cache_type="blockcache", block_size=self.block_size,
+                           cache_options={"maxblocks": max_blocks})
+        if not self._fh.seekable():  # e.g. an HTTP server without range requests
+            self._fh.close()
+            raise StorageError(f"{url}: the server does not support ranged reads")
+        self.size = size
+        self.error: BaseException | None = None
+
+    def readable(self) -> bool:
+        return True
+
+    def seekable(self) -> bool:
+        return True
+
+    def tell(self) -> int:
+        return self._fh.tell()
+
+    def read(self, n: int | None = -1) -> bytes:
+        if self.error is not None:
+            return b""
+        try:
+            return self._fh.read(-1 if n is None else n)
+        except Exception as exc:  # noqa: BLE001 - see the class doc: never raise into the decoder
+            self.error = exc
+            return b""
+
+    def read1(self, n: int = -1) -> bytes:
+        return self.read(n)
+
+    def seek(self, offset: int, whence: int = io.SEEK_SET) -> int:
+        if self.error is not None:
+            return -1
+        try:
+            return self._fh.seek(offset, whence)
+        except Exception as exc:  # noqa: BLE001 - as in read
+            self.error = exc
+            return -1
+
+    def close(self) -> None:
+        try:
+            self._fh.close()
+        finally:
+            super().close()
 
 
 def _object_version(fs, path: str) -> str:
@@ -390,12 +487,14 @@ def _evict(root: Path, keep: Path, limit: int) -> None:
 
 
 @contextmanager
-def cached_source(location: str) -> Iterator[Path]:
+def cached_source(location: str, fetch: bool = True) -> Iterator[Path | None]:
     """A local path for a remote source (a file or a folder), from the
     per-machine source cache, fetched on first use; the entry is locked
     (shared) for the ``with`` block so eviction leaves it alone. Local
     locations are yielded as they are; with the cache off (limit 0) a
-    temporary copy is used (:func:`local_copy`)."""
+    temporary copy is used (:func:`local_copy`). ``fetch=False``: only a
+    copy the cache already holds (``None`` when it holds none; nothing is
+    fetched)."""
     import fcntl
 
     if not is_url(location):
@@ -403,6 +502,9 @@ def cached_source(location: str) -> Iterator[Path]:
         return
     limit = source_cache_limit()
     if limit == 0:
+        if not fetch:
+            yield None
+            return
         with local_copy(location) as path:
             yield path
         return
@@ -411,13 +513,18 @@ def cached_source(location: str) -> Iterator[Path]:
     version = _object_version(fs, path)
     root = cache_root() / "sources"
     entry = root / hashlib.sha256(f"{url}\n{version}".encode()).hexdigest()[:24]
+    if not fetch and not (entry / ".complete").exists():
+        yield None
+        return
     entry.mkdir(parents=True, exist_ok=True)
     name = posixpath.basename(path.rstrip("/")) or "source"
     data = entry / "data" / name
     with open(entry / ".lock", "a+") as lock:
         fcntl.flock(lock, fcntl.LOCK_EX)  # one fetch per machine; others wait for it
+        present = False
         try:
-            if not (entry / ".complete").exists():
+            present = (entry / ".complete").exists()  # (without fetch: may have been evicted meanwhile)
+            if not present and fetch:
                 shutil.rmtree(entry / "data", ignore_errors=True)
                 (entry / "data").mkdir()
                 if fs.isdir(path):
@@ -426,11 +533,13 @@ def cached_source(location: str) -> Iterator[Path]:
                     fs.get_file(path, str(data))
                 (entry / ".complete").write_text(url + "\n")
                 _evict(root, entry, limit)
-            os.utime(entry / ".complete")  # least recently used goes first
+                present = True
+            if present:
+                os.utime(entry / ".complete")  # least recently used goes first
         finally:
             fcntl.flock(lock, fcntl.LOCK_SH)  # downgrade: readers share the entry
         try:
-            yield data
+            yield data if present else None
         finally:
             fcntl.flock(lock, fcntl.LOCK_UN)
 

@@ -1,9 +1,10 @@
 """Remote sources on the loopback S3 server: probed by ranged reads, fetched once per machine, calibration by URL.
 
 The proxy of tests/s3_server.py counts GET bytes: planning reads a small
-part of each video (its container header), and a run whose shards share a
-source fetches it once (the per-machine source cache), where it fetched it
-once to plan plus once per shard before. Outputs equal a local run's."""
+part of each video (its container header), and with SDE_REMOTE_SOURCES=cache
+a run whose shards share a source fetches it once (the per-machine source
+cache), where it fetched it once to plan plus once per shard before.
+Outputs equal a local run's. Streaming (the default): test_remote_stream.py."""
 
 from __future__ import annotations
 
@@ -35,6 +36,7 @@ from test_sources_frames import _write_h264  # noqa: E402
 def cache_dir(tmp_path, monkeypatch):
     monkeypatch.setenv("SDE_CACHE_DIR", str(tmp_path / "cache"))
     monkeypatch.delenv("SDE_SOURCE_CACHE_GB", raising=False)
+    monkeypatch.delenv("SDE_REMOTE_SOURCES", raising=False)
     return tmp_path / "cache"
 
 
@@ -103,6 +105,7 @@ def test_an_unreadable_remote_video_is_one_error_row(s3, tmp_path, cache_dir):
 
 def test_shards_of_a_remote_source_fetch_it_once_per_machine(s3, clip, tmp_path, cache_dir, monkeypatch):
     fs, proxy = s3
+    monkeypatch.setenv("SDE_REMOTE_SOURCES", "cache")  # whole copies, not streamed segments
     url = _upload(fs, Path(clip.video), "cached/clip.mp4")
     size = Path(clip.video).stat().st_size
     cfg = CurateConfig(stride=4, fov_deg=clip.rig.fov_deg, samples_per_shard=3, mono="none")  # 10 frames, 4 shards
