@@ -24,7 +24,7 @@ from pathlib import Path
 from typing import Iterable
 
 from .config import CurateConfig
-from .frames import SourceInfo, SourceReadError, first_pair_size, frame_range_for_times, local_source, probe_source
+from .frames import SourceInfo, SourceReadError, first_pair_size, frame_range_for_times, probe_source
 from .rectify import CalibrationError, frame_size_problem, load_calibration
 from .sources import SourceSpec, display_path
 from .storage import local_file
@@ -140,8 +140,7 @@ def _calibration_problem(spec: SourceSpec, info: SourceInfo, sizes: dict) -> str
         return f"calibration_invalid: {exc}"
     size = info.eye_size
     if size is None and spec.kind == "image-folder":
-        with local_source(spec) as local:
-            size = first_pair_size(local)
+        size = first_pair_size(spec)  # a remote folder: only that image is fetched
     if size is not None and size != (cw, ch):
         return (f"calibration_mismatch: {spec.calib} is for {cw}x{ch} frames but {display_path(spec.path)} has "
                 f"{size[0]}x{size[1]}; recalibrate, or resize the frames to the calibration size")

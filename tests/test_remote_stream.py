@@ -12,6 +12,7 @@ whole into the machine's cache, with a warning."""
 from __future__ import annotations
 
 import functools
+import json
 import logging
 import threading
 from http.server import SimpleHTTPRequestHandler, ThreadingHTTPServer
@@ -30,6 +31,7 @@ from s3_server import BUCKET, s3  # noqa: E402,F401 - the fixture
 from stereo_data_engine.config import CurateConfig  # noqa: E402
 from stereo_data_engine.executor import run_curation  # noqa: E402
 from stereo_data_engine.frames import SourceReadError, StereoFrame, iter_frames  # noqa: E402
+from stereo_data_engine.plan import make_plan  # noqa: E402
 from stereo_data_engine.sources import resolve_sources  # noqa: E402
 from stereo_data_engine.storage import REMOTE_READ_BLOCK, stream_block_size  # noqa: E402
 from test_remote_sources import _digests, _upload  # noqa: E402
@@ -323,6 +325,19 @@ def test_a_remote_image_folder_fetches_only_the_pairs_of_its_shard(s3, tmp_path,
     assert fetched <= sum(sizes[i] for i in range(4, 10)) + 2 * listings, (fetched, listings)
     (missing,) = iter_frames(remote, range(16, 17), expected_end=None)
     assert missing.reason == f"missing_pair: {url}/left/f016.png has no partner"
+
+    # Planning with a calibration checks the frame size by fetching one image, not the folder.
+    for w, want_error in ((160, None), (320, "calibration_mismatch: ")):
+        K = [[150.0, 0, w / 2], [0, 150.0, 48.0], [0, 0, 1]]
+        calib = tmp_path / f"rig{w}.json"
+        calib.write_text(json.dumps({"K1": K, "D1": [0] * 5, "K2": K, "D2": [0] * 5, "R": np.eye(3).tolist(),
+                                     "T": [-0.1, 0, 0], "image_size": [w, 96]}))
+        (with_calib,) = resolve_sources([url], calib=str(calib))
+        fs.invalidate_cache()
+        proxy.reset_traffic()
+        (seg,) = make_plan([with_calib], CurateConfig(stride=1)).shards[0].segments
+        assert (seg.error or "").startswith(want_error or "") and (seg.error is None) == (want_error is None)
+        assert proxy.get_bytes <= sizes[0] + 2 * listings, proxy.get_bytes  # at most a pair's bytes
 
     cfg = CurateConfig(stride=1, samples_per_shard=5, mono="none")
     assert run_curation([local], cfg, tmp_path / "ref").exit_code == 1  # the unpaired file is an error row
