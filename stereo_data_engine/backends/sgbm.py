@@ -9,6 +9,8 @@ what make them usable.
 
 from __future__ import annotations
 
+import functools
+
 import cv2
 import numpy as np
 
@@ -168,6 +170,8 @@ class SGBMTeacher:
             speckleRange=self.speckle_range,
             mode=_MODES[self.mode],
         )
+        self._nan_cache: np.ndarray | None = None  # see _nans
+        self._grid_cache: tuple[np.ndarray, np.ndarray] | None = None  # see _lr_check
 
     def __call__(
         self, left: np.ndarray, right: np.ndarray, *, min_disparity: int, num_disparities: int, ref: FrameRef
@@ -202,22 +206,24 @@ class SGBMTeacher:
         if max(abs(min_d), abs(min_d + num_d)) >= w:
             raise ValueError(f"sgbm: search range [{min_d}, {min_d + num_d}) does not fit a {w} px wide image")
 
-        disp_l = self._disparity(left, right, min_d, num_d)
-        # The right view's disparity: mirroring both views and swapping them
-        # turns "match right pixels in the left view" into the usual left-view
-        # problem with the same (positive) disparities: a point at x_r, x_l
-        # lands at W-1-x_r in the new left and W-1-x_l in the new right.
-        disp_r = self._disparity(right[:, ::-1], left[:, ::-1], min_d, num_d)[:, ::-1]
+        raw_l, raw_r = self._match(left, right, min_d, num_d)
         # Unmatched pixels go before the LR check, in both views: a right
         # pixel on a flat surface must not vouch for a left one.
-        threshold = self.texture_threshold(left, right)
-        self._drop_unconfident(disp_l, left, min_d, num_d, threshold)
-        self._drop_unconfident(disp_r, right, min_d, num_d, threshold)
+        if self.min_texture > 0:
+            luma_l, luma_r = _luma(left), _luma(right)
+            threshold = self._threshold(luma_l, luma_r)
+        else:
+            luma_l = luma_r = None
+            threshold = 0.0
+        disp_l = self._confident(raw_l, luma_l, min_d, num_d, threshold)
+        disp_r = self._confident(raw_r, luma_r, min_d, num_d, threshold)
         return TeacherOutput(disparity=disp_l, lr_consistent=self._lr_check(disp_l, disp_r))
 
-    def _disparity(self, left: np.ndarray, right: np.ndarray, min_d: int, num_d: int) -> np.ndarray:
-        """float32 (H, W) left-view disparity, NaN where invalid."""
-        h, w = left.shape[:2]
+    def _match(self, left: np.ndarray, right: np.ndarray, min_d: int, num_d: int) -> tuple[np.ndarray, np.ndarray]:
+        """The two matcher passes: int16 (H, W) disparity codes (OpenCV's
+        fixed point, 16 per px; invalid is ``(min_d - 1) * 16``) of the left
+        view and of the right view, each in its own view's columns."""
+        w = left.shape[1]
         # StereoSGBM leaves columns x < min_d + num_d (and x >= W + min_d when
         # min_d < 0) invalid because part of the range falls off the image.
         # Zero padding gives those pixels a full range: pixels whose match
@@ -225,17 +231,21 @@ class SGBMTeacher:
         # flags, and all the others get an answer.
         pad_l = max(min_d + num_d, 0)
         pad_r = max(-min_d, 0)
-        left, right = np.ascontiguousarray(left), np.ascontiguousarray(right)  # flipped views
-        if pad_l or pad_r:
-            left = cv2.copyMakeBorder(left, 0, 0, pad_l, pad_r, cv2.BORDER_CONSTANT, value=0)
-            right = cv2.copyMakeBorder(right, 0, 0, pad_l, pad_r, cv2.BORDER_CONSTANT, value=0)
+
+        def padded(img: np.ndarray) -> np.ndarray:
+            if not (pad_l or pad_r):
+                return img
+            return cv2.copyMakeBorder(img, 0, 0, pad_l, pad_r, cv2.BORDER_CONSTANT, value=0)
+
         self._sgbm.setMinDisparity(min_d)
         self._sgbm.setNumDisparities(num_d)
-        raw = self._sgbm.compute(left, right)[:, pad_l : pad_l + w]
-        # Fixed point with 4 fractional bits; invalid is (min_d - 1) * 16.
-        disp = raw.astype(np.float32) / np.float32(16.0)
-        disp[raw < min_d * 16] = np.nan
-        return np.ascontiguousarray(disp)
+        raw_l = self._sgbm.compute(padded(left), padded(right))[:, pad_l : pad_l + w]
+        # The right view's disparity: mirroring both views and swapping them
+        # turns "match right pixels in the left view" into the usual left-view
+        # problem with the same (positive) disparities: a point at x_r, x_l
+        # lands at W-1-x_r in the new left and W-1-x_l in the new right.
+        mirrored = self._sgbm.compute(padded(cv2.flip(right, 1)), padded(cv2.flip(left, 1)))
+        return raw_l, cv2.flip(mirrored[:, pad_l : pad_l + w], 1)
 
     def texture_threshold(self, left: np.ndarray, right: np.ndarray) -> float:
         """Grey levels: ``max(min_texture, noise_factor * noise)`` with
@@ -243,33 +253,114 @@ class SGBMTeacher:
         (H, W, 3) RGB); 0 when ``min_texture`` is 0 (test off)."""
         if self.min_texture <= 0:
             return 0.0
-        noise = max(camera_noise(left), camera_noise(right)) if self.noise_factor > 0 else 0.0
+        return self._threshold(_luma(left), _luma(right))
+
+    def _threshold(self, luma_l: np.ndarray, luma_r: np.ndarray) -> float:
+        """:meth:`texture_threshold` from the two views' uint8 (H, W) luma."""
+        noise = max(_luma_noise(luma_l), _luma_noise(luma_r)) if self.noise_factor > 0 else 0.0
         return max(self.min_texture, self.noise_factor * noise)
 
-    def _drop_unconfident(self, disp: np.ndarray, image: np.ndarray, min_d: int, num_d: int, threshold: float) -> None:
-        """Set ``disp`` (float32 (H, W), that view's disparity) to NaN in
-        place where ``image`` (uint8 (H, W, 3) RGB, the same view) has too
-        little texture in the matching window or the answer sits at an end
-        of the search window. See the class docstring."""
-        if self.range_edge_px > 0:
-            with np.errstate(invalid="ignore"):
-                at_edge = (disp < min_d + self.range_edge_px) | (disp > min_d + num_d - 1 - self.range_edge_px)
-            disp[at_edge] = np.nan
+    def _confident(self, raw: np.ndarray, luma: np.ndarray | None, min_d: int, num_d: int,
+                   threshold: float) -> np.ndarray:
+        """float32 (H, W) disparity in px from one view's int16 codes ``raw``,
+        ``NaN`` where SGBM has no answer, where the answer sits at an end of
+        the search window or where ``luma`` (uint8 (H, W), the same view) has
+        too little texture in the matching window. See the class docstring.
+
+        The rule is decided on the codes and the window energy, without a
+        float disparity or a square root per pixel: the codes it keeps form
+        one interval (:func:`_kept_codes`, the rule evaluated on every int16
+        code), and ``sqrt(energy) < threshold`` is ``energy < e*`` for one
+        float32 ``e*`` (:func:`_energy_floor`), the same decisions bit for bit."""
+        lo, hi = _kept_codes(min_d, num_d, self.range_edge_px)
+        keep = cv2.inRange(raw, lo, hi)  # uint8 0 / 255
         if threshold > 0:
-            disp[texture_energy(image, self.block_size) < threshold] = np.nan
+            floor = _energy_floor(threshold)
+            if floor > 0:  # 0: sqrt(0) already passes, so does every window
+                keep &= cv2.compare(_window_energy(luma, self.block_size), floor, cv2.CMP_GE)
+        # Fixed point with 4 fractional bits: the scaling is exact.
+        disp = np.multiply(raw, np.float32(1 / 16), dtype=np.float32)
+        return cv2.copyTo(self._nans(disp.shape), cv2.bitwise_not(keep), disp)
+
+    def _nans(self, shape: tuple[int, int]) -> np.ndarray:
+        """A float32 ``shape`` array of NaN, kept between calls (read only)."""
+        if self._nan_cache is None or self._nan_cache.shape != shape:
+            self._nan_cache = np.full(shape, np.nan, np.float32)
+        return self._nan_cache
 
     def _lr_check(self, disp_l: np.ndarray, disp_r: np.ndarray) -> np.ndarray:
-        """bool (H, W): ``|dL(x) - dR(round(x - dL(x)))| <= threshold``."""
+        """bool (H, W): ``|dL(x) - dR(round(x - dL(x)))| <= threshold``;
+        False where ``dL`` is NaN, where ``round(x - dL(x))`` falls off the
+        right view or lands on a NaN."""
         h, w = disp_l.shape
-        x = np.arange(w, dtype=np.float32)[None, :]
-        valid = np.isfinite(disp_l)
-        xr = np.rint(x - np.where(valid, disp_l, 0.0))
-        valid &= (xr >= 0) & (xr <= w - 1)
-        xr_idx = np.clip(xr, 0, w - 1).astype(np.intp)
-        d_r = np.take_along_axis(disp_r, xr_idx, axis=1)
-        with np.errstate(invalid="ignore"):  # NaN on either side -> inconsistent
-            ok = np.abs(disp_l - d_r) <= self.lr_threshold_px
-        return valid & ok
+        if self._grid_cache is None or self._grid_cache[1].shape != (h, w):
+            self._grid_cache = (np.arange(w, dtype=np.float32)[None, :],
+                                np.repeat(np.arange(h, dtype=np.float32)[:, None], w, axis=1))
+        columns, rows = self._grid_cache
+        xr = np.subtract(columns, disp_l)  # NaN where dL is
+        np.rint(xr, out=xr)
+        # Whole-pixel coordinates, so nearest-neighbour remap is a gather;
+        # off the view it reads NaN.
+        d_r = cv2.remap(disp_r, xr, rows, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=np.nan)
+        # NaN on either side -> inconsistent
+        return cv2.absdiff(disp_l, d_r) <= self.lr_threshold_px
+
+
+@functools.lru_cache(maxsize=1024)
+def _kept_codes(min_d: int, num_d: int, range_edge_px: float) -> tuple[int, int]:
+    """The int16 disparity codes the matcher's validity and the range test
+    keep, as ``(lo, hi)`` inclusive: the rule evaluated on all 65536 codes in
+    float32, as a per-pixel implementation would. ``lo > hi`` keeps none."""
+    codes = np.arange(-(2**15), 2**15, dtype=np.int32).astype(np.int16)
+    disp = codes.astype(np.float32) / np.float32(16.0)
+    keep = codes >= min_d * 16  # below: the matcher's "no answer"
+    if range_edge_px > 0:
+        keep &= (disp >= min_d + range_edge_px) & (disp <= min_d + num_d - 1 - range_edge_px)
+    kept = codes[keep]
+    if kept.size == 0:
+        return 1, 0
+    lo, hi = int(kept[0]), int(kept[-1])
+    assert kept.size == hi - lo + 1, "kept codes must be one interval"  # monotone rule
+    return lo, hi
+
+
+def _energy_floor(threshold: float) -> float:
+    """The least float32 ``e >= 0`` with ``not sqrt(e) < threshold`` as
+    float32 arithmetic decides it: ``sqrt(max(E, 0)) < threshold`` is
+    ``E < e*`` for every float32 ``E`` (the rounded square root is monotone).
+    Found by bisection on the bit patterns of non-negative float32, which
+    sort as their values do."""
+    def passes(bits: int) -> bool:
+        e = np.array([bits], np.int32).view(np.float32)
+        return not bool((np.sqrt(e) < threshold)[0])
+
+    lo, hi = 0, 0x7F800000  # +inf passes
+    if passes(lo):
+        return 0.0
+    while hi - lo > 1:  # passes(lo) is False, passes(hi) True
+        mid = (lo + hi) // 2
+        lo, hi = (lo, mid) if passes(mid) else (mid, hi)
+    return float(np.array([hi], np.int32).view(np.float32)[0])
+
+
+def _luma(image: np.ndarray) -> np.ndarray:
+    """uint8 (H, W) BT.601 luma of uint8 (H, W, 3) RGB."""
+    return cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
+
+
+# The central difference (Y[x+1] - Y[x-1]) / 2.
+_DIFF_TAPS = np.float32([[-0.5, 0.0, 0.5]])
+
+
+def _window_energy(luma: np.ndarray, block_size: int) -> np.ndarray:
+    """float32 (H, W): :func:`texture_energy` squared, before the clip at 0
+    (box filtering may round a flat window a hair below 0)."""
+    # Blurring the uint8 luma straight into float32 is faster but rounds
+    # differently (a flat row would get a gradient).
+    grey = cv2.GaussianBlur(luma.astype(np.float32), (0, 0), 1.0, borderType=cv2.BORDER_REFLECT)
+    # One rounding of 0.5 * (b - a) in any tap order: Sobel's value.
+    gx = cv2.filter2D(grey, -1, _DIFF_TAPS, borderType=cv2.BORDER_REFLECT)
+    return cv2.boxFilter(cv2.multiply(gx, gx, dst=gx), -1, (block_size, block_size), borderType=cv2.BORDER_REFLECT)
 
 
 def texture_energy(image: np.ndarray, block_size: int) -> np.ndarray:
@@ -281,16 +372,14 @@ def texture_energy(image: np.ndarray, block_size: int) -> np.ndarray:
     ``block_size`` square (borders reflected). Only x-texture counts: the
     matcher searches along rows. Returns float32 (H, W).
     """
-    grey = cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_RGB2GRAY).astype(np.float32)
-    grey = cv2.GaussianBlur(grey, (0, 0), 1.0, borderType=cv2.BORDER_REFLECT)
-    gx = cv2.Sobel(grey, cv2.CV_32F, 1, 0, ksize=1, scale=0.5, borderType=cv2.BORDER_REFLECT)
-    energy = cv2.boxFilter(gx * gx, -1, (block_size, block_size), borderType=cv2.BORDER_REFLECT)
+    energy = _window_energy(_luma(image), block_size)
     return np.sqrt(np.maximum(energy, 0.0, out=energy), out=energy)
 
 
-# Immerkaer's noise operator: zero on any locally quadratic image, so mostly
-# noise; white noise of sigma s gives E|Y * N| = 6 s sqrt(2 / pi).
-_NOISE_KERNEL = np.float32([[1, -2, 1], [-2, 4, -2], [1, -2, 1]])
+# Immerkaer's noise operator [[1, -2, 1], [-2, 4, -2], [1, -2, 1]], the outer
+# product of [1, -2, 1] with itself: zero on any locally quadratic image, so
+# mostly noise; white noise of sigma s gives E|Y * N| = 6 s sqrt(2 / pi).
+_NOISE_TAPS = np.float32([1, -2, 1])
 _NOISE_FLOOR = 0.25  # grey levels: below this a window is clipped, synthetic or wiped by compression
 _NOISE_PERCENTILE = 5.0
 
@@ -308,19 +397,45 @@ def camera_noise(image: np.ndarray) -> float:
     and are skipped, so a black border cannot talk the threshold down. 0.0 when fewer than 1 %
     of the windows remain.
     """
-    luma = cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_RGB2GRAY)
-    response = np.abs(cv2.filter2D(luma.astype(np.float32), -1, _NOISE_KERNEL, borderType=cv2.BORDER_REFLECT))
-    local = cv2.boxFilter(response, -1, (7, 7), borderType=cv2.BORDER_REFLECT)
+    return _luma_noise(_luma(image))
+
+
+def _luma_noise(luma: np.ndarray) -> float:
+    """:func:`camera_noise` of a uint8 (H, W) luma."""
+    # Integer taps on integer pixels: exact (|response| <= 16 * 255), and so
+    # are the window sums (<= 49 * 4080); a window's mean is their float32
+    # quotient, correctly rounded as a float box filter's is.
+    response = cv2.sepFilter2D(luma, cv2.CV_16S, _NOISE_TAPS, _NOISE_TAPS, borderType=cv2.BORDER_REFLECT)
+    sums = cv2.boxFilter(np.abs(response, out=response), cv2.CV_32S, (7, 7), normalize=False,
+                         borderType=cv2.BORDER_REFLECT)
     # Dead pixels (a 3x3 neighbourhood of one value: clipped, synthetic or a
     # bar) carry no noise, and the operator ignores straight edges, so a
     # window that reaches one would read low: skip them.
     square = np.ones((3, 3), np.uint8)
-    dead = (cv2.dilate(luma, square) == cv2.erode(luma, square)).view(np.uint8)
-    near_dead = cv2.dilate(dead, np.ones((9, 9), np.uint8)) > 0
+    dead = cv2.compare(cv2.dilate(luma, square), cv2.erode(luma, square), cv2.CMP_EQ)
+    near_dead = cv2.dilate(dead, np.ones((9, 9), np.uint8))
     # Every other window in each direction: they overlap, so the percentile
     # barely moves, and it costs a quarter.
-    local = local[::2, ::2] * np.float32(np.sqrt(np.pi / 2) / 6)
-    kept = local[(local >= _NOISE_FLOOR) & ~near_dead[::2, ::2]]
+    local = np.divide(sums[::2, ::2], np.float32(49), dtype=np.float32)
+    local *= np.float32(np.sqrt(np.pi / 2) / 6)
+    kept = local[(local >= _NOISE_FLOOR) & (near_dead[::2, ::2] == 0)]
     if kept.size < 0.01 * local.size:
         return 0.0
-    return float(np.percentile(kept, _NOISE_PERCENTILE))
+    return _percentile(kept, _NOISE_PERCENTILE)
+
+
+def _percentile(values: np.ndarray, q: float) -> float:
+    """``np.percentile(values, q)`` (its default, linear interpolation) of a
+    1-D float32 array without NaN, by one partition: numpy's partitions at
+    four ranks and takes about four times as long. The interpolation is
+    numpy's, in float32 (``_lerp``), so the result is the same bit for bit."""
+    n = values.size
+    g = (n - 1) * (q / 100)  # the virtual index, float64 as numpy has it
+    if g >= n - 1:
+        return float(values.max())
+    k = int(np.floor(g))
+    t = float(g - k)
+    part = np.partition(values, k + 1)
+    a, b = part[: k + 1].max(), part[k + 1]  # the k-th and (k+1)-th smallest
+    diff = b - a
+    return float(b - diff * np.float32(1 - t) if t >= 0.5 else a + diff * np.float32(t))
