@@ -606,7 +606,8 @@ def check_rectification(
 
     If fewer than ``min_matches`` (30) survive, the statistics are ``NaN`` and
     ``enough_matches`` is False; the caller rejects the frame with reason
-    ``too_few_matches``. About 10 ms at 540x960 on one thread.
+    ``too_few_matches``. About 7 ms of CPU at 540x960 on one thread (ORB about
+    half, the 2-NN search and the refinement a fifth each).
     """
     _check_image(left, "left")
     _check_image(right, "right")
@@ -652,23 +653,21 @@ def check_rectification(
     if des_l is None or des_r is None or len(kp_l) < 2 or len(kp_r) < 2:
         return result(0)
 
-    knn = cv2.BFMatcher(cv2.NORM_HAMMING).knnMatch(des_l, des_r, k=2)
-    q_idx, t_idx = [], []
-    for pair in knn:
-        if len(pair) == 2 and pair[0].distance < ratio * pair[1].distance:
-            q_idx.append(pair[0].queryIdx)
-            t_idx.append(pair[0].trainIdx)
-    if len(q_idx) < min_matches:
-        return result(len(q_idx))
-    q = np.asarray(q_idx)
-    t = np.asarray(t_idx)
+    # The 2-NN search BFMatcher.knnMatch runs (cv2.batchDistance), as arrays:
+    # the same neighbours and distances without a DMatch object per pair.
+    dist, nidx = cv2.batchDistance(des_l, des_r, cv2.CV_32S, normType=cv2.NORM_HAMMING, K=2)
+    passed = dist[:, 0] < ratio * dist[:, 1]  # (N_l,) Lowe's ratio test
+    if int(passed.sum()) < min_matches:
+        return result(int(passed.sum()))
+    q = np.flatnonzero(passed)
+    t = nidx[passed, 0]
     _, t_first, t_count = np.unique(t, return_index=True, return_counts=True)
     unique = np.zeros(len(t), dtype=bool)
     unique[t_first[t_count == 1]] = True
     q, t = q[unique], t[unique]
 
-    pts_l = np.array([kp_l[i].pt for i in q], dtype=np.float64).reshape(-1, 2)
-    pts_r = np.array([kp_r[i].pt for i in t], dtype=np.float64).reshape(-1, 2)
+    pts_l = cv2.KeyPoint_convert(kp_l)[q].astype(np.float64).reshape(-1, 2)  # (N, 2) x, y
+    pts_r = cv2.KeyPoint_convert(kp_r)[t].astype(np.float64).reshape(-1, 2)
     max_dy_det = max_dy_fraction * det_l.shape[0]
     keep = np.abs(pts_r[:, 1] - pts_l[:, 1]) <= max_dy_det
     pts_l, pts_r = pts_l[keep], pts_r[keep]

@@ -45,7 +45,7 @@ def _hsv_of_mean(rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     ([0, 1], ``(max - min) / max``) and value (0-255)."""
     r, g, b = rgb[..., 0], rgb[..., 1], rgb[..., 2]
     # Pairwise, not rgb.max(axis=-1): numpy reduces a length-3 last axis
-    # element by element (4 ms of the sky heuristic's 9 at 540x960).
+    # element by element (several times slower).
     v = np.maximum(np.maximum(r, g), b)
     c = v - np.minimum(np.minimum(r, g), b)
     safe = np.where(c > 0, c, np.float32(1.0))
@@ -61,9 +61,9 @@ def robust_min_disparity(disparity: np.ndarray, percentile: float = 1.0, step: i
     there are none). Used as the "far" reference of
     :func:`detect_sky_heuristic` when the pair's infinity disparity is unknown
     (converged footage, or shifted by an unknown amount)."""
-    sample = disparity[::step, ::step]
-    finite = sample[np.isfinite(sample)]
-    return float(np.percentile(finite, percentile)) if finite.size else None
+    sample = np.ascontiguousarray(disparity[::step, ::step])  # one strided read, then contiguous passes
+    finite = sample[np.isfinite(sample)]  # a copy: partitioning it in place leaves the input alone
+    return float(np.percentile(finite, percentile, overwrite_input=True)) if finite.size else None
 
 
 def detect_sky_heuristic(
@@ -202,10 +202,9 @@ def detect_sky_heuristic(
     texture *= np.float32(0.25)
 
     reference = infinity_disparity if infinity_disparity is not None else robust_min_disparity(disparity)
-    # ~(d >= limit) is True for NaN and for far disparities alike.
     limit = np.float32((reference if reference is not None else 0.0) + max_sky_disparity)
-    far = ~(disparity >= limit)
-    far_share = cv2.resize(far.view(np.uint8) * np.uint8(255), grid, interpolation=cv2.INTER_AREA)
+    far255 = _far_u8(disparity, limit)  # uint8 (H, W): 255 far or unmatched, 0 near
+    far_share = cv2.resize(far255, grid, interpolation=cv2.INTER_AREA)
 
     min_cells = min_area_fraction * grid[0] * grid[1]
     candidate = ((texture < texture_threshold) & (far_share >= 128)).astype(np.uint8)
@@ -214,36 +213,73 @@ def detect_sky_heuristic(
     touching = touching[touching != 0]  # label 0 is the background
     keep = np.zeros(count, dtype=bool)
     keep[touching[stats[touching, cv2.CC_STAT_AREA] >= min_cells]] = True
-    region = keep[labels]
+    region = keep[labels]  # bool (rows, cols) cells
+    if not region.any():  # nothing smooth, far and top-connected: no sky, nothing undecided
+        none = np.zeros((h, w), dtype=bool)
+        return SkyOutput(none, none.copy())
 
     # Positive evidence: the cell's mean colour (noise averaged away) is blue
-    # and as bright as the rest of the frame.
-    mean_rgb = cv2.resize(work, grid, interpolation=cv2.INTER_AREA).astype(np.float32)
-    hue, sat, val = _hsv_of_mean(mean_rgb)
-    rest = val[~region]
-    bright_enough = val >= (np.float32(np.median(rest)) if rest.size else np.float32(0.0))
-    blue = region & (hue >= lo_hue) & (hue <= hi_hue) & (sat >= np.float32(min_saturation)) & bright_enough
+    # and as bright as the rest of the frame. Brightness is needed for every
+    # cell (the median of the rest), hue and saturation only inside the region.
+    mean_rgb = cv2.resize(work, grid, interpolation=cv2.INTER_AREA)  # uint8 (rows, cols, 3)
+    brightness = cv2.max(cv2.max(mean_rgb[..., 0], mean_rgb[..., 1]), mean_rgb[..., 2])  # uint8 HSV value
+    rest_median = _median_u8(brightness, ~region)
+    inside = np.flatnonzero(region)
+    hue, sat, val = _hsv_of_mean(mean_rgb.reshape(-1, 3)[inside].astype(np.float32))
+    blue_inside = (hue >= lo_hue) & (hue <= hi_hue) & (sat >= np.float32(min_saturation)) & (val >= rest_median)
+    blue = np.zeros(region.size, dtype=bool)
+    blue[inside[blue_inside]] = True
+    blue = blue.reshape(region.shape)
     count, groups = cv2.connectedComponents(blue.view(np.uint8), connectivity=8)
     seeded = np.zeros(count, dtype=bool)
-    seeded[np.unique(groups[blue & (sat >= np.float32(seed_saturation))])] = True
+    seeded[np.unique(groups.reshape(-1)[inside[blue_inside & (sat >= np.float32(seed_saturation))]])] = True
     seeded[0] = False  # label 0 is the background
     sky_cells = seeded[groups]
 
-    def to_work(cells: np.ndarray) -> np.ndarray:
-        return cv2.resize(cells.view(np.uint8), (work_w, work_h), interpolation=cv2.INTER_NEAREST).view(bool)
-
-    # Cells straddling a low-contrast edge (sky over a beige wall) mix both
-    # colours: keep only pixels that are themselves sky-coloured (half the
-    # cell saturation: camera noise moves a pixel's saturation by ~0.03).
-    # (OpenCV's uint8 HSV: ~10x faster than float; hue in 1/256 turns, saturation in 1/255.)
-    px_hsv = cv2.cvtColor(work, cv2.COLOR_RGB2HSV_FULL)
-    px_hue = px_hsv[..., 0]
-    blue_px = (px_hue >= np.uint8(np.ceil(lo_hue * 256 / 360))) & (px_hue <= np.uint8(min(255, np.floor(hi_hue * 256 / 360))))
-    blue_px &= px_hsv[..., 1] >= np.uint8(np.ceil(0.5 * min_saturation * 255))
-    # Both masks in one uint8 code (bit 0 sky, bit 1 candidate region), resized to full size once.
-    code = (to_work(sky_cells) & blue_px).view(np.uint8) | (to_work(region).view(np.uint8) << np.uint8(1))
+    # Both masks in one uint8 code per cell (bit 0 sky, bit 1 candidate region;
+    # sky cells lie inside the region), upsampled (nearest) once.
+    code = cv2.resize(sky_cells.view(np.uint8) | (region.view(np.uint8) << np.uint8(1)), (work_w, work_h),
+                      interpolation=cv2.INTER_NEAREST)
+    sky_rows = np.flatnonzero(sky_cells.any(axis=1))
+    if sky_rows.size:
+        # Cells straddling a low-contrast edge (sky over a beige wall) mix both
+        # colours: keep only pixels that are themselves sky-coloured (half the
+        # cell saturation: camera noise moves a pixel's saturation by ~0.03).
+        # OpenCV's uint8 HSV (~10x faster than float; hue in 1/256 turns,
+        # saturation in 1/255), on the rows the sky cells cover (and a row more).
+        y0 = max(0, int(sky_rows[0]) * work_h // grid[1] - 1)
+        y1 = min(work_h, -(-(int(sky_rows[-1]) + 1) * work_h // grid[1]) + 1)
+        px_hsv = cv2.cvtColor(work[y0:y1], cv2.COLOR_RGB2HSV_FULL)
+        lo_px = min(256, int(np.ceil(lo_hue * 256 / 360)))
+        hi_px = min(255, int(np.floor(hi_hue * 256 / 360)))
+        sat_px = int(np.ceil(0.5 * min_saturation * 255))
+        if lo_px <= hi_px:
+            blue_px = cv2.inRange(px_hsv, (lo_px, sat_px, 0), (hi_px, 255, 255))  # uint8 255 = sky-coloured
+        else:  # a hue range narrower than one OpenCV hue step
+            blue_px = np.zeros(px_hsv.shape[:2], dtype=np.uint8)
+        rows = code[y0:y1]
+        np.bitwise_and(rows, blue_px | np.uint8(0xFE), out=rows)  # clear the sky bit of other pixels
     if (work_h, work_w) != (h, w):
         code = cv2.resize(code, (w, h), interpolation=cv2.INTER_NEAREST)
-    sky = (code & np.uint8(1)).view(bool) & far
-    undecided = (code >> np.uint8(1)).view(bool) & far & ~sky
-    return SkyOutput(sky, undecided)
+    cv2.bitwise_and(code, far255, dst=code)  # both masks hold only far-or-unmatched pixels
+    return SkyOutput(code == 3, code == 2)
+
+
+def _far_u8(disparity: np.ndarray, limit: np.float32) -> np.ndarray:
+    """uint8 ``(H, W)``: 255 where ``disparity`` is not ``>= limit`` (far, or
+    NaN: unmatched), else 0 -- ``~(disparity >= limit)`` in one OpenCV pass."""
+    if disparity.dtype in (np.float32, np.float64):
+        return cv2.bitwise_not(cv2.compare(disparity, float(limit), cv2.CMP_GE))
+    return (~(disparity >= limit)).view(np.uint8) * np.uint8(255)
+
+
+def _median_u8(values: np.ndarray, where: np.ndarray) -> np.float32:
+    """``np.median`` of the uint8 ``values[where]`` as float32 (0 when
+    ``where`` is empty), from a histogram: exact, as the values are integers."""
+    counts = np.bincount(values[where], minlength=256)
+    n = int(counts.sum())
+    if n == 0:
+        return np.float32(0.0)
+    cum = np.cumsum(counts)
+    lo, hi = np.searchsorted(cum, (n - 1) // 2, side="right"), np.searchsorted(cum, n // 2, side="right")
+    return np.float32((int(lo) + int(hi)) / 2)

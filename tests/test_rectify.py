@@ -462,3 +462,69 @@ def test_shift_right_image_validation():
         shift_right_image(img, -1)
     with pytest.raises(TypeError):
         shift_right_image(img, 2.0)
+
+
+# ------------------------------------------------------------ the check's matching step
+
+
+def _reference_check(left, right, *, ratio=0.75, max_dy_fraction=0.05, min_matches=30):
+    """Steps 1-6 of check_rectification's docstring, the matching done with
+    BFMatcher.knnMatch one DMatch pair at a time; (num_matches, statistics,
+    points) or (num_matches, None, None) when too few survive."""
+    gray = [img if img.ndim == 2 else cv2.cvtColor(img, cv2.COLOR_RGB2GRAY) for img in (left, right)]
+    h, w = gray[0].shape
+    det_s = min(1.0, 480 / w)
+    det = [g if det_s >= 1 else cv2.resize(g, (max(8, round(w * det_s)), max(8, round(h * det_s))),
+                                           interpolation=cv2.INTER_AREA) for g in gray]
+    orb = cv2.ORB_create(nfeatures=500, scaleFactor=1.2, nlevels=1, edgeThreshold=31, patchSize=31, fastThreshold=12)
+    (kp_l, des_l), (kp_r, des_r) = orb.detectAndCompute(det[0], None), orb.detectAndCompute(det[1], None)
+    pairs = [(m[0].queryIdx, m[0].trainIdx) for m in cv2.BFMatcher(cv2.NORM_HAMMING).knnMatch(des_l, des_r, k=2)
+             if len(m) == 2 and m[0].distance < ratio * m[1].distance]
+    claims = {}
+    for _, t in pairs:
+        claims[t] = claims.get(t, 0) + 1
+    pairs = [(q, t) for q, t in pairs if claims[t] == 1]  # one-to-one
+    max_dy = max_dy_fraction * det[0].shape[0]
+    pairs = [(q, t) for q, t in pairs if abs(kp_r[t].pt[1] - kp_l[q].pt[1]) <= max_dy]
+    if len(pairs) < min_matches:
+        return len(pairs), None, None
+    up = 1.0 / det_s
+    pl = (np.array([kp_l[q].pt for q, _ in pairs]) + 0.5) * up - 0.5
+    pr0 = (np.array([kp_r[t].pt for _, t in pairs]) + 0.5) * up - 0.5
+    levels = 1 + math.ceil(math.log2(up) - 1e-9) if up > 1 else 1
+    p1, status, _ = cv2.calcOpticalFlowPyrLK(
+        gray[0], gray[1], pl.astype(np.float32).reshape(-1, 1, 2), pr0.astype(np.float32).reshape(-1, 1, 2).copy(),
+        winSize=(15, 15), maxLevel=levels - 1, criteria=(cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 20, 0.01),
+        flags=cv2.OPTFLOW_USE_INITIAL_FLOW)  # fmt: skip
+    pr = p1.reshape(-1, 2).astype(np.float64)
+    ok = (status.ravel() == 1) & np.all(np.isfinite(pr), axis=1) & (np.abs(pr - pr0).max(axis=1) <= 2.0 * up)
+    ok &= np.abs(pr[:, 1] - pl[:, 1]) <= max_dy * up
+    dy, dx = (pr[:, 1] - pl[:, 1])[ok], (pl[:, 0] - pr[:, 0])[ok]
+    if ok.sum() < min_matches:
+        return int(ok.sum()), None, None
+    stats = (np.median(np.abs(dy)), np.median(dy), *np.percentile(dx, (5.0, 98.0)))
+    return int(ok.sum()), stats, ((pl[ok] + 0.5) / 1.0 - 0.5, (pr[ok] + 0.5) / 1.0 - 0.5)  # full resolution (w <= 1920)
+
+
+def test_check_equals_the_reference_matching_on_real_looking_scenes():
+    from scenes_sky import outdoor_scene
+    from scenes_texture import flat_with_noise, textured_room, textured_scene
+
+    pairs = [_plane_pair(d=12), (outdoor_scene(270, 480).scene.left, outdoor_scene(270, 480).scene.right)]
+    for scene in (textured_scene(300, 960, texture="foliage"), textured_scene(270, 480, texture="wood"),
+                  textured_room(240, 320), flat_with_noise(120, 160, noise_sigma=2.0)):
+        pairs.append((scene.left, scene.right))
+    pairs.append((pairs[-2][1], pairs[-2][0]))  # eyes swapped: negative disparities
+    judged = 0
+    for left, right in pairs:
+        c = check_rectification(left, right)
+        n, stats, points = _reference_check(left, right)
+        assert c.num_matches == n
+        if stats is None:
+            assert not c.enough_matches and np.isnan(c.vertical_error_px)
+            continue
+        judged += 1
+        got = (c.vertical_error_px, c.vertical_offset_px, c.disp_min_px, c.disp_max_px)
+        assert got == tuple(float(v) for v in stats)  # bit for bit
+        assert np.array_equal(c.points_left, points[0]) and np.array_equal(c.points_right, points[1])
+    assert judged >= 5
