@@ -254,10 +254,10 @@ def probe_remote_video(url: str) -> VideoProbe | None:
     server without range requests)."""
     import av
 
-    from .storage import REMOTE_READ_BLOCK, RemoteStream
+    from .storage import RemoteStream
 
     shown = display_path(url)
-    with RemoteStream(url, block_size=REMOTE_READ_BLOCK, max_blocks=64) as fh:
+    with RemoteStream(url) as fh:
         try:
             container = av.open(fh, mode="r")
         except (av.FFmpegError, ValueError) as exc:
@@ -442,16 +442,17 @@ def iter_frames(
         if spec.kind == "image-folder":
             yield from _iter_remote_image_pairs(spec, frame_indices)
             return
-        streamed = _iter_remote_video(spec, frame_indices, expected_end)
-        try:
-            first = next(streamed, None)
-        except _StreamUnusable as exc:
-            _warn_fallback(spec, str(exc))
-        else:
-            if first is not None:
-                yield first
-                yield from streamed
-            return
+        if display_path(spec.path) not in _UNSTREAMABLE:
+            streamed = _iter_remote_video(spec, frame_indices, expected_end)
+            try:
+                first = next(streamed, None)
+            except _StreamUnusable as exc:
+                _warn_fallback(spec, str(exc))
+            else:
+                if first is not None:
+                    yield first
+                    yield from streamed
+                return
     with local_source(spec) as local:
         if local.kind == "image-folder":
             yield from _iter_image_pairs(local, frame_indices)
@@ -459,13 +460,13 @@ def iter_frames(
             yield from _iter_video(local, frame_indices, expected_end)
 
 
-_WARNED: set[str] = set()  # sources this process warned about falling back to a whole copy
+_UNSTREAMABLE: set[str] = set()  # sources this process found it cannot stream: read from the cache from then on
 
 
 def _warn_fallback(spec: SourceSpec, why: str) -> None:
     shown = display_path(spec.path)
-    if shown not in _WARNED:
-        _WARNED.add(shown)
+    if shown not in _UNSTREAMABLE:
+        _UNSTREAMABLE.add(shown)
         log.warning("%s: cannot stream the source (%s); fetching it whole into this machine's source cache instead",
                     shown, why)
 

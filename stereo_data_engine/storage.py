@@ -314,7 +314,7 @@ def localize(url: str, root: Path | None = None) -> Path:
 # ---------------------------------------------------------------- source cache
 
 DEFAULT_SOURCE_CACHE_GB = 50.0
-REMOTE_READ_BLOCK = 1 << 16  # ranged reads of a probe: 64 KiB blocks (FFmpeg reads 32 KiB at a time)
+REMOTE_READ_BLOCK = 1 << 16  # the smallest ranged read (a probe's header reads, a seek): 64 KiB (FFmpeg reads 32 KiB at a time)
 
 
 def cache_root() -> Path:
@@ -351,53 +351,47 @@ def remote_source_mode() -> str:
     return text.lower()
 
 
-# Ranged reads of a streamed source: about 1/64 of the file per request,
-# 64 KiB to 8 MiB. A segment then costs its own bytes plus at most a few
-# blocks (the header's, the partial blocks at either end), and a whole
-# file at most ~64 requests below 512 MiB.
-STREAM_BLOCK_MIN = 1 << 16
+# Ranged reads of a streamed source. A read where no run of reads ended
+# asks for STREAM_BLOCK_MIN bytes; a read that continues a run asks for a
+# quarter of what the run has fetched so far (at most STREAM_BLOCK_MAX).
+# So header reads and seeks cost a small block, a long sequential decode
+# takes ~1 request per 8 MiB, and what is fetched past the last byte the
+# decoder wanted is at most a quarter of the run plus one small block.
+STREAM_BLOCK_MIN = REMOTE_READ_BLOCK
 STREAM_BLOCK_MAX = 8 << 20
-STREAM_BLOCKS_PER_FILE = 64
-STREAM_MAX_BLOCKS = 8  # blocks kept per stream: the header's and the read position's (<= 64 MiB)
-
-
-def stream_block_size(size: int) -> int:
-    """Bytes per ranged read when streaming a file of ``size`` bytes
-    (a multiple of 64 KiB, see the constants above)."""
-    block = max(STREAM_BLOCK_MIN, min(STREAM_BLOCK_MAX, size // STREAM_BLOCKS_PER_FILE))
-    return block - block % STREAM_BLOCK_MIN
+STREAM_KEEP_BYTES = 32 << 20  # fetched ranges kept per stream (the header's, the read position's)
 
 
 class RemoteStream(io.BufferedIOBase):
     """A remote file as a seekable, read-only binary stream of ranged reads
-    (blocks of :func:`stream_block_size`, the last few kept), for a decoder
-    that calls back into Python: OpenCV's ``VideoCapture`` on a stream.
+    (sizes: see the constants above; ranges kept up to
+    :data:`STREAM_KEEP_BYTES`, least recently used out), for a decoder that
+    calls back into Python: OpenCV's ``VideoCapture`` on a stream, PyAV's
+    probe.
 
     Its ``read`` and ``seek`` never raise -- a Python exception inside a
     native decoder's callback crashes the process -- so a failure (the
-    object deleted, the network down after fsspec's retries) ends the
-    stream like an end of file, and the exception is kept in
-    :attr:`error` for the caller to report once the decoder returns.
-    Opening (a missing object, a protocol without ranged reads) raises as
-    usual, before any decoder sees the stream.
+    object deleted, the network down after fsspec's retries, a server that
+    answers a ranged read with other bytes) ends the stream like an end of
+    file, and the exception is kept in :attr:`error` for the caller to
+    report once the decoder returns. Opening (a missing object) raises as
+    usual, before any decoder sees the stream. :attr:`fetched` and
+    :attr:`requests` count what was read from the store."""
 
-    A probe reads the container header in small blocks kept for its
-    jumps (an MP4's index is often at the end): ``block_size=``
-    :data:`REMOTE_READ_BLOCK`, ``max_blocks=64``."""
-
-    def __init__(self, url: str, block_size: int | None = None, max_blocks: int = STREAM_MAX_BLOCKS):
+    def __init__(self, url: str, min_block: int = STREAM_BLOCK_MIN, max_block: int = STREAM_BLOCK_MAX):
         super().__init__()
         self.url = normalize_location(url)
-        fs, path = filesystem(self.url)
-        size = int(fs.info(path)["size"])
-        self.block_size = block_size or stream_block_size(size)
-        self._fh = fs.open(path, "rb", cache_type="blockcache", block_size=self.block_size,
-                           cache_options={"maxblocks": max_blocks})
-        if not self._fh.seekable():  # e.g. an HTTP server without range requests
-            self._fh.close()
-            raise StorageError(f"{url}: the server does not support ranged reads")
-        self.size = size
+        self._fs, self._path = filesystem(self.url)
+        self.size = int(self._fs.info(self._path)["size"])
+        self._min, self._max = min_block, max(min_block, max_block)
+        self._ranges: dict[int, bytes] = {}  # start -> bytes; insertion order = least recently used first
+        self._kept = 0
+        self._pos = 0
+        self._run_end: int | None = None
+        self._run_bytes = 0
         self.error: BaseException | None = None
+        self.fetched = 0
+        self.requests = 0
 
     def readable(self) -> bool:
         return True
@@ -406,13 +400,48 @@ class RemoteStream(io.BufferedIOBase):
         return True
 
     def tell(self) -> int:
-        return self._fh.tell()
+        return self._pos
+
+    def _fetch(self, pos: int) -> bytes:
+        if pos != self._run_end:
+            self._run_bytes = 0
+        length = max(self._min, min(self._max, self._run_bytes // 4))
+        following = min((s for s in self._ranges if s > pos), default=self.size)
+        end = min(pos + length, following, self.size)
+        data = self._fs.cat_file(self._path, start=pos, end=end)
+        self.requests += 1
+        if len(data) != end - pos:
+            raise StorageError(f"{self.url}: a ranged read of bytes {pos}-{end - 1} returned {len(data)} bytes "
+                               "(a server without range requests?)")
+        self.fetched += len(data)
+        self._run_end, self._run_bytes = end, self._run_bytes + len(data)
+        self._ranges[pos] = data
+        self._kept += len(data)
+        while self._kept > STREAM_KEEP_BYTES and len(self._ranges) > 1:
+            oldest = next(iter(self._ranges))
+            self._kept -= len(self._ranges.pop(oldest))
+        return data
+
+    def _range_at(self, pos: int) -> tuple[int, bytes]:
+        for start, data in self._ranges.items():
+            if start <= pos < start + len(data):
+                self._ranges[start] = self._ranges.pop(start)  # most recently used now
+                return start, data
+        return pos, self._fetch(pos)
 
     def read(self, n: int | None = -1) -> bytes:
         if self.error is not None:
             return b""
         try:
-            return self._fh.read(-1 if n is None else n)
+            want = self.size - self._pos if n is None or n < 0 else min(n, self.size - self._pos)
+            pieces = []
+            while want > 0:
+                start, data = self._range_at(self._pos)
+                piece = data[self._pos - start: self._pos - start + want]
+                pieces.append(piece)
+                self._pos += len(piece)
+                want -= len(piece)
+            return b"".join(pieces)
         except Exception as exc:  # noqa: BLE001 - see the class doc: never raise into the decoder
             self.error = exc
             return b""
@@ -421,19 +450,15 @@ class RemoteStream(io.BufferedIOBase):
         return self.read(n)
 
     def seek(self, offset: int, whence: int = io.SEEK_SET) -> int:
-        if self.error is not None:
+        base = {io.SEEK_SET: 0, io.SEEK_CUR: self._pos, io.SEEK_END: self.size}.get(whence)
+        if self.error is not None or base is None or base + offset < 0:
             return -1
-        try:
-            return self._fh.seek(offset, whence)
-        except Exception as exc:  # noqa: BLE001 - as in read
-            self.error = exc
-            return -1
+        self._pos = base + offset
+        return self._pos
 
     def close(self) -> None:
-        try:
-            self._fh.close()
-        finally:
-            super().close()
+        self._ranges.clear()
+        super().close()
 
 
 def _object_version(fs, path: str) -> str:

@@ -33,7 +33,7 @@ from stereo_data_engine.executor import run_curation  # noqa: E402
 from stereo_data_engine.frames import SourceReadError, StereoFrame, iter_frames  # noqa: E402
 from stereo_data_engine.plan import make_plan  # noqa: E402
 from stereo_data_engine.sources import resolve_sources  # noqa: E402
-from stereo_data_engine.storage import REMOTE_READ_BLOCK, stream_block_size  # noqa: E402
+from stereo_data_engine.storage import REMOTE_READ_BLOCK, STREAM_BLOCK_MIN  # noqa: E402
 from test_remote_sources import _digests, _upload  # noqa: E402
 
 FPS = 25
@@ -95,6 +95,17 @@ def _segment_bound(packets, first: int, last: int) -> int:
     return end[1] + end[2] - packets[key][1]
 
 
+def _stream_bound(packets, size: int, first: int, last: int) -> int:
+    """What streaming display frames ``first..last`` may fetch: the byte runs
+    the decoder reads -- the file header and first frames (OpenCV's open
+    decodes some: up to the end of the 8th packet), the index at the end,
+    the segment (:func:`_segment_bound`) -- each over-read by at most a
+    quarter plus one smallest block (storage.RemoteStream's rule)."""
+    head = packets[8][1] + packets[8][2]
+    tail = size - max(pos + n for _, pos, n, _ in packets)
+    return sum(int(1.25 * run) + STREAM_BLOCK_MIN for run in (head, tail, _segment_bound(packets, first, last)))
+
+
 @pytest.fixture(scope="module")
 def long_clip(tmp_path_factory):
     path = tmp_path_factory.mktemp("stream") / "long.mp4"
@@ -133,11 +144,8 @@ def test_a_mid_video_shard_streams_its_segment_and_equals_the_local_run(s3, long
     digests = _digests(out)
     assert sum(name.endswith(".left.jpg") for name in digests) == 11  # every frame kept: the equality means something
     assert digests == _digests(reference)
-    block = stream_block_size(size)
-    # + the blocks the capture's open reads (header, first frames, the index at the end), the
-    # segment's partial end blocks, and the probe's header reads
-    bound = _segment_bound(packets, 142, 152) + 8 * block + 4 * REMOTE_READ_BLOCK
-    assert bound < 0.35 * size, (bound, size)  # the bound itself is far below the file
+    bound = _stream_bound(packets, size, 142, 152) + 4 * REMOTE_READ_BLOCK  # + the probe's header reads
+    assert bound < 0.3 * size, (bound, size)  # the bound itself is far below the file
     assert fetched <= bound, (fetched, bound, size)
     assert not (cache_dir / "sources").exists()
 
@@ -166,8 +174,8 @@ def test_seeks_over_s3_are_frame_exact_for_videos_and_video_pairs(s3, long_clip,
     for f in frames:
         want = cv2.cvtColor(sequential[f.frame_index], cv2.COLOR_BGR2RGB)
         assert np.array_equal(f.left, want) and np.array_equal(f.right, want)
-    block = stream_block_size(path.stat().st_size)
-    assert proxy.get_bytes <= 2 * (_segment_bound(packets, 150, 154) + 8 * block) < 0.5 * 2 * path.stat().st_size
+    size = path.stat().st_size
+    assert proxy.get_bytes <= 2 * _stream_bound(packets, size, 150, 154) < 0.3 * 2 * size
     assert not (cache_dir / "sources").exists()
 
 
