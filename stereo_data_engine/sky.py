@@ -61,9 +61,29 @@ def robust_min_disparity(disparity: np.ndarray, percentile: float = 1.0, step: i
     there are none). Used as the "far" reference of
     :func:`detect_sky_heuristic` when the pair's infinity disparity is unknown
     (converged footage, or shifted by an unknown amount)."""
-    sample = np.ascontiguousarray(disparity[::step, ::step])  # one strided read, then contiguous passes
-    finite = sample[np.isfinite(sample)]  # a copy: partitioning it in place leaves the input alone
-    return float(np.percentile(finite, percentile, overwrite_input=True)) if finite.size else None
+    sample = np.ascontiguousarray(disparity[::step, ::step]).reshape(-1)  # one strided read
+    finite = np.isfinite(sample)
+    n = int(np.count_nonzero(finite))
+    if n == 0:
+        return None
+    if n >= 4096 and 0.0 <= percentile <= 10.0:
+        # np.percentile's 'linear' rule (Hyndman & Fan 7) uses the two order
+        # statistics around the virtual index (n - 1) * q and interpolates by
+        # its fraction. Both lie among the few values under a threshold read
+        # off a 1/8 subsample, so only those are partitioned; np.quantile on
+        # the pair does the interpolation exactly as it would on all n.
+        virtual = (n - 1) * np.true_divide(percentile, 100)
+        k = int(np.floor(virtual))
+        probe = sample[::8][finite[::8]]
+        rank = min(probe.size - 1, (k + 2) // 8 * 2 + 16)
+        threshold = np.partition(probe, rank)[rank]
+        low = sample[sample <= threshold]
+        low = low[np.isfinite(low)]  # drops -inf (NaN and +inf are above any threshold)
+        if low.size >= k + 2:  # every value up to the (k + 1)-th smallest is in ``low``
+            pair = np.partition(low, (k, k + 1))[k : k + 2]
+            return float(np.quantile(pair, float(virtual - np.floor(virtual))))
+    values = sample[finite]  # a copy: partitioning it in place leaves the input alone
+    return float(np.percentile(values, percentile, overwrite_input=True))
 
 
 def detect_sky_heuristic(

@@ -157,16 +157,24 @@ def test_frame_without_candidates_has_no_sky_and_nothing_undecided(scenes):
     assert not out.undecided[0, 0]
 
 
-def test_robust_min_disparity_is_the_percentile_of_the_sampled_finite_values():
+@pytest.mark.parametrize("dtype", [np.float32, np.float64, np.float16])
+def test_robust_min_disparity_is_the_percentile_of_the_sampled_finite_values(dtype):
+    """Exactly np.percentile of the sampled finite values, on frames large
+    enough for the partial selection (ties, holes, infinities, any percentile)."""
     rng = np.random.default_rng(1)
-    d = rng.normal(5.0, 3.0, (61, 87)).astype(np.float32)
-    d[rng.random(d.shape) < 0.3] = np.nan
-    d[0, :5] = np.inf
-    before = d.copy()
-    sample = d[::2, ::2]
-    assert robust_min_disparity(d) == float(np.percentile(sample[np.isfinite(sample)], 1.0))
-    assert np.array_equal(d, before, equal_nan=True)  # the input is left alone
+    for trial in range(40):
+        h, w = rng.integers(100, 300, 2)
+        d = (rng.normal(5.0, 3.0, (h, w)) if trial % 2 else rng.integers(0, 6, (h, w)).astype(float)).astype(dtype)
+        d[rng.random(d.shape) < rng.uniform(0.0, 0.7)] = np.nan
+        d[rng.random(d.shape) < 0.01] = np.inf
+        d[rng.random(d.shape) < 0.01] = -np.inf
+        percentile = float(rng.choice([0.0, 0.5, 1.0, 2.5, 10.0, 50.0]))
+        before = d.copy()
+        sample = d[::2, ::2]
+        assert robust_min_disparity(d, percentile) == float(np.percentile(sample[np.isfinite(sample)], percentile))
+        assert np.array_equal(d, before, equal_nan=True)  # the input is left alone
     assert robust_min_disparity(np.full((4, 4), np.nan, np.float32)) is None
+    assert robust_min_disparity(np.array([[np.inf, 2.0], [-np.inf, 3.0]], np.float32), step=1) == pytest.approx(2.01)
 
 
 def _random_frame(rng, h=48, w=64):
