@@ -377,3 +377,35 @@ def test_the_cache_switch_and_a_bad_value(s3, clip_small, tmp_path, cache_dir, m
     res = CliRunner().invoke(app, ["curate", str(clip_small.video), "--out", str(out), "--stride", "8"])
     assert res.exit_code != 0 and "SDE_REMOTE_SOURCES='sometimes': must be one of stream, cache" in res.output
     assert not out.exists()
+
+
+def test_a_remote_stream_reads_the_file_s_bytes_in_growing_ranges_and_never_raises():
+    """storage.RemoteStream, the stream the decoder reads: any seek/read
+    sequence returns the file's bytes; a sequential read grows its ranged
+    reads (few requests, over-read at most a quarter); a failure ends the
+    stream (b"", seek -1) and is kept, never raised into the decoder."""
+    import fsspec
+
+    from stereo_data_engine.storage import RemoteStream
+
+    rng = np.random.default_rng(0)
+    blob = rng.integers(0, 256, 3_000_000, dtype=np.uint8).tobytes()
+    fs = fsspec.filesystem("memory")
+    fs.pipe_file("/rs-test/blob.bin", blob)
+    with RemoteStream("memory://rs-test/blob.bin") as rs:
+        assert rs.size == len(blob) and rs.seek(0, 2) == len(blob) and rs.read(10) == b""
+        for _ in range(50):
+            pos, n = int(rng.integers(0, len(blob))), int(rng.integers(0, 200_000))
+            assert rs.seek(pos) == pos and rs.read(n) == blob[pos: pos + n]
+            assert rs.tell() == min(len(blob), pos + n)
+    with RemoteStream("memory://rs-test/blob.bin") as rs:
+        got = b"".join(iter(lambda: rs.read(32768), b""))
+        assert got == blob
+        assert rs.fetched == len(blob) and rs.requests <= 25, rs.requests
+    with RemoteStream("memory://rs-test/blob.bin") as rs:
+        rs.read(1_000_000)
+        assert rs.fetched <= 1.25 * 1_000_000 + STREAM_BLOCK_MIN
+        fs.rm("/rs-test/blob.bin")
+        rs.seek(2_000_000)
+        assert rs.read(100) == b"" and isinstance(rs.error, FileNotFoundError)
+        assert rs.seek(0) == -1 and rs.read(10) == b""
