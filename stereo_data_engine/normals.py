@@ -550,6 +550,7 @@ class _PlaneGrid:
         self.cell, self.radius = cell, radius
         self.hc, self.wc = -(-h // cell), -(-w // cell)
         self.support = support
+        self.support_u8 = support.view(np.uint8)
         weight = support.astype(np.float32)
         off = np.arange(cell, dtype=np.float32) - np.float32((cell - 1) / 2)  # pixel offset from its cell centre
         ox = np.tile(off, self.wc)[:w][None, :]
@@ -616,7 +617,8 @@ class _PlaneGrid:
         ``(hc, wc)``: value at the cell centre, gradients per px, and the
         residual of the cell's own mean against its window's plane (at the
         cell's centroid)."""
-        vals = np.where(self.support, values, np.float32(0)).astype(np.float32, copy=False)
+        values = np.ascontiguousarray(values, dtype=np.float32)
+        vals = cv2.copyTo(values, self.support_u8)  # values on the support, 0 elsewhere (np.where at 1/5 the cost)
         nv = self._pool(vals)  # sum of values per cell = n_i * mean_i
         box, sep, ramp, ones = self._box, self._sep, self._ramp, self._ones
         Sd = box(nv)
