@@ -171,6 +171,7 @@ class SGBMTeacher:
             mode=_MODES[self.mode],
         )
         self._nan_cache: np.ndarray | None = None  # see _nans
+        self._input_cache: tuple[tuple[int, int, int, int], list[np.ndarray]] | None = None  # see _match
         self._grid_cache: tuple[np.ndarray, np.ndarray] | None = None  # see _lr_check
 
     def __call__(
@@ -206,24 +207,29 @@ class SGBMTeacher:
         if max(abs(min_d), abs(min_d + num_d)) >= w:
             raise ValueError(f"sgbm: search range [{min_d}, {min_d + num_d}) does not fit a {w} px wide image")
 
-        raw_l, raw_r = self._match(left, right, min_d, num_d)
         # Unmatched pixels go before the LR check, in both views: a right
-        # pixel on a flat surface must not vouch for a left one.
+        # pixel on a flat surface must not vouch for a left one. The texture
+        # test first, while the images are fresh in the cache (the matcher's
+        # cost volume evicts them), then the matcher and its codes.
+        textured = (None, None)
         if self.min_texture > 0:
-            luma_l, luma_r = _luma(left), _luma(right)
-            threshold = self._threshold(luma_l, luma_r)
-        else:
-            luma_l = luma_r = None
-            threshold = 0.0
-        disp_l = self._confident(raw_l, luma_l, min_d, num_d, threshold)
-        disp_r = self._confident(raw_r, luma_r, min_d, num_d, threshold)
+            luma = (_luma(left), _luma(right))
+            # sqrt(energy) < threshold is energy < floor for one float32 floor
+            # (no square root per pixel); 0: every window passes.
+            floor = _energy_floor(self._threshold(*luma))
+            if floor > 0:
+                textured = tuple(cv2.compare(_window_energy(y, self.block_size), floor, cv2.CMP_GE) for y in luma)
+        raw_l, raw_r = self._match(left, right, min_d, num_d)
+        codes = _kept_codes(min_d, num_d, self.range_edge_px)
+        disp_l = self._confident(raw_l, codes, textured[0])
+        disp_r = self._confident(raw_r, codes, textured[1])
         return TeacherOutput(disparity=disp_l, lr_consistent=self._lr_check(disp_l, disp_r))
 
     def _match(self, left: np.ndarray, right: np.ndarray, min_d: int, num_d: int) -> tuple[np.ndarray, np.ndarray]:
         """The two matcher passes: int16 (H, W) disparity codes (OpenCV's
         fixed point, 16 per px; invalid is ``(min_d - 1) * 16``) of the left
         view and of the right view, each in its own view's columns."""
-        w = left.shape[1]
+        h, w = left.shape[:2]
         # StereoSGBM leaves columns x < min_d + num_d (and x >= W + min_d when
         # min_d < 0) invalid because part of the range falls off the image.
         # Zero padding gives those pixels a full range: pixels whose match
@@ -232,19 +238,25 @@ class SGBMTeacher:
         pad_l = max(min_d + num_d, 0)
         pad_r = max(-min_d, 0)
 
-        def padded(img: np.ndarray) -> np.ndarray:
-            if not (pad_l or pad_r):
-                return img
-            return cv2.copyMakeBorder(img, 0, 0, pad_l, pad_r, cv2.BORDER_CONSTANT, value=0)
-
-        self._sgbm.setMinDisparity(min_d)
-        self._sgbm.setNumDisparities(num_d)
-        raw_l = self._sgbm.compute(padded(left), padded(right))[:, pad_l : pad_l + w]
+        # The four padded inputs live between calls: their zero borders are
+        # written once, and only the image area is copied (or mirrored) in.
+        key = (h, w, pad_l, pad_r)
+        if self._input_cache is None or self._input_cache[0] != key:
+            self._input_cache = (key, [np.zeros((h, pad_l + w + pad_r, 3), np.uint8) for _ in range(4)])
+        bufs = self._input_cache[1]
+        inner = [b[:, pad_l : pad_l + w] for b in bufs]
+        np.copyto(inner[0], left)
+        np.copyto(inner[1], right)
         # The right view's disparity: mirroring both views and swapping them
         # turns "match right pixels in the left view" into the usual left-view
         # problem with the same (positive) disparities: a point at x_r, x_l
         # lands at W-1-x_r in the new left and W-1-x_l in the new right.
-        mirrored = self._sgbm.compute(padded(cv2.flip(right, 1)), padded(cv2.flip(left, 1)))
+        cv2.flip(right, 1, dst=inner[2])
+        cv2.flip(left, 1, dst=inner[3])
+        self._sgbm.setMinDisparity(min_d)
+        self._sgbm.setNumDisparities(num_d)
+        raw_l = self._sgbm.compute(bufs[0], bufs[1])[:, pad_l : pad_l + w]
+        mirrored = self._sgbm.compute(bufs[2], bufs[3])
         return raw_l, cv2.flip(mirrored[:, pad_l : pad_l + w], 1)
 
     def texture_threshold(self, left: np.ndarray, right: np.ndarray) -> float:
@@ -260,26 +272,17 @@ class SGBMTeacher:
         noise = max(_luma_noise(luma_l), _luma_noise(luma_r)) if self.noise_factor > 0 else 0.0
         return max(self.min_texture, self.noise_factor * noise)
 
-    def _confident(self, raw: np.ndarray, luma: np.ndarray | None, min_d: int, num_d: int,
-                   threshold: float) -> np.ndarray:
+    def _confident(self, raw: np.ndarray, codes: tuple[int, int], textured: np.ndarray | None) -> np.ndarray:
         """float32 (H, W) disparity in px from one view's int16 codes ``raw``,
         ``NaN`` where SGBM has no answer, where the answer sits at an end of
-        the search window or where ``luma`` (uint8 (H, W), the same view) has
-        too little texture in the matching window. See the class docstring.
-
-        The rule is decided on the codes and the window energy, without a
-        float disparity or a square root per pixel: the codes it keeps form
-        one interval (:func:`_kept_codes`, the rule evaluated on every int16
-        code), and ``sqrt(energy) < threshold`` is ``energy < e*`` for one
-        float32 ``e*`` (:func:`_energy_floor`), the same decisions bit for bit."""
-        lo, hi = _kept_codes(min_d, num_d, self.range_edge_px)
-        keep = cv2.inRange(raw, lo, hi)  # uint8 0 / 255
-        if threshold > 0:
-            floor = _energy_floor(threshold)
-            if floor > 0:  # 0: sqrt(0) already passes, so does every window
-                keep &= cv2.compare(_window_energy(luma, self.block_size), floor, cv2.CMP_GE)
+        the search window (both: outside ``codes``, the inclusive interval
+        :func:`_kept_codes` finds) or where ``textured`` (uint8 (H, W), 0 or
+        255; None: test off) is 0. See the class docstring."""
+        keep = cv2.inRange(raw, *codes)  # uint8 0 / 255
+        if textured is not None:
+            keep &= textured
         # Fixed point with 4 fractional bits: the scaling is exact.
-        disp = np.multiply(raw, np.float32(1 / 16), dtype=np.float32)
+        disp = cv2.multiply(raw, 1.0, scale=1 / 16, dtype=cv2.CV_32F)
         return cv2.copyTo(self._nans(disp.shape), cv2.bitwise_not(keep), disp)
 
     def _nans(self, shape: tuple[int, int]) -> np.ndarray:
@@ -328,18 +331,23 @@ def _energy_floor(threshold: float) -> float:
     """The least float32 ``e >= 0`` with ``not sqrt(e) < threshold`` as
     float32 arithmetic decides it: ``sqrt(max(E, 0)) < threshold`` is
     ``E < e*`` for every float32 ``E`` (the rounded square root is monotone).
-    Found by bisection on the bit patterns of non-negative float32, which
-    sort as their values do."""
-    def passes(bits: int) -> bool:
-        e = np.array([bits], np.int32).view(np.float32)
-        return not bool((np.sqrt(e) < threshold)[0])
+    Searched on the bit patterns of non-negative float32, which sort as their
+    values do: first the few around ``threshold**2``, else by bisection."""
+    def passes(bits: np.ndarray) -> np.ndarray:
+        return ~(np.sqrt(bits.astype(np.int32).view(np.float32)) < threshold)
 
-    lo, hi = 0, 0x7F800000  # +inf passes
-    if passes(lo):
-        return 0.0
-    while hi - lo > 1:  # passes(lo) is False, passes(hi) True
-        mid = (lo + hi) // 2
-        lo, hi = (lo, mid) if passes(mid) else (mid, hi)
+    guess = int(np.array([np.float32(threshold) ** 2], np.float32).view(np.int32)[0])
+    near = np.arange(max(guess - 16, 0), min(guess + 17, 0x7F800001), dtype=np.int64)
+    ok = passes(near)
+    if ok.any() and not ok[0]:
+        lo, hi = int(near[np.argmax(ok) - 1]), int(near[np.argmax(ok)])
+    else:  # not bracketed (never seen): the whole range
+        lo, hi = 0, 0x7F800000  # +inf passes
+        if passes(np.array([lo]))[0]:
+            return 0.0
+        while hi - lo > 1:  # passes(lo) is False, passes(hi) True
+            mid = (lo + hi) // 2
+            lo, hi = (lo, mid) if passes(np.array([mid]))[0] else (mid, hi)
     return float(np.array([hi], np.int32).view(np.float32)[0])
 
 
@@ -416,26 +424,45 @@ def _luma_noise(luma: np.ndarray) -> float:
     near_dead = cv2.dilate(dead, np.ones((9, 9), np.uint8))
     # Every other window in each direction: they overlap, so the percentile
     # barely moves, and it costs a quarter.
-    local = np.divide(sums[::2, ::2], np.float32(49), dtype=np.float32)
-    local *= np.float32(np.sqrt(np.pi / 2) / 6)
-    kept = local[(local >= _NOISE_FLOOR) & (near_dead[::2, ::2] == 0)]
-    if kept.size < 0.01 * local.size:
+    # The estimate is monotone in the window sum, so the windows are chosen
+    # and ranked by their integer sums; only two are converted.
+    sums = sums[::2, ::2]
+    kept = sums[(sums >= _NOISE_MIN_SUM) & (near_dead[::2, ::2] == 0)]
+    if kept.size < 0.01 * sums.size:
         return 0.0
-    return _percentile(kept, _NOISE_PERCENTILE)
+    return _percentile(kept, _NOISE_PERCENTILE, _window_noise)
 
 
-def _percentile(values: np.ndarray, q: float) -> float:
-    """``np.percentile(values, q)`` (its default, linear interpolation) of a
-    1-D float32 array without NaN, by one partition: numpy's partitions at
-    four ranks and takes about four times as long. The interpolation is
-    numpy's, in float32 (``_lerp``), so the result is the same bit for bit."""
+def _window_noise(sums: np.ndarray) -> np.ndarray:
+    """float32 noise estimate of 7x7 windows from their int32 sums of
+    ``|Y * N|`` (any shape): the float32 mean (the sum over 49, correctly
+    rounded, as a float box filter gives it) times ``sqrt(pi/2) / 6``."""
+    local = np.divide(sums, np.float32(49), dtype=np.float32)
+    local *= np.float32(np.sqrt(np.pi / 2) / 6)
+    return local
+
+
+# The least window sum whose estimate reaches _NOISE_FLOOR.
+_NOISE_MIN_SUM = int(np.argmax(_window_noise(np.arange(1024, dtype=np.int32)) >= _NOISE_FLOOR))
+assert _NOISE_MIN_SUM > 0 and _window_noise(np.int32([_NOISE_MIN_SUM]))[0] >= _NOISE_FLOOR
+
+
+def _percentile(values: np.ndarray, q: float, transform=None) -> float:
+    """``np.percentile(transform(values), q)`` (numpy's default, linear
+    interpolation) of a 1-D array without NaN, for a monotone non-decreasing
+    elementwise ``transform`` to float32 (None: ``values`` are float32), by
+    one partition: numpy's partitions at four ranks and takes about four
+    times as long. The interpolation is numpy's, in float32 (``_lerp``), so
+    the result is the same bit for bit."""
     n = values.size
     g = (n - 1) * (q / 100)  # the virtual index, float64 as numpy has it
     if g >= n - 1:
-        return float(values.max())
+        top = values.max(keepdims=True)
+        return float((top if transform is None else transform(top))[0])
     k = int(np.floor(g))
     t = float(g - k)
     part = np.partition(values, k + 1)
-    a, b = part[: k + 1].max(), part[k + 1]  # the k-th and (k+1)-th smallest
+    pair = np.array([part[: k + 1].max(), part[k + 1]])  # the k-th and (k+1)-th smallest
+    a, b = pair if transform is None else transform(pair)
     diff = b - a
     return float(b - diff * np.float32(1 - t) if t >= 0.5 else a + diff * np.float32(t))
