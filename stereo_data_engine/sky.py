@@ -99,6 +99,7 @@ def detect_sky_heuristic(
     hue_range_deg: tuple[float, float] = (180.0, 260.0),
     cell_px: int = 4,
     max_working_width: int = 1024,
+    gray: np.ndarray | None = None,
 ) -> SkyOutput:
     """Classical sky detector: calls sky only on positive evidence.
 
@@ -168,6 +169,10 @@ def detect_sky_heuristic(
         max_working_width: wider images are first reduced (area) by the
             smallest integer factor that brings them to this width or less,
             which bounds the cost on 4K frames.
+        gray: ``uint8 (H, W)`` luma of ``image_rgb``
+            (``cv2.cvtColor(image_rgb, cv2.COLOR_RGB2GRAY)``) when the caller
+            already has it, to save the conversion; computed otherwise (and
+            always for a reduced working image).
 
     Returns:
         :class:`SkyOutput` with ``sky`` and ``undecided``, disjoint
@@ -201,12 +206,16 @@ def detect_sky_heuristic(
         raise ValueError(f"cell_px must be >= 1 and max_working_width >= 16, got {cell_px}, {max_working_width}")
     if h < 3 or w < 3:
         raise ValueError(f"image must be at least 3x3, got {(h, w)}")
+    if gray is not None and not (isinstance(gray, np.ndarray) and gray.dtype == np.uint8 and gray.shape == (h, w)):
+        raise ValueError(f"gray must be uint8 {(h, w)} (the image's luma), got "
+                         f"{getattr(gray, 'dtype', type(gray).__name__)} {getattr(gray, 'shape', '')}")
 
     work = np.ascontiguousarray(image_rgb)
     if w > max_working_width:
         k = -(-w // max_working_width)  # an integer factor: OpenCV's fast INTER_AREA path
         work = cv2.resize(work, (max(3, w // k), max(3, h // k)), interpolation=cv2.INTER_AREA)
-    gray = cv2.cvtColor(work, cv2.COLOR_RGB2GRAY)
+    if gray is None or work.shape[:2] != (h, w):
+        gray = cv2.cvtColor(work, cv2.COLOR_RGB2GRAY)
     work_h, work_w = gray.shape
     # L1 gradient |gx| + |gy| (central-difference scale, grey levels per
     # pixel), stored as uint8 in quarter levels: int16 Sobel and saturating
@@ -258,8 +267,7 @@ def detect_sky_heuristic(
 
     # Both masks in one uint8 code per cell (bit 0 sky, bit 1 candidate region;
     # sky cells lie inside the region), upsampled (nearest) once.
-    code = cv2.resize(sky_cells.view(np.uint8) | (region.view(np.uint8) << np.uint8(1)), (work_w, work_h),
-                      interpolation=cv2.INTER_NEAREST)
+    code = _upsample_nearest(sky_cells.view(np.uint8) | (region.view(np.uint8) << np.uint8(1)), work_h, work_w)
     sky_rows = np.flatnonzero(sky_cells.any(axis=1))
     if sky_rows.size:
         # Cells straddling a low-contrast edge (sky over a beige wall) mix both
@@ -280,9 +288,20 @@ def detect_sky_heuristic(
         rows = code[y0:y1]
         np.bitwise_and(rows, blue_px | np.uint8(0xFE), out=rows)  # clear the sky bit of other pixels
     if (work_h, work_w) != (h, w):
-        code = cv2.resize(code, (w, h), interpolation=cv2.INTER_NEAREST)
+        code = _upsample_nearest(code, h, w)
     cv2.bitwise_and(code, far255, dst=code)  # both masks hold only far-or-unmatched pixels
     return SkyOutput(code == 3, code == 2)
+
+
+def _upsample_nearest(cells: np.ndarray, h: int, w: int) -> np.ndarray:
+    """``cv2.resize(cells, (w, h), interpolation=cv2.INTER_NEAREST)`` for uint8
+    ``(rows, cols)`` cells: OpenCV along the rows only, then each output row
+    copied from the source row OpenCV's own nearest mapping picks (read off a
+    resized column of row numbers) -- the same array, about 3x faster."""
+    rows = cells.shape[0]
+    wide = cv2.resize(cells, (w, rows), interpolation=cv2.INTER_NEAREST)  # (rows, w)
+    pick = cv2.resize(np.arange(rows, dtype=np.float32).reshape(rows, 1), (1, h), interpolation=cv2.INTER_NEAREST)
+    return wide[pick.reshape(-1).astype(np.intp)]
 
 
 def _far_u8(disparity: np.ndarray, limit: np.float32) -> np.ndarray:

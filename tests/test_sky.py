@@ -214,3 +214,15 @@ def test_sky_fast_path_equals_the_plain_rule_on_random_frames():
         kinds["sky"] += bool(out.sky.any())
         kinds["undecided"] += bool(out.undecided.any())
     assert kinds["sky"] >= 10 and kinds["undecided"] >= 10, kinds
+
+
+def test_a_luma_the_caller_has_gives_the_same_masks(scenes):
+    for _, left, disparity in scenes[:3]:
+        gray = cv2.cvtColor(left, cv2.COLOR_RGB2GRAY)
+        for kwargs in ({}, {"max_working_width": 150}):
+            a, b = detect_sky_heuristic(left, disparity, **kwargs), detect_sky_heuristic(left, disparity, gray=gray, **kwargs)
+            assert np.array_equal(a.sky, b.sky) and np.array_equal(a.undecided, b.undecided)
+    with pytest.raises(ValueError, match="gray must be uint8"):
+        detect_sky_heuristic(left, disparity, gray=gray[:-1])
+    with pytest.raises(ValueError, match="gray must be uint8"):
+        detect_sky_heuristic(left, disparity, gray=gray.astype(np.float32))
