@@ -201,33 +201,57 @@ def probe_source(spec: SourceSpec) -> SourceInfo:
 
     A remote video is probed where it lies (:func:`probe_remote_video`:
     the container's header through ranged reads); a remote image-pair
-    folder by listing it. Only a remote video whose container does not
-    state its frame count (MKV, MPEG-TS, AVI without an index) is fetched
-    (into the source cache, where its shards then find it) and probed like
-    a local file, so the plan is the same as for a local copy.
+    folder by listing it. A remote video whose container does not state
+    its frame count (MKV, MPEG-TS, AVI without an index) is probed as a
+    local file is -- by OpenCV, which estimates the count from the
+    duration -- on a stream of ranged reads (the header, and for MPEG-TS
+    the end of the file), so the plan is the same as for a local copy.
+    Only where that cannot work (see :func:`iter_frames`) or with
+    ``SDE_REMOTE_SOURCES=cache`` is the video fetched (into the source
+    cache, where its shards then find it) and probed locally.
 
     Raises :class:`SourceReadError` with a one-line reason for sources that
     cannot be read at all.
     """
-    from .storage import is_output_full, is_url
+    from .storage import RemoteStream, is_output_full, is_url
 
     remote = is_url(spec.path) or bool(spec.right and is_url(spec.right))
     if remote and spec.kind == "image-folder":
         return SourceInfo(num_frames=_remote_pair_count(spec.path), fps=None, eye_size=None)
     if remote:
-        try:
-            left = probe_remote_video(spec.path)
-            right = probe_remote_video(spec.right) if spec.right else None
-        except SourceReadError:
-            raise
-        except OSError as exc:
-            if is_output_full(exc):
+        with ExitStack() as stack:  # one stream per file for both probes: the second reuses the ranges read
+            try:
+                streams = [stack.enter_context(RemoteStream(p)) if p and is_url(p) else None
+                           for p in (spec.path, spec.right)]
+                left = probe_remote_video(spec.path, streams[0])
+                right = probe_remote_video(spec.right, streams[1]) if spec.right else None
+            except SourceReadError:
                 raise
-            raise SourceReadError(f"{display_path(spec.path)}: cannot fetch ({exc})") from None
-        if left is not None and (spec.right is None or right is not None):
-            return _info_from_probes(spec, left, right)
+            except OSError as exc:
+                if is_output_full(exc):
+                    raise
+                raise SourceReadError(f"{display_path(spec.path)}: cannot fetch ({exc})") from None
+            if left is not None and (spec.right is None or right is not None):
+                return _info_from_probes(spec, left, right)
+            streamed = _probe_streamed(spec, streams)
+            if streamed is not None:
+                return streamed
     with local_source(spec) as local:
         return _probe_local(local)
+
+
+def _probe_streamed(spec: SourceSpec, streams: list) -> SourceInfo | None:
+    """:func:`_probe_local` on the remote files' streams (OpenCV's FFmpeg on
+    :class:`~stereo_data_engine.storage.RemoteStream`); None where
+    streaming is off or cannot work here."""
+    from .storage import remote_source_mode
+
+    if remote_source_mode() != "stream" or not hasattr(cv2, "IStreamReader") or display_path(spec.path) in _UNSTREAMABLE:
+        return None
+    try:
+        return _probe_local(spec, streams)
+    except _StreamUnusable:
+        return None
 
 
 @dataclass(frozen=True)
@@ -239,8 +263,10 @@ class VideoProbe:
     size: tuple[int, int]
 
 
-def probe_remote_video(url: str) -> VideoProbe | None:
-    """Probe a remote video through a file object with ranged reads.
+def probe_remote_video(url: str, stream=None) -> VideoProbe | None:
+    """Probe a remote video through a file object with ranged reads
+    (``stream``: a :class:`~stereo_data_engine.storage.RemoteStream` of
+    ``url`` to use, else one is opened).
 
     Library choice: PyAV (FFmpeg's demuxer on a Python file object) for the
     probe only, since it reads the header without decoding a frame; the
@@ -257,15 +283,23 @@ def probe_remote_video(url: str) -> VideoProbe | None:
     from .storage import RemoteStream
 
     shown = display_path(url)
-    with RemoteStream(url) as fh:
+    with ExitStack() as stack:
+        fh = stream if stream is not None else stack.enter_context(RemoteStream(url))
+        fh.error = None
+        fh.seek(0)
         try:
             container = av.open(fh, mode="r")
         except (av.FFmpegError, ValueError) as exc:
             if isinstance(fh.error, (FileNotFoundError, PermissionError)):
-                raise fh.error
+                raise fh.error from None
             if fh.error is not None:
                 return None  # ranged reads failed (a server without them): the caller fetches the file
             raise SourceReadError(f"{shown}: cannot open as video (unreadable, truncated or not a video file: {exc})") from None
+        if fh.error is not None:  # opened on what was read before a failure: not to be trusted
+            container.close()
+            if isinstance(fh.error, (FileNotFoundError, PermissionError)):
+                raise fh.error
+            return None
         try:
             if not container.streams.video:
                 raise SourceReadError(f"{shown}: cannot open as video (no video stream)")
@@ -328,11 +362,14 @@ def _remote_image_pairs(url: str) -> tuple[object, list[tuple[str, str | None, s
     return fs, [(n, lefts.get(n), rights.get(n)) for n in sorted(set(lefts) | set(rights))]
 
 
-def _probe_local(spec: SourceSpec) -> SourceInfo:
+def _probe_local(spec: SourceSpec, streams: list | None = None) -> SourceInfo:
+    """:class:`SourceInfo` as OpenCV reports it for local files (or, where
+    ``streams`` has one, for the left / right file's stream)."""
     if spec.kind == "image-folder":
         pairs = list_image_pairs(Path(spec.path))
         return SourceInfo(num_frames=len(pairs), fps=None, eye_size=None)
-    cap = _open_video(spec.path)
+    streams = streams or [None, None]
+    cap = _capture(spec.path, streams[0])
     try:
         fps = cap.get(cv2.CAP_PROP_FPS) or None
         count = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
@@ -341,7 +378,7 @@ def _probe_local(spec: SourceSpec) -> SourceInfo:
         cap.release()
     if spec.kind == "video-pair":
         assert spec.right is not None
-        rcap = _open_video(spec.right)
+        rcap = _capture(spec.right, streams[1])
         try:
             rcount = int(rcap.get(cv2.CAP_PROP_FRAME_COUNT))
             rw, rh = int(rcap.get(cv2.CAP_PROP_FRAME_WIDTH)), int(rcap.get(cv2.CAP_PROP_FRAME_HEIGHT))
@@ -427,8 +464,8 @@ def iter_frames(
     frames (colour conversion, seeking) need not match OpenCV's. FFmpeg's
     own HTTP reader on a signed URL was not used: it needs a signing
     filesystem (S3, GCS) and issues open-ended range requests. A video
-    already in the machine's source cache (planning fetches containers
-    that do not state their frame count) is read from there. Where the
+    already in the machine's source cache (planning fetched it, see
+    :func:`probe_source`) is read from there. Where the
     stream cannot work -- OpenCV older than 4.11, a server without ranged
     reads, a container FFmpeg cannot open from a stream -- the source is
     fetched whole into the cache as with ``SDE_REMOTE_SOURCES=cache``, with

@@ -352,13 +352,15 @@ def remote_source_mode() -> str:
 
 
 # Ranged reads of a streamed source. A read where no run of reads ended
-# asks for STREAM_BLOCK_MIN bytes; a read that continues a run asks for a
-# quarter of what the run has fetched so far (at most STREAM_BLOCK_MAX).
-# So header reads and seeks cost a small block, a long sequential decode
-# takes ~1 request per 8 MiB, and what is fetched past the last byte the
-# decoder wanted is at most a quarter of the run plus one small block.
+# asks for STREAM_BLOCK_MIN bytes; a read that continues a run asks for an
+# eighth of what the run has fetched so far (STREAM_RUN_SHARE; at most
+# STREAM_BLOCK_MAX). So header reads and seeks cost a small block, a long
+# sequential decode takes ~40 requests for its first 64 MiB and one per
+# 8 MiB after that, and what is fetched past the last byte the decoder
+# wanted is at most an eighth of the run plus one small block.
 STREAM_BLOCK_MIN = REMOTE_READ_BLOCK
 STREAM_BLOCK_MAX = 8 << 20
+STREAM_RUN_SHARE = 8
 STREAM_KEEP_BYTES = 32 << 20  # fetched ranges kept per stream (the header's, the read position's)
 
 
@@ -405,7 +407,7 @@ class RemoteStream(io.BufferedIOBase):
     def _fetch(self, pos: int) -> bytes:
         if pos != self._run_end:
             self._run_bytes = 0
-        length = max(self._min, min(self._max, self._run_bytes // 4))
+        length = max(self._min, min(self._max, self._run_bytes // STREAM_RUN_SHARE))
         following = min((s for s in self._ranges if s > pos), default=self.size)
         end = min(pos + length, following, self.size)
         data = self._fs.cat_file(self._path, start=pos, end=end)

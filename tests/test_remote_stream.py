@@ -30,7 +30,7 @@ from conftest import textured_pair  # noqa: E402
 from s3_server import BUCKET, s3  # noqa: E402,F401 - the fixture
 from stereo_data_engine.config import CurateConfig  # noqa: E402
 from stereo_data_engine.executor import run_curation  # noqa: E402
-from stereo_data_engine.frames import SourceReadError, StereoFrame, iter_frames  # noqa: E402
+from stereo_data_engine.frames import SourceReadError, StereoFrame, iter_frames, probe_source  # noqa: E402
 from stereo_data_engine.plan import make_plan  # noqa: E402
 from stereo_data_engine.sources import resolve_sources  # noqa: E402
 from stereo_data_engine.storage import REMOTE_READ_BLOCK, STREAM_BLOCK_MIN  # noqa: E402
@@ -51,7 +51,8 @@ def cache_dir(tmp_path, monkeypatch):
 
 def _write_long_h264(path: Path, n: int) -> None:
     """A 320x180 side-by-side H.264 clip with B-frames and a 25-frame GOP
-    (PyAV's libx264), index at the end as cameras write it: a textured
+    (PyAV's libx264; container by the suffix; MP4 with its index at the end
+    as cameras write it): a textured
     plane panning 2 px a frame with sensor noise, coded near-losslessly
     (crf 1; lossless x264 drops B-frames) so that the file is large enough
     (~7.5 MB) for ranged reads to be small against it."""
@@ -72,6 +73,32 @@ def _write_long_h264(path: Path, n: int) -> None:
                 container.mux(packet)
         for packet in stream.encode():
             container.mux(packet)
+
+
+@pytest.mark.parametrize("container", ["mkv", "ts"])
+def test_containers_without_a_frame_count_are_probed_and_read_where_they_lie(s3, container, tmp_path, cache_dir):
+    """MKV and MPEG-TS do not state their frame count: planning probes them
+    with OpenCV on a stream (the same count as OpenCV on the local file,
+    from a fraction of the bytes, where it fetched the file before), and a
+    shard's seek into them is exact (MPEG-TS: verified by timestamp)."""
+    fs, proxy = s3
+    n = 160
+    path = tmp_path / f"long.{container}"
+    _write_long_h264(path, n)
+    size = path.stat().st_size
+    url = _upload(fs, path, f"stream/long.{container}")
+    (spec,) = resolve_sources([url])
+    (local,) = resolve_sources([str(path)])
+    proxy.reset_traffic()
+    info = probe_source(spec)
+    assert info == probe_source(local) and info.num_frames == n
+    assert proxy.get_bytes < 0.25 * size, (proxy.get_bytes, size)
+    sequential = list(iter_frames(local, range(0, n), expected_end=n))
+    for start in (26, 77, 140):
+        got = list(iter_frames(spec, range(start, start + 5, 2), expected_end=n))
+        assert [f.frame_index for f in got] == list(range(start, start + 5, 2))
+        assert all(np.array_equal(f.left, sequential[f.frame_index].left) for f in got), start
+    assert not (cache_dir / "sources").exists()
 
 
 def _packets(path: Path) -> list[tuple[int, int, int, bool]]:
@@ -99,11 +126,11 @@ def _stream_bound(packets, size: int, first: int, last: int) -> int:
     """What streaming display frames ``first..last`` may fetch: the byte runs
     the decoder reads -- the file header and first frames (OpenCV's open
     decodes some: up to the end of the 8th packet), the index at the end,
-    the segment (:func:`_segment_bound`) -- each over-read by at most a
-    quarter plus one smallest block (storage.RemoteStream's rule)."""
+    the segment (:func:`_segment_bound`) -- each over-read by at most an
+    eighth plus one smallest block (storage.RemoteStream's rule)."""
     head = packets[8][1] + packets[8][2]
     tail = size - max(pos + n for _, pos, n, _ in packets)
-    return sum(int(1.25 * run) + STREAM_BLOCK_MIN for run in (head, tail, _segment_bound(packets, first, last)))
+    return sum(int(1.125 * run) + STREAM_BLOCK_MIN for run in (head, tail, _segment_bound(packets, first, last)))
 
 
 @pytest.fixture(scope="module")
@@ -401,10 +428,10 @@ def test_a_remote_stream_reads_the_file_s_bytes_in_growing_ranges_and_never_rais
     with RemoteStream("memory://rs-test/blob.bin") as rs:
         got = b"".join(iter(lambda: rs.read(32768), b""))
         assert got == blob
-        assert rs.fetched == len(blob) and rs.requests <= 25, rs.requests
+        assert rs.fetched == len(blob) and rs.requests <= 45, rs.requests
     with RemoteStream("memory://rs-test/blob.bin") as rs:
         rs.read(1_000_000)
-        assert rs.fetched <= 1.25 * 1_000_000 + STREAM_BLOCK_MIN
+        assert rs.fetched <= 1.125 * 1_000_000 + STREAM_BLOCK_MIN
         fs.rm("/rs-test/blob.bin")
         rs.seek(2_000_000)
         assert rs.read(100) == b"" and isinstance(rs.error, FileNotFoundError)
