@@ -310,3 +310,143 @@ def test_curate_with_defaults_leaves_a_flat_ceiling_unlabelled(tmp_path):
         assert sup[~scene.flat].mean() > 0.8
         err = np.abs(s["disparity"] - scene.disparity)[sup]
         assert err.mean() < 0.6 and (err > 3).mean() < 0.03
+
+
+# ------------------------------------------------ bit-identity with the plain rule
+#
+# The teacher decides its confidence tests on the int16 codes and the window
+# energy, gathers with remap and ranks noise windows by integer sums (for
+# speed). A plain float implementation of the same rules, kept here, must
+# give the same bytes.
+
+
+def _reference_teacher(t: SGBMTeacher, left, right, min_d, num_d):
+    """The rules as written in the class docstring, one float array at a time."""
+    p = t.identity.params
+    sgbm = cv2.StereoSGBM_create(minDisparity=min_d, numDisparities=num_d, blockSize=p["block_size"], P1=p["P1"],
+                                 P2=p["P2"], disp12MaxDiff=-1, preFilterCap=p["pre_filter_cap"],
+                                 uniquenessRatio=p["uniqueness_ratio"], speckleWindowSize=p["speckle_window_size"],
+                                 speckleRange=p["speckle_range"],
+                                 mode={"3way": cv2.STEREO_SGBM_MODE_SGBM_3WAY, "sgbm": cv2.STEREO_SGBM_MODE_SGBM,
+                                       "hh": cv2.STEREO_SGBM_MODE_HH}[p["mode"]])
+    h, w = left.shape[:2]
+    pad_l, pad_r = max(min_d + num_d, 0), max(-min_d, 0)
+
+    def disparity(a, b):
+        a, b = (cv2.copyMakeBorder(np.ascontiguousarray(x), 0, 0, pad_l, pad_r, cv2.BORDER_CONSTANT, value=0)
+                for x in (a, b))
+        raw = sgbm.compute(a, b)[:, pad_l : pad_l + w]
+        d = raw.astype(np.float32) / np.float32(16.0)
+        d[raw < min_d * 16] = np.nan
+        return np.ascontiguousarray(d)
+
+    def texture(img):
+        return _reference_texture(img, p["block_size"])
+
+    disp_l = disparity(left, right)
+    disp_r = np.ascontiguousarray(disparity(right[:, ::-1], left[:, ::-1])[:, ::-1])
+    threshold = 0.0
+    if p["min_texture"] > 0:
+        noise = max(_reference_noise(left), _reference_noise(right)) if p["noise_factor"] > 0 else 0.0
+        threshold = max(p["min_texture"], p["noise_factor"] * noise)
+    e = p["range_edge_px"]
+    for d, img in ((disp_l, left), (disp_r, right)):
+        if e > 0:
+            with np.errstate(invalid="ignore"):
+                d[(d < min_d + e) | (d > min_d + num_d - 1 - e)] = np.nan
+        if threshold > 0:
+            d[texture(img) < threshold] = np.nan
+    x = np.arange(w, dtype=np.float32)[None, :]
+    valid = np.isfinite(disp_l)
+    xr = np.rint(x - np.where(valid, disp_l, 0.0))
+    valid &= (xr >= 0) & (xr <= w - 1)
+    d_r = np.take_along_axis(disp_r, np.clip(xr, 0, w - 1).astype(np.intp), axis=1)
+    with np.errstate(invalid="ignore"):
+        lr = valid & (np.abs(disp_l - d_r) <= p["lr_threshold_px"])
+    return disp_l, lr
+
+
+def _reference_texture(img, block_size):
+    """texture_energy as its docstring states it."""
+    g = cv2.GaussianBlur(cv2.cvtColor(img, cv2.COLOR_RGB2GRAY).astype(np.float32), (0, 0), 1.0,
+                         borderType=cv2.BORDER_REFLECT)
+    gx = cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=1, scale=0.5, borderType=cv2.BORDER_REFLECT)
+    e = cv2.boxFilter(gx * gx, -1, (block_size, block_size), borderType=cv2.BORDER_REFLECT)
+    return np.sqrt(np.maximum(e, 0.0))
+
+
+def _reference_noise(img) -> float:
+    """camera_noise as its docstring states it, with np.percentile."""
+    luma = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
+    k = np.float32([[1, -2, 1], [-2, 4, -2], [1, -2, 1]])
+    response = np.abs(cv2.filter2D(luma.astype(np.float32), -1, k, borderType=cv2.BORDER_REFLECT))
+    local = cv2.boxFilter(response, -1, (7, 7), borderType=cv2.BORDER_REFLECT)
+    sq = np.ones((3, 3), np.uint8)
+    dead = (cv2.dilate(luma, sq) == cv2.erode(luma, sq)).view(np.uint8)
+    near_dead = cv2.dilate(dead, np.ones((9, 9), np.uint8)) > 0
+    local = local[::2, ::2] * np.float32(np.sqrt(np.pi / 2) / 6)
+    kept = local[(local >= 0.25) & ~near_dead[::2, ::2]]
+    return 0.0 if kept.size < 0.01 * local.size else float(np.percentile(kept, 5.0))
+
+
+def _identity_scenes():
+    room = textured_room(H_ROOM, W_ROOM, texture="foliage", noise_sigma=2.0, seed=4)
+    wood = textured_scene(97, 211, texture="wood", noise_sigma=3.0, seed=9)  # odd sizes: SIMD tails
+    boxed_l, boxed_r = wood.left.copy(), wood.right.copy()
+    for img in (boxed_l, boxed_r):  # letterbox bars and a clipped band: dead pixels
+        img[:12], img[-12:], img[40:44] = 0, 0, 255
+    flat = flat_with_noise(64, 128, noise_sigma=1.0, seed=2)
+    return [("room", room.left, room.right, 0, 48), ("wood-boxed", boxed_l, boxed_r, 0, 32),
+            ("wood-converged", wood.left, wood.right, -16, 48), ("flat", flat.left, flat.right, 0, 16),
+            ("mirrored-view", room.left[:, ::-1], room.right[:, ::-1], 0, 32)]
+
+
+@pytest.mark.parametrize("options", [{}, {"range_edge_px": 0, "lr_threshold_px": 0.5},
+                                     {"min_texture": 0.0}, {"noise_factor": 0.0, "min_texture": 1.1, "block_size": 7}])
+def test_outputs_are_bit_identical_to_the_plain_rules(options):
+    teacher = SGBMTeacher(**options)
+    for name, left, right, min_d, num_d in _identity_scenes():
+        out = teacher(left, right, min_disparity=min_d, num_disparities=num_d, ref=REF)
+        disp, lr = _reference_teacher(teacher, left, right, min_d, num_d)
+        assert out.disparity.dtype == np.float32 and out.disparity.flags.c_contiguous, name
+        assert out.disparity.tobytes() == disp.tobytes(), name  # values and NaN bits
+        assert out.lr_consistent.dtype == bool and np.array_equal(out.lr_consistent, lr), name
+        if not options:
+            assert 0.05 < lr.mean() < 0.99 or name == "flat", name  # both outcomes are exercised
+            assert teacher.texture_threshold(left, right) == max(0.3, 0.8 * max(_reference_noise(left),
+                                                                                _reference_noise(right)))
+
+
+def test_camera_noise_is_the_plain_percentile():
+    """The noise estimate ranks windows by integer sums and interpolates by
+    one partition; it equals np.percentile over the float windows, bit for bit,
+    for window counts of every parity and with ties."""
+    rng = np.random.default_rng(0)
+    for h, w in ((7, 9), (8, 8), (31, 45), (64, 97), (120, 240)):
+        for sigma in (0.5, 3.0, 20.0):
+            grey = np.clip(128 + rng.normal(0, sigma, (h, w)), 0, 255).astype(np.uint8)
+            img = np.repeat(grey[..., None], 3, axis=2)
+            img[: h // 4] = 40  # a dead bar
+            assert camera_noise(img) == _reference_noise(img), (h, w, sigma)
+    for name, left, right, *_ in _identity_scenes():
+        assert camera_noise(left) == _reference_noise(left), name
+
+
+def test_texture_test_decides_exactly_at_the_threshold():
+    """Thresholds equal to texture values the scene has: the pixels right at
+    the threshold must be decided as ``texture < threshold`` decides them
+    (the teacher compares the window energy with one float32 bound instead of
+    taking square roots). And texture_energy itself is the plain formula."""
+    scene = textured_scene(64, 128, texture="fractal", noise_sigma=2.0, seed=6)
+    tex = _reference_texture(scene.left, 5)
+    x = np.arange(203, dtype=np.float32)[None, :] * 0.75
+    ramp = np.ascontiguousarray(np.repeat(np.broadcast_to(x, (41, 203))[..., None], 3, axis=2).astype(np.uint8)
+                                .transpose(1, 0, 2))  # flat rows: texture exactly 0
+    for img in (scene.left, scene.right, ramp):
+        for b in (3, 5):
+            assert np.array_equal(texture_energy(img, b), _reference_texture(img, b))
+    for t in np.quantile(tex, np.linspace(0.05, 0.6, 12), method="nearest"):
+        teacher = SGBMTeacher(min_texture=float(t), noise_factor=0.0, range_edge_px=0.0)
+        out = teacher(scene.left, scene.right, min_disparity=0, num_disparities=32, ref=REF)
+        disp, lr = _reference_teacher(teacher, scene.left, scene.right, 0, 32)
+        assert out.disparity.tobytes() == disp.tobytes() and np.array_equal(out.lr_consistent, lr), t
