@@ -220,7 +220,8 @@ def test_a_luma_the_caller_has_gives_the_same_masks(scenes):
     for _, left, disparity in scenes[:3]:
         gray = cv2.cvtColor(left, cv2.COLOR_RGB2GRAY)
         for kwargs in ({}, {"max_working_width": 150}):
-            a, b = detect_sky_heuristic(left, disparity, **kwargs), detect_sky_heuristic(left, disparity, gray=gray, **kwargs)
+            a = detect_sky_heuristic(left, disparity, **kwargs)
+            b = detect_sky_heuristic(left, disparity, gray=gray, **kwargs)
             assert np.array_equal(a.sky, b.sky) and np.array_equal(a.undecided, b.undecided)
     with pytest.raises(ValueError, match="gray must be uint8"):
         detect_sky_heuristic(left, disparity, gray=gray[:-1])
