@@ -430,6 +430,12 @@ def test_camera_noise_is_the_plain_percentile():
             assert camera_noise(img) == _reference_noise(img), (h, w, sigma)
     for name, left, right, *_ in _identity_scenes():
         assert camera_noise(left) == _reference_noise(left), name
+    # A pixel checkerboard (|response| 2040, windows past the uint16 sums) over a part or all of a frame.
+    board = np.repeat(((np.indices((60, 90)).sum(0) % 2) * 255).astype(np.uint8)[..., None], 3, axis=2)
+    for cols in (30, 80, 90):
+        img = np.repeat(np.clip(128 + rng.normal(0, 3, (60, 90)), 0, 255).astype(np.uint8)[..., None], 3, axis=2)
+        img[:, :cols] = board[:, :cols]
+        assert camera_noise(img) == _reference_noise(img), cols
 
 
 def test_texture_test_decides_exactly_at_the_threshold():

@@ -414,22 +414,26 @@ def _luma_noise(luma: np.ndarray) -> float:
     # are the window sums (<= 49 * 4080); a window's mean is their float32
     # quotient, correctly rounded as a float box filter's is.
     response = cv2.sepFilter2D(luma, cv2.CV_16S, _NOISE_TAPS, _NOISE_TAPS, borderType=cv2.BORDER_REFLECT)
-    sums = cv2.boxFilter(np.abs(response, out=response), cv2.CV_32S, (7, 7), normalize=False,
-                         borderType=cv2.BORDER_REFLECT)
+    response = np.abs(response, out=response).view(np.uint16)
     # Dead pixels (a 3x3 neighbourhood of one value: clipped, synthetic or a
     # bar) carry no noise, and the operator ignores straight edges, so a
     # window that reaches one would read low: skip them.
     square = np.ones((3, 3), np.uint8)
     dead = cv2.compare(cv2.dilate(luma, square), cv2.erode(luma, square), cv2.CMP_EQ)
-    near_dead = cv2.dilate(dead, np.ones((9, 9), np.uint8))
+    alive = cv2.dilate(dead, np.ones((9, 9), np.uint8))[::2, ::2] == 0
     # Every other window in each direction: they overlap, so the percentile
-    # barely moves, and it costs a quarter.
-    # The estimate is monotone in the window sum, so the windows are chosen
-    # and ranked by their integer sums; only two are converted.
-    sums = sums[::2, ::2]
-    kept = sums[(sums >= _NOISE_MIN_SUM) & (near_dead[::2, ::2] == 0)]
-    if kept.size < 0.01 * sums.size:
-        return 0.0
+    # barely moves, and it costs a quarter. The estimate is monotone in the
+    # window sum, so the windows are chosen and ranked by their integer sums
+    # and only two are converted. uint16 sums (faster) saturate at 65535, a
+    # mean |response| of 1337: exact unless a kept window reaches it, then
+    # again in int32.
+    for depth in (cv2.CV_16U, cv2.CV_32S):
+        sums = cv2.boxFilter(response, depth, (7, 7), normalize=False, borderType=cv2.BORDER_REFLECT)[::2, ::2]
+        kept = sums[(sums >= _NOISE_MIN_SUM) & alive]
+        if kept.size < 0.01 * sums.size:
+            return 0.0
+        if depth != cv2.CV_16U or kept.max() < 2**16 - 1:
+            break
     return _percentile(kept, _NOISE_PERCENTILE, _window_noise)
 
 
