@@ -233,9 +233,10 @@ def probe_source(spec: SourceSpec) -> SourceInfo:
                 raise SourceReadError(f"{display_path(spec.path)}: cannot fetch ({exc})") from None
             if left is not None and (spec.right is None or right is not None):
                 return _info_from_probes(spec, left, right)
-            streamed = _probe_streamed(spec, streams)
-            if streamed is not None:
-                return streamed
+            if all(s is None or s.error is None for s in streams):  # (ranged reads failed: fetch it)
+                streamed = _probe_streamed(spec, streams)
+                if streamed is not None:
+                    return streamed
     with local_source(spec) as local:
         return _probe_local(local)
 
