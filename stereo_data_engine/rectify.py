@@ -531,8 +531,10 @@ class RectificationCheck:
     vertical_error_px: median of ``|y_right - y_left|`` over the matches.
     vertical_offset_px: median of the signed ``y_right - y_left`` (a global
         vertical offset shows as ``|offset| ~ error``; a rotation as offset ~ 0).
-    disp_min_px, disp_max_px: the ``percentiles`` (default 5th and 98th: false matches on repetitive texture, a few percent of all, must neither shift the pair nor widen the range) of
-        ``x_left - x_right``.
+    disp_min_px, disp_max_px: the ``percentiles`` (default 5th and 98th) of
+        ``x_left - x_right`` over the matches whose row verification found
+        them unambiguous (:func:`check_rectification`, step 7): false matches
+        on repetitive texture must neither shift the pair nor widen the range.
     points_left, points_right: ``float64 (N, 2)`` ``(x, y)`` of the
         surviving matches, full-resolution pixels (``None`` when the check
         stopped before refinement); for pictures (``sde inspect``), not
@@ -601,13 +603,24 @@ def check_rectification(
        the bound of step 4 is applied again.
     6. Over the surviving matches, with ``dy = y_right - y_left`` and
        ``dx = x_left - x_right``: ``vertical_error_px = median |dy|``,
-       ``vertical_offset_px = median dy``, ``disp_min_px, disp_max_px`` = the
-       ``percentiles`` (5th, 98th) of ``dx``.
+       ``vertical_offset_px = median dy``.
+    7. The range's tails verified along the row: from each end of the
+       ``dx`` order inwards, each match's 11x11 left patch (detection scale)
+       is correlated (normalised cross-correlation) with its right row over
+       the disparities between its own and 0 or the median; a match is
+       *ambiguous* when its own score is under 0.5 or another local peak
+       more than 3 px away scores within 0.1 of it (periodic texture: a
+       fence, tiles, text). Verification stops once the matches beyond each
+       percentile, and two more, are unambiguous. ``disp_min_px,
+       disp_max_px`` = the ``percentiles`` (5th, 98th) of ``dx`` over the
+       matches not found ambiguous (of all of them if fewer than
+       ``min_matches`` remain).
 
     If fewer than ``min_matches`` (30) survive, the statistics are ``NaN`` and
     ``enough_matches`` is False; the caller rejects the frame with reason
-    ``too_few_matches``. About 7 ms of CPU at 540x960 on one thread (ORB about
-    half, the 2-NN search and the refinement a fifth each).
+    ``too_few_matches``. About 7-8 ms of CPU at 540x960 on one thread (ORB about
+    40 %, the 2-NN search and the refinement a fifth each, the row
+    verification ~0.5-1 ms).
     """
     _check_image(left, "left")
     _check_image(right, "right")
@@ -627,12 +640,13 @@ def check_rectification(
     up = ref_s / det_s  # detection px -> refinement px
 
     def result(n: int, dy: np.ndarray | None = None, dx: np.ndarray | None = None,
-               points: tuple[np.ndarray, np.ndarray] | None = None) -> RectificationCheck:
+               points: tuple[np.ndarray, np.ndarray] | None = None,
+               range_dx: np.ndarray | None = None) -> RectificationCheck:
         points_l, points_r = points if points is not None else (None, None)
         if n < min_matches or dy is None or dx is None:
             nan = float("nan")
             return RectificationCheck(n, min_matches, False, nan, nan, nan, nan, points_l, points_r)
-        lo, hi = np.percentile(dx, percentiles)
+        lo, hi = np.percentile(dx if range_dx is None else range_dx, percentiles)
         return RectificationCheck(
             num_matches=n,
             min_matches=min_matches,
@@ -688,7 +702,100 @@ def check_rectification(
     dx = pl[:, 0] - pr[:, 0]
     n = int(ok.sum())
     full = lambda p: (p[ok] + 0.5) / ref_s - 0.5  # noqa: E731 - refinement px centres -> full resolution
-    return result(n, dy[ok] / ref_s, dx[ok] / ref_s, (full(pl), full(pr)))
+    range_dx = None
+    if n >= min_matches:
+        # The range's tails are where a match on periodic texture (a fence,
+        # tiles, text) lands a period away: verified along the row, and the
+        # ambiguous ones left out of the range (not of the vertical error,
+        # which such a match still measures correctly).
+        det_pl = (pl[ok] + 0.5) / up - 0.5  # refinement -> detection px centres
+        ambiguous = _ambiguous_tails(det_l, det_r, det_pl, dx[ok] / up, percentiles)
+        if int((~ambiguous).sum()) >= min_matches:
+            range_dx = dx[ok][~ambiguous] / ref_s
+    return result(n, dy[ok] / ref_s, dx[ok] / ref_s, (full(pl), full(pr)), range_dx)
+
+
+# Row verification of the range's tail matches (see _ambiguous_tails).
+_VERIFY_HALF = 5  # 11x11 patches at the detection scale (22x22 px at 960 wide)
+_VERIFY_MIN_SCORE = 0.5  # a match whose own patch correlates below this is not trusted
+_VERIFY_MARGIN = 0.1  # another peak within this of the match's score: ambiguous
+_VERIFY_GAP = 3.0  # detection px: peaks closer than this are the match's own
+
+
+def _row_scores(det_l: np.ndarray, det_r: np.ndarray, x: float, y: float, d_lo: float, d_hi: float
+                ) -> tuple[np.ndarray, np.ndarray] | None:
+    """Normalised cross-correlation of the left patch at ``(x, y)`` with the
+    right row at every whole disparity in ``[d_lo, d_hi]`` (detection px):
+    ``(disparities (K,), scores (K,))``, or ``None`` at the image border."""
+    h = _VERIFY_HALF
+    xi, yi = int(round(x)), int(round(y))
+    rows, cols = det_l.shape
+    if yi - h < 0 or yi + h >= rows or xi - h < 0 or xi + h >= cols:
+        return None
+    x0 = max(0, int(math.floor(xi - d_hi)) - h)
+    x1 = min(cols, int(math.ceil(xi - d_lo)) + h + 1)
+    if x1 - x0 < 2 * h + 3:
+        return None
+    scores = cv2.matchTemplate(det_r[yi - h: yi + h + 1, x0:x1], det_l[yi - h: yi + h + 1, xi - h: xi + h + 1],
+                               cv2.TM_CCOEFF_NORMED)[0]
+    return xi - (x0 + h + np.arange(scores.size)), scores
+
+
+def _is_ambiguous(det_l: np.ndarray, det_r: np.ndarray, x: float, y: float, d: float, d_lo: float, d_hi: float) -> bool:
+    """True when the match of left ``(x, y)`` at disparity ``d`` (detection
+    px) is not the clear best on its row: its own patch correlates below
+    ``_VERIFY_MIN_SCORE``, or another local peak of the row's correlation
+    more than ``_VERIFY_GAP`` px away scores within ``_VERIFY_MARGIN`` of it."""
+    got = _row_scores(det_l, det_r, x, y, min(d_lo, d) - 8.0, max(d_hi, d) + 8.0)
+    if got is None:
+        return False  # cannot verify at the border: kept, as before the check existed
+    disp, scores = got
+    own = np.abs(disp - d) <= 1.5
+    if not own.any():
+        return False
+    s_own = float(np.nanmax(scores[own])) if np.isfinite(scores[own]).any() else float("nan")
+    if not s_own >= _VERIFY_MIN_SCORE:  # NaN (a flat patch) included
+        return True
+    peak = np.zeros(scores.size, dtype=bool)
+    peak[1:-1] = (scores[1:-1] >= scores[:-2]) & (scores[1:-1] >= scores[2:])
+    peak &= np.abs(disp - d) > _VERIFY_GAP
+    return bool(peak.any() and float(np.nanmax(scores[peak])) >= s_own - _VERIFY_MARGIN)
+
+
+def _ambiguous_tails(det_l: np.ndarray, det_r: np.ndarray, pts: np.ndarray, dx: np.ndarray,
+                     percentiles: tuple[float, float]) -> np.ndarray:
+    """``bool (N,)``: matches (``pts`` ``(N, 2)`` left ``(x, y)``, ``dx``
+    ``(N,)`` disparities, both at the detection scale) found ambiguous along
+    their row, checked from each end of the disparity order inwards until
+    the matches that decide the range's ``percentiles`` are verified ones
+    (a few dozen matchTemplate calls per frame, not one per match).
+
+    Why: ORB's descriptor spans several periods of a fence or a tiled wall,
+    so a match a period (or several) away passes the ratio test and LK; 5-10 %
+    of such matches put the 98th percentile at 300 px on a 35 px scene,
+    rejecting the frame (``disparity_too_large``) or widening the teacher's
+    window several-fold. A match is kept unless another place on its row
+    (disparities between 0, or the frame's median, and its own) correlates
+    about as well."""
+    n = dx.size
+    ambiguous = np.zeros(n, dtype=bool)
+    if n == 0:
+        return ambiguous
+    median = float(np.median(dx))
+    order = np.argsort(dx, kind="stable")
+    for end, pct in ((order[::-1], 100.0 - percentiles[1]), (order, percentiles[0])):
+        need = int(math.ceil(pct / 100.0 * n)) + 2  # the matches beyond the percentile, and the next two
+        verified = 0
+        for i in end:
+            if verified >= need:
+                break
+            d = float(dx[i])
+            if _is_ambiguous(det_l, det_r, float(pts[i, 0]), float(pts[i, 1]), d,
+                             min(0.0, median, d), max(0.0, median, d)):
+                ambiguous[i] = True
+            else:
+                verified += 1
+    return ambiguous
 
 
 _LK_WINDOW = (15, 15)

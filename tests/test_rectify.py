@@ -29,6 +29,7 @@ from stereo_data_engine.rectify import (
     check_rectification,
     disparity_search_range,
     load_calibration,
+    max_disparity_for_width,
     shift_right_image,
 )
 
@@ -524,7 +525,37 @@ def test_check_equals_the_reference_matching_on_real_looking_scenes():
             assert not c.enough_matches and np.isnan(c.vertical_error_px)
             continue
         judged += 1
-        got = (c.vertical_error_px, c.vertical_offset_px, c.disp_min_px, c.disp_max_px)
-        assert got == tuple(float(v) for v in stats)  # bit for bit
+        assert (c.vertical_error_px, c.vertical_offset_px) == tuple(float(v) for v in stats[:2])  # bit for bit
         assert np.array_equal(c.points_left, points[0]) and np.array_equal(c.points_right, points[1])
+        # The range leaves out tail matches that are ambiguous along their row
+        # (test_a_periodic_fence_does_not_widen_the_search_range); on these
+        # scenes that moves it by a pixel at most.
+        assert c.disp_min_px == pytest.approx(float(stats[2]), abs=1.0)
+        assert c.disp_max_px == pytest.approx(float(stats[3]), abs=1.0)
     assert judged >= 5
+
+
+@pytest.mark.parametrize("frame", [4, 6, 12, 20])
+def test_a_periodic_fence_does_not_widen_the_search_range(frame):
+    """The demo scene's striped fence: ORB descriptors span several periods,
+    so 5-10 % of the matches land a period or more away (dx 300-400 px on a
+    35 px scene). Unverified, they put the 98th percentile at ~306 px (the
+    frame was rejected as disparity_too_large) or the 5th below 0 (a spurious
+    shift of the right view); verified along the row, the range follows the
+    scene."""
+    from stereo_data_engine.synthetic import default_scene, render_frame
+
+    def as_decoded(img):  # footage is compressed: JPEG at quality 85 (the old check failed on each of these)
+        return cv2.imdecode(cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 85])[1], cv2.IMREAD_UNCHANGED)
+
+    scene = default_scene(960, 540, seed=1)
+    f = render_frame(scene, frame / 30.0)
+    truth = f.disparity_gt[np.isfinite(f.disparity_gt) & (f.disparity_gt > 0)]
+    c = check_rectification(as_decoded(f.left), as_decoded(f.right))
+    assert c.enough_matches
+    assert 0.0 - 1.0 <= c.disp_min_px and c.disp_max_px <= float(truth.max()) + 2.0
+    assert c.disp_max_px >= float(np.percentile(truth, 75))  # the near surfaces are still in it
+    search = disparity_search_range(c, max_disparity=max_disparity_for_width(960, 256))
+    assert search.shift_px == 0
+    assert search.min_disparity == 0 and search.max_disparity >= float(truth.max())
+    assert search.num_disparities <= 64
