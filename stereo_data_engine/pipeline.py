@@ -33,7 +33,8 @@ from .backends import Backends, BackendError, FrameRef, MonoOutput, TeacherOutpu
 from .config import CurateConfig
 from .conventions import SCHEMA_VERSION, FrameStatus, code_percentiles, encode_disparity, intrinsics_from_fov, sample_key
 from .frame_events import ABSENT, WRITTEN, FrameEvent, reason_examples
-from .frames import FrameReadError, SourceReadError, StereoFrame, frame_change, iter_frames, sharpness_score, thumbnail
+from .frames import (FrameReadError, SourceReadError, StereoFrame, frame_change, grey_of, iter_frames, sharpness_score,
+                     thumbnail)
 from .masks import (
     FrameFractions,
     FrameMasks,
@@ -157,8 +158,9 @@ def prepare_frame(frame: StereoFrame, ctx: SourceContext, cfg: CurateConfig, sha
         return p
     with _Timer(p.timings, "rectify"):
         # --- gates: cheap, before any model
-        sharp = sharpness_score(p.left)
-        thumb = thumbnail(p.left)
+        grey_left = grey_of(p.left)  # one conversion for the gates and the check
+        sharp = sharpness_score(grey_left)
+        thumb = thumbnail(grey_left)
         change = frame_change(ctx.previous_thumb, thumb)
         ctx.previous_thumb = thumb
         p.row.update(sharpness=sharp, frame_change=change)
@@ -183,9 +185,10 @@ def prepare_frame(frame: StereoFrame, ctx: SourceContext, cfg: CurateConfig, sha
                 p.close(FrameStatus.ERROR, f"calibration_mismatch: {exc}")
                 return p
             p.K, p.baseline_m = ctx.rectifier.K, ctx.rectifier.baseline_m
+            grey_left = grey_of(p.left)
         else:
             p.K = intrinsics_from_fov(w, h, ctx.fov_deg)
-        check = check_rectification(p.left, p.right, min_matches=cfg.min_matches)
+        check = check_rectification(grey_left, grey_of(p.right), min_matches=cfg.min_matches)
         p.vertical_error_px = _nan_to_none(check.vertical_error_px)
         p.row.update(num_matches=check.num_matches, vertical_error_px=p.vertical_error_px,
                      match_disp_min_px=_nan_to_none(check.disp_min_px), match_disp_max_px=_nan_to_none(check.disp_max_px))
