@@ -24,6 +24,7 @@ from __future__ import annotations
 import enum
 import re
 
+import cv2
 import numpy as np
 
 SCHEMA_VERSION = "1.0"
@@ -89,6 +90,17 @@ def encode_disparity(disparity: np.ndarray, disp_scale: float = DEFAULT_DISP_SCA
     """
     if disparity.ndim != 2:
         raise ValueError(f"disparity must be (H, W), got shape {disparity.shape}")
+    if disparity.dtype == np.float32 and np.frexp(disp_scale)[0] == 0.5:
+        # A power-of-two scale (the default 64): d * scale is exact in float32
+        # (an exponent shift), so the codes equal the float64 rule's, at a
+        # third of its cost. OpenCV's range test sends NaN, <= 0 and > 65535
+        # to 0; what the uint16 cast does with those values is masked away.
+        with np.errstate(over="ignore", invalid="ignore"):  # overflow to inf, NaN casts: both masked
+            code32 = np.multiply(disparity, np.float32(disp_scale))
+            np.rint(code32, out=code32)
+            ok = cv2.inRange(code32, 1.0, 65535.0)
+            wide = code32.astype(np.uint16)
+        return cv2.bitwise_and(wide, wide, mask=ok)
     code = np.multiply(disparity, disp_scale, dtype=np.float64)  # float64: the rounding of any scale is exact
     np.rint(code, out=code)
     with np.errstate(invalid="ignore"):  # NaN compares False: no label

@@ -375,7 +375,8 @@ def finish_frame(p: PendingFrame, cfg: CurateConfig, identities: dict) -> FrameR
     fr = frame_fractions(masks)
     label = label_disparity(disparity, masks, sky_disparity_px=p.sky_disparity_px)
     # Sky is stored as 0 ("no label or sky"); its value is the metadata's sky_disparity_px.
-    disp_code = encode_disparity(np.where(masks.sky, np.float32(np.nan), label), cfg.disp_scale)
+    disp_code = encode_disparity(label, cfg.disp_scale)
+    np.copyto(disp_code, 0, where=masks.sky)
     if fixed_reason is None:  # the row of a mono-fit rejection is the same with or without --keep-rejected
         # Percentiles of the stored labels (1/disp_scale px steps), from the code's histogram.
         p5, p50, p95 = code_percentiles(disp_code, (5.0, 50.0, 95.0), cfg.disp_scale) or (None, None, None)

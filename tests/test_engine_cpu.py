@@ -79,3 +79,28 @@ def test_label_percentiles_of_an_unlabelled_frame_are_none():
     assert code_percentiles(np.zeros((8, 8), np.uint16), (5.0, 50.0), 64.0) is None
     with pytest.raises(ValueError, match="uint16"):
         code_percentiles(np.zeros((8, 8), np.float32), (5.0,), 64.0)
+
+
+@pytest.mark.parametrize("disp_scale", [64.0, 16.0, 1.0, 0.5, 100.0, 48.0])
+def test_disparity_codes_equal_the_float64_rule_for_every_scale_and_edge_value(disp_scale):
+    """encode_disparity takes a float32 shortcut for power-of-two scales; the
+    codes must be those of the plain rule: round(d * scale) in float64, 0 for
+    NaN, <= 0, and anything outside 1..65535 -- with no warning."""
+    import warnings
+
+    from stereo_data_engine.conventions import encode_disparity
+
+    rng = np.random.default_rng(int(disp_scale * 10))
+    d = rng.gamma(2.0, 300.0 / disp_scale, (40, 70)).astype(np.float32)
+    d[rng.random(d.shape) < 0.2] = np.nan
+    edges = [np.inf, -np.inf, 0.0, -0.0, -1.0, 1e-45, 1e-30, 3e38, 1e20]
+    edges += [k / disp_scale for k in (0.49, 0.5, 0.51, 1.5, 2.5, 65534.5, 65535.0, 65535.49, 65535.5, 65536.0)]
+    d.reshape(-1)[: len(edges)] = edges
+    for arr in (d, d[::2, ::3], d.astype(np.float64)):
+        want = np.rint(arr.astype(np.float64) * disp_scale)
+        with np.errstate(invalid="ignore"):
+            want = np.where((want >= 1) & (want <= 65535), want, 0).astype(np.uint16)
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            got = encode_disparity(arr, disp_scale)
+        assert got.dtype == np.uint16 and np.array_equal(got, want)
