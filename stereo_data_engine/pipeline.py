@@ -352,7 +352,7 @@ def finish_frame(p: PendingFrame, cfg: CurateConfig, identities: dict) -> FrameR
             # the stored pair's offset; one fit, one set of plausibility rules.
             inverse = values if p.mono.kind == "inverse" else np.divide(np.float32(1.0), values)
             try:
-                fit = fit_scale_shift(inverse, disparity, valid=np.isfinite(disparity) & ~sky)
+                fit = fit_scale_shift(inverse, disparity, valid=~sky)  # the fit drops non-finite pixels itself
             except ValueError as exc:
                 fixed_reason = f"{REASON_MONO_FIT_FAILED}: {exc}"
             else:
