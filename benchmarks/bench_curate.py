@@ -26,8 +26,9 @@ monocular maps through ``files:``, heuristic sky) and reports
   ``--min-consistent 0``, so every frame is encoded as in the loop) over the
   CPU of a careful hand-written loop on the same frames (OpenCV decode, SGBM
   on the pair and on the mirrored pair with the engine's matcher and search
-  ranges, JPEG + PNG encoding), with and without start-up, best of
-  ``--reps``; ``sgbm_with_mono_vs_hand_loop`` is the same run with the
+  ranges, JPEG + PNG encoding), with and without start-up: ``--reps``
+  pairs (engine run, then the loop), the median of the pairs' ratios;
+  ``sgbm_with_mono_vs_hand_loop`` is the same run with the
   ``files:`` mono (normals and plane maps on top of the loop's work).
 
 Usage: python benchmarks/bench_curate.py [--frames 48] [--short 16] [--out DIR] [--reps 3]
@@ -386,21 +387,24 @@ def _cpu_section(clip, work: Path, args) -> dict:
     # the same with the files: mono (normals, plane maps) on top.
     for name, mono in (("sgbm_vs_hand_loop", False), ("sgbm_with_mono_vs_hand_loop", True)):
         sg = _cpu_per_frame(clip, work, args.frames, args.short, args.reps, "sgbm", mono=mono)
-        best = None
+        # Engine run and hand loop in turn, ``--reps`` pairs: the machine's
+        # speed drifts, so the ratio is taken pair by pair (median).
+        pairs = []
         for _ in range(args.reps):
             run = _curate(clip, work / "sgbm-full", workers=1, shards=1, frames=args.frames, mono=mono)
-            best = run if best is None or run["cpu_s"] < best["cpu_s"] else best
-        hand_s = min(_hand_loop(clip, work / "sgbm-full", args.frames) for _ in range(args.reps))
+            pairs.append((run["cpu_s"], _hand_loop(clip, work / "sgbm-full", args.frames)))
+        engine_s = float(np.median([e for e, _ in pairs]))
+        hand_s = float(np.median([h for _, h in pairs]))
         kept = ds.dataset(sorted(str(p) for p in (work / "sgbm-full").glob("shard-*.frames.parquet")),
                           format="parquet").to_table().num_rows
         out[name] = {
             "options": ("defaults (--mono none; --min-consistent 0 has no effect without a mono)" if not mono
                         else "--mono files: (simulated mono), --min-consistent 0"),
             "frames": kept,
-            "engine_cpu_s": round(best["cpu_s"], 2),
+            "engine_cpu_s": round(engine_s, 2),
             "hand_loop_cpu_s": round(hand_s, 2),
-            "ratio_incl_startup": round(best["cpu_s"] / hand_s, 3),
-            "ratio_excl_startup": round((best["cpu_s"] - sg["startup_cpu_s"]) / hand_s, 3),
+            "ratio_incl_startup": round(float(np.median([e / h for e, h in pairs])), 3),
+            "ratio_excl_startup": round(float(np.median([(e - sg["startup_cpu_s"]) / h for e, h in pairs])), 3),
             "engine_ms_per_frame": round(sg["cpu_ms_per_frame"], 1),
             "hand_loop_ms_per_frame": round(1000.0 * hand_s / max(kept, 1), 1),
         }
