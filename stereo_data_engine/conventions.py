@@ -109,6 +109,30 @@ def encode_disparity(disparity: np.ndarray, disp_scale: float = DEFAULT_DISP_SCA
     return code.astype(np.uint16)
 
 
+_FLOAT32_TINY = float(np.nextafter(np.float32(0), np.float32(1)))  # the smallest positive float32 (subnormal)
+_FLOAT32_MAX = float(np.finfo(np.float32).max)
+
+
+def finite_positive(values: np.ndarray) -> np.ndarray:
+    """``float32`` copy of a map (``(H, W)``, or any shape on the numpy path)
+    with ``NaN`` wherever a value is not finite and positive: how a model's
+    disparity or inverse depth is read (``<= 0``, ``inf`` and ``NaN`` are
+    "unknown"); the output is finite and positive or ``NaN`` (a float64
+    value beyond float32's range is unknown too). For float32 input the same
+    array as ``np.where(np.isfinite(v) & (v > 0), v, nan)``, in one OpenCV
+    pass (a third of the cost)."""
+    values = np.asarray(values)
+    if values.dtype == np.float32 and values.ndim == 2 and values.size:
+        values = np.ascontiguousarray(values)
+        keep = cv2.inRange(values, _FLOAT32_TINY, _FLOAT32_MAX)
+        out = np.full(values.shape, np.nan, np.float32)
+        cv2.copyTo(values, keep, out)
+        return out
+    with np.errstate(over="ignore", invalid="ignore"):  # cast first: a float64 beyond float32 becomes unknown too
+        v32 = values.astype(np.float32)
+        return np.where(np.isfinite(v32) & (v32 > 0), v32, np.float32(np.nan))
+
+
 def code_percentiles(code: np.ndarray, percentiles: tuple[float, ...], disp_scale: float = DEFAULT_DISP_SCALE
                      ) -> list[float] | None:
     """Percentiles (``numpy.percentile``'s default linear rule) of the

@@ -36,7 +36,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .conventions import MaskFlag, decode_disparity
+from .conventions import MaskFlag, decode_disparity, finite_positive
 from .masks import PLANE_MEMBERS, PlaneCodes, masks_from_stored
 from .normals import local_plane_normals
 from .shards import StoredSampleError, find_frame, read_tar_sample
@@ -134,7 +134,7 @@ def _aligned_mono(options: dict, meta: dict, row: dict, left: np.ndarray, shape:
         out = mono(left, ref=FrameRef(key=meta["key"]))
     except (BackendError, OSError, ValueError) as exc:
         raise PanelError(f"{meta['key']}: the run's mono backend {spec} cannot be re-read ({exc})") from None
-    values = np.where(np.isfinite(out.values) & (out.values > 0), out.values, np.nan).astype(np.float32)
+    values = finite_positive(out.values)  # the pipeline's reading of a model's output
     inverse = values if out.kind == "inverse" else np.divide(np.float32(1.0), values)
     if inverse.shape != shape:
         raise PanelError(f"{meta['key']}: the mono map is {inverse.shape}, the sample {shape}")

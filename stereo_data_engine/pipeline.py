@@ -31,7 +31,8 @@ from . import normals as nrm
 from .align import REASON_MONO_FIT_FAILED, apply_scale_shift, fit_problem, fit_scale_shift
 from .backends import Backends, BackendError, FrameRef, MonoOutput, TeacherOutput
 from .config import CurateConfig
-from .conventions import SCHEMA_VERSION, FrameStatus, code_percentiles, encode_disparity, intrinsics_from_fov, sample_key
+from .conventions import (SCHEMA_VERSION, FrameStatus, code_percentiles, encode_disparity, finite_positive,
+                          intrinsics_from_fov, sample_key)
 from .frame_events import ABSENT, WRITTEN, FrameEvent, reason_examples
 from .frames import (FrameReadError, SourceReadError, StereoFrame, frame_change, grey_of, iter_frames, sharpness_score,
                      thumbnail)
@@ -254,7 +255,7 @@ def run_models(batch: list[PendingFrame], backends: Backends) -> None:
     def store_teacher(p: PendingFrame, out: TeacherOutput) -> None:
         p.teacher = out
         d = out.disparity
-        p.disparity = np.where(np.isfinite(d) & (d > 0), d, np.nan).astype(np.float32)
+        p.disparity = finite_positive(d)
         if not np.isfinite(p.disparity).any():
             p.close(FrameStatus.ERROR, "teacher_no_output: the teacher returned no finite positive disparity")
 
@@ -342,7 +343,7 @@ def finish_frame(p: PendingFrame, cfg: CurateConfig, identities: dict) -> FrameR
     # footage the parallel-rig disparity is that plus an unknown constant, so
     # shape is judged up to that offset (see README, --negative-disparity).
     if p.mono is not None:
-        values = np.where(np.isfinite(p.mono.values) & (p.mono.values > 0), p.mono.values, np.nan).astype(np.float32)
+        values = finite_positive(p.mono.values)
         if not np.isfinite(values).any():
             return p.close(FrameStatus.ERROR, "mono_no_output: the monocular model returned no finite positive value")
         with _Timer(p.timings, "normals"):

@@ -104,3 +104,25 @@ def test_disparity_codes_equal_the_float64_rule_for_every_scale_and_edge_value(d
             warnings.simplefilter("error")
             got = encode_disparity(arr, disp_scale)
         assert got.dtype == np.uint16 and np.array_equal(got, want)
+
+
+def test_finite_positive_is_the_numpy_rule_for_every_dtype_and_edge_value():
+    """How model outputs are read (pipeline: teacher disparity, mono values):
+    the OpenCV path must give the very array of the numpy rule, bit for bit."""
+    from stereo_data_engine.conventions import finite_positive
+
+    rng = np.random.default_rng(3)
+    base = rng.gamma(2.0, 8.0, (30, 50))
+    base[rng.random(base.shape) < 0.2] = np.nan
+    base.reshape(-1)[:10] = [np.inf, -np.inf, 0.0, -0.0, -1.0, 1e-45, 1e-40, 1e-30, 3.4e38, 1e300]
+    for dtype in (np.float16, np.float32, np.float64):
+        with np.errstate(over="ignore"):
+            v = base.astype(dtype)
+        for arr in (v, v[::2, ::-3], v[None], np.zeros((0, 4), dtype)):
+            with np.errstate(over="ignore", invalid="ignore"):
+                a32 = arr.astype(np.float32)
+            want = np.where(np.isfinite(a32) & (a32 > 0), a32, np.float32(np.nan))
+            got = finite_positive(arr)
+            assert np.all(np.isnan(got) | (np.isfinite(got) & (got > 0)))
+            assert got.dtype == np.float32 and got.shape == want.shape
+            assert np.array_equal(got.view(np.uint32), want.view(np.uint32)), (dtype, arr.shape)
