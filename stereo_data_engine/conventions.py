@@ -145,9 +145,12 @@ def code_percentiles(code: np.ndarray, percentiles: tuple[float, ...], disp_scal
     float labels of a frame."""
     if code.dtype != np.uint16:
         raise ValueError(f"code must be uint16, got {code.dtype}")
-    hist = np.bincount(code.reshape(-1), minlength=65536)
+    if code.ndim == 2 and code.size < 2**24:  # OpenCV's float32 counts are exact below 2^24 per bin
+        hist = cv2.calcHist([np.ascontiguousarray(code)], [0], None, [65536], [0, 65536]).reshape(-1)
+    else:
+        hist = np.bincount(code.reshape(-1), minlength=65536)
     hist[0] = 0
-    cum = np.cumsum(hist)
+    cum = np.cumsum(hist, dtype=np.int64)
     n = int(cum[-1])
     if n == 0:
         return None

@@ -71,6 +71,7 @@ def test_label_percentiles_from_the_code_histogram_equal_numpy_on_the_stored_lab
     qs = (0.0, 5.0, 50.0, 95.0, 100.0)
     got = code_percentiles(code, qs, 64.0)
     np.testing.assert_allclose(got, np.percentile(stored, qs), rtol=0, atol=1e-9)
+    assert code_percentiles(code.reshape(-1), qs, 64.0) == got  # the bincount path (not (H, W)) agrees
 
 
 def test_label_percentiles_of_an_unlabelled_frame_are_none():
