@@ -562,15 +562,15 @@ def _iter_image_pairs(spec: SourceSpec, frame_indices: range) -> Iterator[Stereo
         except ImageReadError as exc:
             yield FrameReadError(idx, None, str(exc), stem)
             continue
-        if left.shape != right.shape:
-            yield FrameReadError(
-                idx, None,
-                f"size_mismatch: {display_path(lp.name)} left {left.shape[1]}x{left.shape[0]} vs right "
-                f"{right.shape[1]}x{right.shape[0]}",
-                stem,
-            )
-            continue
-        yield StereoFrame(idx, None, left, right, stem)
+        yield _pair_frame(idx, lp.name, left, right, stem)
+
+
+def _pair_frame(idx: int, name: str, left: np.ndarray, right: np.ndarray, stem: str) -> StereoFrame | FrameReadError:
+    """The decoded pair of image ``name`` as a frame, or its ``size_mismatch`` error."""
+    if left.shape != right.shape:
+        return FrameReadError(idx, None, f"size_mismatch: {display_path(name)} left {left.shape[1]}x{left.shape[0]} "
+                                         f"vs right {right.shape[1]}x{right.shape[0]}", stem)
+    return StereoFrame(idx, None, left, right, stem)
 
 
 def _remote_shown(url: str, side: str, name: str) -> str:
@@ -613,15 +613,7 @@ def _iter_remote_image_pairs(spec: SourceSpec, frame_indices: range) -> Iterator
         except ImageReadError as exc:
             yield FrameReadError(idx, None, str(exc), stem)
             continue
-        if left.shape != right.shape:
-            yield FrameReadError(
-                idx, None,
-                f"size_mismatch: {display_path(name)} left {left.shape[1]}x{left.shape[0]} vs right "
-                f"{right.shape[1]}x{right.shape[0]}",
-                stem,
-            )
-            continue
-        yield StereoFrame(idx, None, left, right, stem)
+        yield _pair_frame(idx, name, left, right, stem)
 
 
 # ----------------------------------------------------------------- images
