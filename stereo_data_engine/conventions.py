@@ -74,6 +74,21 @@ def sanitize_name(name: str, max_len: int = 64) -> str:
     return cleaned or "source"
 
 
+def spread_cells(cells: np.ndarray, cell_px: int, shape: tuple[int, int]) -> np.ndarray:
+    """Per-cell values -> per-pixel: pixel ``(y, x)`` of a frame of ``shape``
+    ``(H, W)`` takes cell ``(y // cell_px, x // cell_px)``. ``cells`` is
+    ``(ceil(H / c), ceil(W / c))`` or with up to 4 channels, any dtype OpenCV
+    resizes (bool through a uint8 view); values are copied bit for bit."""
+    h, w = int(shape[0]), int(shape[1])
+    if cell_px == 1:
+        return np.ascontiguousarray(cells[:h, :w])
+    src = cells.view(np.uint8) if cells.dtype == bool else cells
+    full = cv2.resize(src, (src.shape[1] * cell_px, src.shape[0] * cell_px),
+                      interpolation=cv2.INTER_NEAREST)  # an integer factor: each cell repeated exactly
+    full = np.ascontiguousarray(full[:h, :w])
+    return full.view(bool) if cells.dtype == bool else full
+
+
 def sample_key(source_name: str, frame_index: int) -> str:
     """``<source-name>_<frame-index, 6 digits>``; dot-free by construction."""
     if frame_index < 0:

@@ -27,7 +27,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from .conventions import RIGS, MaskFlag, check_float_map
+from .conventions import RIGS, MaskFlag, check_float_map, spread_cells
 
 __all__ = [
     "sky_disparity",
@@ -363,12 +363,10 @@ class PlaneCodes:
         ``cell_px`` cell) -> per-cell codes (each cell's first pixel)."""
         if not (isinstance(cell_px, int) and cell_px >= 1):
             raise ValueError(f"cell_px must be an integer >= 1, got {cell_px!r}")
-        scales = list(PLANE_MEMBERS.values())
         maps = [check_float_map(n, m) for n, m in zip(PLANE_MEMBERS, (angle_deg, deviation_px, residual_px))]
         if len({m.shape for m in maps}) != 1:
             raise ValueError(f"plane maps differ in shape: {[m.shape for m in maps]}")
-        codes = [_quantise(m[::cell_px, ::cell_px], k) for m, k in zip(maps, scales)]
-        return cls(*codes, cell_px=cell_px, shape=maps[0].shape)
+        return cls.from_cells(*(m[::cell_px, ::cell_px] for m in maps), cell_px=cell_px, shape=maps[0].shape)
 
     @classmethod
     def from_cells(cls, angle_deg: np.ndarray, deviation_px: np.ndarray, residual_px: np.ndarray, *,
@@ -389,13 +387,8 @@ class PlaneCodes:
 
     def maps(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``float32 (H, W)`` angle (deg), deviation (px), residual (px); ``NaN`` unknown."""
-        h, w, c = *self.shape, self.cell_px
-        scales = list(PLANE_MEMBERS.values())
-        out = []
-        for code, k in zip((self.angle, self.deviation, self.residual), scales):
-            cells = _dequantise(code, k)
-            out.append(np.ascontiguousarray(np.repeat(np.repeat(cells, c, axis=0), c, axis=1)[:h, :w]))
-        return tuple(out)
+        return tuple(spread_cells(_dequantise(code, k), self.cell_px, self.shape)
+                     for code, k in zip((self.angle, self.deviation, self.residual), PLANE_MEMBERS.values()))
 
     def agreement(self, *, threshold_deg: float, tolerance_px: float, max_residual_px: float) -> np.ndarray:
         """``bool (H, W)``: :func:`normal_agreement` of :meth:`maps` under
@@ -405,12 +398,7 @@ class PlaneCodes:
                                                           PLANE_MEMBERS.values())]
         agree = normal_agreement(*cells, threshold_deg=threshold_deg, tolerance_px=tolerance_px,
                                  max_residual_px=max_residual_px)
-        h, w, c = *self.shape, self.cell_px
-        if c == 1:
-            return np.ascontiguousarray(agree[:h, :w])
-        full = cv2.resize(agree.view(np.uint8), (agree.shape[1] * c, agree.shape[0] * c),
-                          interpolation=cv2.INTER_NEAREST)  # integer factor: each cell's value repeated exactly
-        return np.ascontiguousarray(full[:h, :w]).view(bool)
+        return spread_cells(agree, self.cell_px, self.shape)
 
     def members(self) -> dict[str, np.ndarray]:
         """Member name -> ``uint16`` per-cell code (what the sample stores as 16-bit PNGs)."""

@@ -61,6 +61,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from .conventions import spread_cells
+
 __all__ = [
     "depth_from_disparity",
     "unproject",
@@ -415,8 +417,7 @@ class PlaneComparison:
     window_px: int
 
     def _full(self, cells: np.ndarray) -> np.ndarray:
-        h, w, c = *self.shape, self.cell_px
-        return np.ascontiguousarray(np.repeat(np.repeat(cells, c, axis=0), c, axis=1)[:h, :w])
+        return spread_cells(cells, self.cell_px, self.shape)
 
     @property
     def angle_deg(self) -> np.ndarray:
@@ -657,7 +658,4 @@ class _PlaneGrid:
 
     def upsample(self, a: np.ndarray, h: int, w: int) -> np.ndarray:
         """Each pixel gets its cell's value."""
-        if self.cell == 1:
-            return np.ascontiguousarray(a[:h, :w])
-        out = cv2.resize(a, (self.wc * self.cell, self.hc * self.cell), interpolation=cv2.INTER_NEAREST)
-        return np.ascontiguousarray(out[:h, :w])
+        return spread_cells(a, self.cell, (h, w))
