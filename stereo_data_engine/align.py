@@ -180,8 +180,7 @@ def fit_scale_shift(
 
     abs_r = np.abs(t - (scale * p + shift))
     inliers = np.count_nonzero(abs_r < c)
-    t5, t95 = np.percentile(t, [5.0, 95.0])
-    p5, p95 = np.percentile(p, [5.0, 95.0])
+    (t5, p5), (t95, p95) = np.percentile(np.stack((t, p)), [5.0, 95.0], axis=1)  # per row, as two calls
     return ScaleShiftFit(
         scale=float(scale),
         shift=float(shift),
@@ -349,6 +348,23 @@ def _weighted_line(p: np.ndarray, t: np.ndarray, w: np.ndarray | None = None) ->
     return s, t_mean - s * p_mean
 
 
+def _bin_medians(a: np.ndarray, bins: int) -> np.ndarray:
+    """``(R, bins)`` medians of the ``bins`` equal-count chunks of each row of
+    ``a`` (``(R, N)``, ``N >= bins``), chunked as ``np.array_split`` does: the
+    first ``N % bins`` chunks hold one element more.
+
+    Equal to ``np.median`` of every chunk on its own, to the last bit (each
+    row of a 2-D median is partitioned and averaged as a 1-D one), in one
+    call per chunk size instead of one per chunk."""
+    rows, n = a.shape
+    q, r = divmod(n, bins)
+    head = r * (q + 1)  # elements of the longer chunks
+    medians = [np.median(a[:, head:].reshape(rows, bins - r, q), axis=2)]
+    if r:
+        medians.insert(0, np.median(a[:, :head].reshape(rows, r, q + 1), axis=2))
+    return np.concatenate(medians, axis=1)
+
+
 def _best_start(p: np.ndarray, t: np.ndarray, trim_steps: int, *, bins: int = 16, score_samples: int = 2048) -> tuple[float, float]:
     """A starting fit that survives gross and *structured* outliers.
 
@@ -363,18 +379,16 @@ def _best_start(p: np.ndarray, t: np.ndarray, trim_steps: int, *, bins: int = 16
     """
     step = -(-p.size // score_samples)
     ps, ts = p[::step], t[::step]
+    pts = np.stack((ps, ts))  # (2, n_score): the medians of both in one call
     candidates = [_weighted_line(p, t)]
-    p_med, t_med = float(np.median(ps)), float(np.median(ts))
-    p_mad = float(np.median(np.abs(ps - p_med)))
+    p_med, t_med = (float(x) for x in np.median(pts, axis=1))
+    p_mad, t_mad = (float(x) for x in np.median(np.abs(pts - [[p_med], [t_med]]), axis=1))
     if p_mad > 0:
-        s = float(np.median(np.abs(ts - t_med))) / p_mad
+        s = t_mad / p_mad
         if float(np.mean(np.sign(ps - p_med) * np.sign(ts - t_med))) < 0:
             s = -s
         candidates.append((s, t_med - s * p_med))
-    order = np.argsort(ps, kind="stable")
-    chunks = np.array_split(order, max(1, min(bins, ps.size // 4)))
-    ap = np.array([np.median(ps[c]) for c in chunks])
-    at = np.array([np.median(ts[c]) for c in chunks])
+    ap, at = _bin_medians(pts[:, np.argsort(ps, kind="stable")], max(1, min(bins, ps.size // 4)))
     i, j = np.triu_indices(ap.size, k=1)
     ok = ap[j] > ap[i]
     slopes = (at[j][ok] - at[i][ok]) / (ap[j][ok] - ap[i][ok])
@@ -382,9 +396,14 @@ def _best_start(p: np.ndarray, t: np.ndarray, trim_steps: int, *, bins: int = 16
 
     cand = np.asarray(candidates, dtype=np.float64)  # (M, 2)
     h = max(ps.size // 2, 2)
-    res = ts[None, :] - (cand[:, :1] * ps[None, :] + cand[:, 1:])  # (M, n_score)
+    # res = (ts - (s * ps + b)) ** 2 per candidate, (M, n_score), in one
+    # buffer: the same operations in the same order, without the temporaries.
+    res = np.multiply(cand[:, :1], ps[None, :])
+    res += cand[:, 1:]
+    np.subtract(ts[None, :], res, out=res)
     res *= res
-    costs = np.partition(res, h - 1, axis=1)[:, :h].sum(axis=1)
+    res.partition(h - 1, axis=1)  # in place: np.partition would copy (M, n_score) first
+    costs = res[:, :h].sum(axis=1)
     scale, shift = (float(x) for x in cand[int(np.argmin(costs))])
 
     h = max(p.size // 2, 2)

@@ -197,3 +197,17 @@ def test_large_residual_is_implausible():
     reason = fit_problem(fit)
     assert reason is not None and "median residual" in reason
     assert fit_problem(fit, FitRules(max_residual_ratio=1.0)) is None  # the rule, not something else, fired
+
+
+def test_bin_medians_equal_per_chunk_medians():
+    """The start's anchors, batched per chunk size, are np.median of each of
+    np.array_split's chunks (the longer chunks first), to the last bit."""
+    from stereo_data_engine.align import _bin_medians
+
+    rng = np.random.default_rng(3)
+    for n, bins in [(2048, 16), (2041, 16), (37, 9), (5, 1), (64, 16), (4, 1)]:
+        a = np.round(rng.normal(size=(2, n)), 1)  # ties, as quantised disparities have
+        want = [[np.median(c) for c in np.array_split(row, bins)] for row in a]
+        got = _bin_medians(a, bins)
+        assert got.shape == (2, bins)
+        assert np.array_equal(got, want)
