@@ -66,23 +66,31 @@ def worker_device(device: str, worker_index: int, gpus: int) -> str:
 # are mapped and unmapped per allocation, and freed heap tops are trimmed, so
 # each frame's full-size temporaries page-fault afresh: ~12-16 ms of system
 # CPU per 540x960 frame. Keeping them in the heap removes that; the memory
-# kept is bounded by the trim threshold per arena (measured in bench_curate).
-_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
+# kept is bounded by the trim threshold (measured in bench_curate).
+# One arena: a shard's pipeline threads (decode | models | encode) each got
+# an arena of their own, whose 64 MiB heaps are unmapped whenever they empty,
+# and frames handed from thread to thread emptied them every few frames:
+# ~800-1900 page faults and 3-5 ms of system CPU per frame. The threads'
+# allocations are few and large, so sharing one lock costs nothing measurable.
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD, _M_ARENA_MAX = -1, -3, -8
 MALLOC_MMAP_THRESHOLD = 64 << 20
 MALLOC_TRIM_THRESHOLD = 256 << 20
 
 
 def tune_malloc() -> bool:
-    """Keep per-frame arrays in the heap (glibc only; a no-op elsewhere).
-    Returns whether the allocator took the settings."""
+    """Keep per-frame arrays in the heap, in one arena shared by the
+    worker's threads (glibc only; a no-op elsewhere). Called before the
+    worker starts threads of its own: a thread keeps the arena it first
+    allocated from. Returns whether the allocator took the settings."""
     if not sys.platform.startswith("linux"):
         return False
     import ctypes
 
     try:
         libc = ctypes.CDLL("libc.so.6")
-        return bool(libc.mallopt(_M_MMAP_THRESHOLD, MALLOC_MMAP_THRESHOLD)) and bool(
-            libc.mallopt(_M_TRIM_THRESHOLD, MALLOC_TRIM_THRESHOLD))
+        settings = ((_M_MMAP_THRESHOLD, MALLOC_MMAP_THRESHOLD), (_M_TRIM_THRESHOLD, MALLOC_TRIM_THRESHOLD),
+                    (_M_ARENA_MAX, 1))
+        return all([bool(libc.mallopt(option, value)) for option, value in settings])  # every one is tried
     except (OSError, AttributeError):  # not glibc (musl has no mallopt)
         return False
 

@@ -46,6 +46,43 @@ def test_a_tuned_worker_reuses_frame_sized_arrays_without_page_faults():
     assert faults["tuned"] < faults["default"] / 20, faults
 
 
+_THREAD_FAULTS = textwrap.dedent("""
+    import queue, resource, sys, threading
+    import numpy as np
+    from stereo_data_engine.unit_runner import tune_malloc
+    assert tune_malloc()
+    def produce(n, q):  # a stage: frame-sized outputs handed on, temporaries freed here
+        for _ in range(n):
+            out = [np.ones((540, 960), np.float32) for _ in range(6)]
+            tmp = [x * 2.0 for x in out]
+            q.put(out)
+        q.put(None)
+    def consume(q):  # the next stage frees what the first allocated
+        while (a := q.get()) is not None:
+            b = [np.where(x > 0.5, x, 0) for x in a]
+    def shard(n):  # a shard's pipeline: fresh threads each time, as process_shard starts
+        q = queue.Queue(maxsize=4)
+        ts = [threading.Thread(target=produce, args=(n, q)), threading.Thread(target=consume, args=(q,))]
+        [t.start() for t in ts]
+        [t.join() for t in ts]
+    shard(40)  # the heap grows (to the most frames in flight any interleaving gives)
+    shard(40)
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+    shard(40)
+    print(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
+""")
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's mallopt")
+def test_frames_handed_between_pipeline_threads_reuse_the_heap_without_page_faults():
+    # With an arena per thread, each thread's 64 MiB heaps are unmapped when
+    # they empty, and arrays handed between threads empty them: about 200
+    # faults per frame here (800-1900 in a real shard). One arena: next to
+    # none (a few pages when the threads interleave differently).
+    out = subprocess.run([sys.executable, "-c", _THREAD_FAULTS], capture_output=True, text=True, check=True)
+    assert int(out.stdout.strip()) < 40 * 30, out.stdout
+
+
 @pytest.mark.parametrize("dtype", [np.uint8, np.uint16])
 def test_png_members_round_trip_exactly(dtype):
     import cv2
