@@ -35,7 +35,7 @@ from .frame_events import FrameEvent
 from .plan import WorkPlan
 from .run_state import CurationError, ShardBook, all_shard_names
 from .storage import OutputStore
-from .unit_runner import PROJECT_ROOT, ShardOptions, UnitRunner, gpu_count
+from .unit_runner import PROJECT_ROOT, ShardOptions, UnitRunner, gpu_count, worker_malloc_env
 
 _SHUTDOWN_GRACE_S = 5.0
 _WORKER_CODE = "import sys; from stereo_data_engine.local_executor import worker_entry; worker_entry(int(sys.argv[1]))"
@@ -167,6 +167,7 @@ class _LocalPool:
         # Before the interpreter starts: BLAS/OpenMP pools are sized when
         # numpy loads, too early for _set_threads.
         env.update({k: str(self.threads) for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")})
+        env.update(worker_malloc_env())
         try:
             proc = subprocess.Popen([sys.executable, "-c", _WORKER_CODE, str(theirs.fileno())],
                                     pass_fds=(theirs.fileno(),), stdin=subprocess.DEVNULL, env=env)

@@ -39,7 +39,7 @@ import time
 
 from .backends import BackendConfigError
 from .run_state import CurationError, ShardBook, all_shard_names
-from .unit_runner import PROJECT_ROOT, ShardOptions, UnitRunner, uses_models
+from .unit_runner import PROJECT_ROOT, ShardOptions, UnitRunner, uses_models, worker_malloc_env
 
 log = logging.getLogger(__name__)
 
@@ -129,7 +129,9 @@ def run_on_ray(book: ShardBook, threads_per_worker: int | None) -> None:
         started_here = True
     threads = threads_per_worker or 1
     resources = actor_resources(cfg, threads, ray.cluster_resources().get("GPU", 0.0))
-    remote_actor = ray.remote(max_restarts=0, max_task_retries=0, **resources)(ShardActor)
+    # The actor's own process starts with the allocator settings (see worker_malloc_env).
+    remote_actor = ray.remote(max_restarts=0, max_task_retries=0, runtime_env={"env_vars": worker_malloc_env()},
+                              **resources)(ShardActor)
     out = book.store.location
     n_actors = min(cfg.workers, len(book.pending))
     limit = cfg.unit_timeout_s

@@ -79,9 +79,11 @@ MALLOC_TRIM_THRESHOLD = 256 << 20
 
 def tune_malloc() -> bool:
     """Keep per-frame arrays in the heap, in one arena shared by the
-    worker's threads (glibc only; a no-op elsewhere). Called before the
-    worker starts threads of its own: a thread keeps the arena it first
-    allocated from. Returns whether the allocator took the settings."""
+    worker's threads (glibc only; a no-op elsewhere). A thread keeps the
+    arena it first allocated from, so the arena limit only holds for
+    threads that had not allocated yet: worker processes are started with
+    :func:`worker_malloc_env` as well. Returns whether the allocator took
+    the settings."""
     if not sys.platform.startswith("linux"):
         return False
     import ctypes
@@ -93,6 +95,17 @@ def tune_malloc() -> bool:
         return all([bool(libc.mallopt(option, value)) for option, value in settings])  # every one is tried
     except (OSError, AttributeError):  # not glibc (musl has no mallopt)
         return False
+
+
+def worker_malloc_env() -> dict[str, str]:
+    """The :func:`tune_malloc` settings as environment variables, for a
+    worker process: glibc reads them when the process starts, before any
+    thread (importing OpenCV starts two) has taken an arena of its own,
+    which a later ``mallopt`` cannot take back. Values already in the
+    environment are the user's and win."""
+    wanted = {"MALLOC_ARENA_MAX": "1", "MALLOC_MMAP_THRESHOLD_": str(MALLOC_MMAP_THRESHOLD),
+              "MALLOC_TRIM_THRESHOLD_": str(MALLOC_TRIM_THRESHOLD)}
+    return {k: os.environ.get(k, v) for k, v in wanted.items()}
 
 
 def _set_threads(threads: int) -> None:

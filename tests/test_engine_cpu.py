@@ -7,9 +7,11 @@ instead of being mapped and unmapped each time; the page faults that cost
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 import textwrap
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -50,7 +52,8 @@ _THREAD_FAULTS = textwrap.dedent("""
     import queue, resource, sys, threading
     import numpy as np
     from stereo_data_engine.unit_runner import tune_malloc
-    assert tune_malloc()
+    if sys.argv[1] == "tuned":
+        assert tune_malloc()
     def produce(n, q):  # a stage: frame-sized outputs handed on, temporaries freed here
         for _ in range(n):
             out = [np.ones((540, 960), np.float32) for _ in range(6)]
@@ -74,13 +77,40 @@ _THREAD_FAULTS = textwrap.dedent("""
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's mallopt")
-def test_frames_handed_between_pipeline_threads_reuse_the_heap_without_page_faults():
+@pytest.mark.parametrize("how", ["tuned", "env"])
+def test_frames_handed_between_pipeline_threads_reuse_the_heap_without_page_faults(how):
     # With an arena per thread, each thread's 64 MiB heaps are unmapped when
     # they empty, and arrays handed between threads empty them: about 200
     # faults per frame here (800-1900 in a real shard). One arena: next to
-    # none (a few pages when the threads interleave differently).
-    out = subprocess.run([sys.executable, "-c", _THREAD_FAULTS], capture_output=True, text=True, check=True)
+    # none (a few pages when the threads interleave differently). "env": a
+    # worker process's environment alone carries the settings.
+    from stereo_data_engine.unit_runner import worker_malloc_env
+
+    env = dict(os.environ, **worker_malloc_env()) if how == "env" else None
+    out = subprocess.run([sys.executable, "-c", _THREAD_FAULTS, how], capture_output=True, text=True, check=True,
+                         env=env)
     assert int(out.stdout.strip()) < 40 * 30, out.stdout
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="/proc")
+def test_local_workers_start_with_the_allocator_settings_and_the_users_values_win(tmp_path, monkeypatch):
+    from stereo_data_engine import local_executor
+    from stereo_data_engine.config import CurateConfig
+    from stereo_data_engine.plan import WorkPlan
+    from stereo_data_engine.storage import OutputStore
+
+    monkeypatch.setenv("MALLOC_TRIM_THRESHOLD_", "12345")  # the user's own tuning
+    pool = local_executor._LocalPool(CurateConfig(), WorkPlan(sources=(), shards=(), fingerprint="", sources_digest=""), OutputStore(str(tmp_path)),
+                                     threads=1, gpus=0, staging_root=str(tmp_path))
+    child = pool.spawn(0, send=False)
+    try:
+        environ = dict(kv.split("=", 1) for kv in
+                       (Path(f"/proc/{child.process.pid}/environ").read_bytes().decode().split("\0")) if "=" in kv)
+    finally:
+        pool.kill(child)
+    assert environ["MALLOC_ARENA_MAX"] == "1"
+    assert int(environ["MALLOC_MMAP_THRESHOLD_"]) >= 32 << 20  # above any frame-sized array
+    assert environ["MALLOC_TRIM_THRESHOLD_"] == "12345"
 
 
 @pytest.mark.parametrize("dtype", [np.uint8, np.uint16])
