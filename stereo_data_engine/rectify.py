@@ -675,9 +675,7 @@ def check_rectification(
         return result(int(passed.sum()))
     q = np.flatnonzero(passed)
     t = nidx[passed, 0]
-    _, t_first, t_count = np.unique(t, return_index=True, return_counts=True)
-    unique = np.zeros(len(t), dtype=bool)
-    unique[t_first[t_count == 1]] = True
+    unique = np.bincount(t, minlength=len(kp_r))[t] == 1  # right keypoints claimed once
     q, t = q[unique], t[unique]
 
     pts_l = cv2.KeyPoint_convert(kp_l)[q].astype(np.float64).reshape(-1, 2)  # (N, 2) x, y
@@ -723,10 +721,11 @@ _VERIFY_GAP = 3.0  # detection px: peaks closer than this are the match's own
 
 
 def _row_scores(det_l: np.ndarray, det_r: np.ndarray, x: float, y: float, d_lo: float, d_hi: float
-                ) -> tuple[np.ndarray, np.ndarray] | None:
+                ) -> tuple[int, np.ndarray] | None:
     """Normalised cross-correlation of the left patch at ``(x, y)`` with the
     right row at every whole disparity in ``[d_lo, d_hi]`` (detection px):
-    ``(disparities (K,), scores (K,))``, or ``None`` at the image border."""
+    ``(d_first, scores (K,))`` with ``scores[k]`` at disparity ``d_first - k``,
+    or ``None`` at the image border."""
     h = _VERIFY_HALF
     xi, yi = int(round(x)), int(round(y))
     rows, cols = det_l.shape
@@ -738,7 +737,19 @@ def _row_scores(det_l: np.ndarray, det_r: np.ndarray, x: float, y: float, d_lo: 
         return None
     scores = cv2.matchTemplate(det_r[yi - h: yi + h + 1, x0:x1], det_l[yi - h: yi + h + 1, xi - h: xi + h + 1],
                                cv2.TM_CCOEFF_NORMED)[0]
-    return xi - (x0 + h + np.arange(scores.size)), scores
+    return xi - x0 - h, scores
+
+
+def _near(d_first: int, d: float, tol: float, size: int) -> range:
+    """The ``k`` in ``[0, size)`` whose disparity ``d_first - k`` is within
+    ``tol`` of ``d``: a run, as the disparities decrease with ``k``. The exact
+    float64 test ``|d_first - k - d| <= tol`` on the few ``k`` around the
+    centre, not on an array of all ``K`` disparities (a few dozen calls a
+    frame, each mostly overhead)."""
+    c = d_first - d
+    ks = [k for k in range(max(0, math.floor(c - tol) - 1), min(size, math.ceil(c + tol) + 2))
+          if abs((d_first - k) - d) <= tol]
+    return range(ks[0], ks[-1] + 1) if ks else range(0)
 
 
 def _is_ambiguous(det_l: np.ndarray, det_r: np.ndarray, x: float, y: float, d: float, d_lo: float, d_hi: float) -> bool:
@@ -749,17 +760,24 @@ def _is_ambiguous(det_l: np.ndarray, det_r: np.ndarray, x: float, y: float, d: f
     got = _row_scores(det_l, det_r, x, y, min(d_lo, d) - 8.0, max(d_hi, d) + 8.0)
     if got is None:
         return False  # cannot verify at the border: kept, as before the check existed
-    disp, scores = got
-    own = np.abs(disp - d) <= 1.5
-    if not own.any():
+    d_first, scores = got
+    own = _near(d_first, d, 1.5, scores.size)
+    if not own:
         return False
-    s_own = float(np.nanmax(scores[own])) if np.isfinite(scores[own]).any() else float("nan")
-    if not s_own >= _VERIFY_MIN_SCORE:  # NaN (a flat patch) included
+    own_scores = scores[own.start:own.stop]
+    s_own = float(own_scores.max())
+    if not math.isfinite(s_own):  # a NaN or inf among them (not seen from matchTemplate): the NaN-aware reading
+        s_own = float(np.nanmax(own_scores)) if np.isfinite(own_scores).any() else float("nan")
+    if not s_own >= _VERIFY_MIN_SCORE:  # NaN included
         return True
-    peak = np.zeros(scores.size, dtype=bool)
-    peak[1:-1] = (scores[1:-1] >= scores[:-2]) & (scores[1:-1] >= scores[2:])
-    peak &= np.abs(disp - d) > _VERIFY_GAP
-    return bool(peak.any() and float(np.nanmax(scores[peak])) >= s_own - _VERIFY_MARGIN)
+    # A rival: a local peak (>= both neighbours) scoring within the margin,
+    # outside the match's own gap. The comparison stays float64: NumPy would
+    # round a Python-float threshold to the scores' float32.
+    inner = scores[1:-1]
+    rival = (inner >= scores[:-2]) & (inner >= scores[2:]) & (inner >= np.float64(s_own - _VERIFY_MARGIN))
+    gap = _near(d_first, d, _VERIFY_GAP, scores.size)
+    rival[max(gap.start - 1, 0): max(gap.stop - 1, 0)] = False  # rival[k - 1] is scores[k]
+    return bool(rival.any())
 
 
 def _ambiguous_tails(det_l: np.ndarray, det_r: np.ndarray, pts: np.ndarray, dx: np.ndarray,
@@ -782,16 +800,16 @@ def _ambiguous_tails(det_l: np.ndarray, det_r: np.ndarray, pts: np.ndarray, dx: 
     if n == 0:
         return ambiguous
     median = float(np.median(dx))
-    order = np.argsort(dx, kind="stable")
+    order = np.argsort(dx, kind="stable").tolist()
+    xy, ds = pts.tolist(), dx.tolist()  # Python floats, read one at a time below
     for end, pct in ((order[::-1], 100.0 - percentiles[1]), (order, percentiles[0])):
         need = int(math.ceil(pct / 100.0 * n)) + 2  # the matches beyond the percentile, and the next two
         verified = 0
         for i in end:
             if verified >= need:
                 break
-            d = float(dx[i])
-            if _is_ambiguous(det_l, det_r, float(pts[i, 0]), float(pts[i, 1]), d,
-                             min(0.0, median, d), max(0.0, median, d)):
+            (x, y), d = xy[i], ds[i]
+            if _is_ambiguous(det_l, det_r, x, y, d, min(0.0, median, d), max(0.0, median, d)):
                 ambiguous[i] = True
             else:
                 verified += 1

@@ -559,3 +559,49 @@ def test_a_periodic_fence_does_not_widen_the_search_range(frame):
     assert search.shift_px == 0
     assert search.min_disparity == 0 and search.max_disparity >= float(truth.max())
     assert search.num_disparities <= 64
+
+
+def _reference_is_ambiguous(d_first, scores, d):
+    """The row rule of ``_is_ambiguous`` written over arrays of disparities
+    (``scores[k]`` at ``d_first - k``), NaN-aware: the formulation the fast
+    version must reproduce decision for decision."""
+    disp = d_first - np.arange(scores.size)
+    own = np.abs(disp - d) <= 1.5
+    if not own.any():
+        return False
+    s_own = float(np.nanmax(scores[own])) if np.isfinite(scores[own]).any() else float("nan")
+    if not s_own >= 0.5:
+        return True
+    peak = np.zeros(scores.size, dtype=bool)
+    peak[1:-1] = (scores[1:-1] >= scores[:-2]) & (scores[1:-1] >= scores[2:])
+    peak &= np.abs(disp - d) > 3.0
+    return bool(peak.any() and float(np.nanmax(scores[peak])) >= s_own - 0.1)
+
+
+def test_row_verification_decides_as_its_array_formulation(monkeypatch):
+    """Rows built to break a shortcut: scores on a 0.1 grid (ties between
+    neighbours, rivals exactly ``margin`` below the match, where a float32
+    threshold would round the other way), NaN and inf scores, plateaus, and
+    disparities on the 1.5 px / 3 px run ends."""
+    from stereo_data_engine import rectify
+
+    rng = np.random.default_rng(0)
+    img = np.zeros((40, 200), np.uint8)
+    decided = set()
+    for trial in range(3000):
+        size = int(rng.integers(3, 60))
+        step = (0.1, 0.05, 0.01)[trial % 3]
+        scores = (np.round(rng.uniform(-0.2, 1.0, size) / step) * step).astype(np.float32)
+        if trial % 7 == 0:
+            scores[rng.random(size) < 0.2] = np.nan
+        if trial % 11 == 0:
+            scores[rng.random(size) < 0.1] = rng.choice([np.inf, -np.inf])
+        if trial % 13 == 0:
+            scores[:] = scores[0]
+        d_first = int(rng.integers(-20, 60))
+        d = d_first - float(rng.integers(-2, size + 2)) + float(rng.choice([0.0, 0.5, 1.5, -1.5, 3.0, -3.0, 0.25]))
+        monkeypatch.setattr(rectify, "_row_scores", lambda *a, s=scores, f=d_first: (f, s.copy()))
+        got = rectify._is_ambiguous(img, img, 100.0, 20.0, d, min(0.0, d), max(0.0, d))
+        assert got == _reference_is_ambiguous(d_first, scores, d), (trial, d_first, d, scores.tolist())
+        decided.add(got)
+    assert decided == {True, False}
