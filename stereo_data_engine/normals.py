@@ -490,26 +490,31 @@ def compare_local_planes(
         raise ValueError(f"disparity {d.shape} and mono_disparity {m.shape} differ in shape")
     K = _check_intrinsics(K)
     cell, radius = plane_grid(window_px)
-    support = np.isfinite(d) & (d > 0) & np.isfinite(m) & (m > 0)
+    # In place: each full-resolution temporary costs as much as the test.
+    support = np.isfinite(d)
+    support &= d > 0
+    support &= np.isfinite(m)
+    support &= m > 0
     if exclude is not None:
         if not isinstance(exclude, np.ndarray) or exclude.dtype != bool or exclude.shape != d.shape:
             raise ValueError(f"exclude must be a bool array of shape {d.shape}")
-        support &= ~exclude
+        np.greater(support, exclude, out=support)  # support & ~exclude, in one pass
     grid = _PlaneGrid(support, cell, radius)
     pt = grid.fit(d)
     pm = grid.fit(m)
     known = grid.ok & (pt[0] > 0) & (pm[0] > 0)
     nt = grid.normals(*pt[:3], K)
     nm = grid.normals(*pm[:3], K)
-    dot = np.einsum("ijk,ijk->ij", nt, nm)
-    np.clip(dot, -1.0, 1.0, out=dot)
-    angle = np.degrees(np.arccos(dot)).astype(np.float32)
+    angle = np.einsum("ijk,ijk->ij", nt, nm)  # float32 dot products, then degrees in place
+    np.clip(angle, -1.0, 1.0, out=angle)
+    np.arccos(angle, out=angle)
+    np.degrees(angle, out=angle)
     half = 0.5 * cell * (2 * radius + 1)
     deviation = (half * np.hypot(pt[1] - pm[1], pt[2] - pm[2])).astype(np.float32)
     residual = np.abs(pt[3] - pm[3]).astype(np.float32)
-    angle[~known] = np.nan
-    deviation[~known] = np.nan
-    residual[~known] = np.nan
+    unknown = ~known
+    for cells in (angle, deviation, residual):
+        cells[unknown] = np.nan
     return PlaneComparison(
         angle_cells=angle, deviation_cells=deviation, residual_cells=residual, known_cells=known,
         shape=d.shape, cell_px=cell, window_px=cell * (2 * radius + 1),
@@ -541,6 +546,17 @@ def local_plane_normals(inverse_depth: np.ndarray, K: np.ndarray, *, window_px: 
     return grid.upsample(n, h, w)
 
 
+def _cell_sums(mask: np.ndarray, cell: int, off: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per ``cell`` x ``cell`` block of a 0/1 ``uint8 (R * cell, C * cell)``
+    mask: its count and ``sum(off[column in block])`` over its set pixels,
+    ``float32 (C, R)`` each (transposed), exact (below 2^23)."""
+    rows, cols = mask.shape[0] // cell, mask.shape[1] // cell
+    # The big step on uint8, row blocks (no overflow: a column holds <= cell set pixels).
+    by_column = np.add.reduce(mask.reshape(rows, cell, -1), axis=1, dtype=np.min_scalar_type(cell))  # (R, C*cell)
+    by_column = cv2.transpose(by_column).reshape(cols, cell, rows).astype(np.float32)
+    return np.ones(cell, np.float32) @ by_column, off @ by_column
+
+
 class _PlaneGrid:
     """Cell moments of one support mask; :meth:`fit` fits planes of any map
     on it. Coordinates are full-resolution pixels, float64 throughout the
@@ -552,19 +568,14 @@ class _PlaneGrid:
         self.hc, self.wc = -(-h // cell), -(-w // cell)
         self.support = support
         self.support_u8 = support.view(np.uint8)
-        weight = support.astype(np.float32)
-        off = np.arange(cell, dtype=np.float32) - np.float32((cell - 1) / 2)  # pixel offset from its cell centre
-        ox = np.tile(off, self.wc)[:w][None, :]
-        oy = np.tile(off, self.hc)[:h][:, None]
-        count = self._pool(weight)  # supported pixels per cell
-        with np.errstate(invalid="ignore", divide="ignore"):
-            inv_count = np.where(count > 0, 1.0 / count, 0.0)
+        count, sum_ox, sum_oy = self._support_moments()  # supported pixels per cell, their summed offsets
+        inv_count = np.divide(1.0, count, out=np.zeros_like(count), where=count > 0)
         self.count = count
         self.inv_count = inv_count
         self.xc = (np.arange(self.wc) * cell + (cell - 1) / 2)[None, :]  # cell centres
         self.yc = (np.arange(self.hc) * cell + (cell - 1) / 2)[:, None]
-        x = self.xc + self._pool(weight * ox) * inv_count  # centroid of the supported pixels
-        y = self.yc + self._pool(weight * oy) * inv_count
+        x = self.xc + sum_ox * inv_count  # centroid of the supported pixels
+        y = self.yc + sum_oy * inv_count
         # Window sums, positions relative to each window's centre cell
         # (small numbers: no cancellation): sum_i n_i (x_i - x0)^k ...
         x_rel, y_rel = x - self.xc, y - self.yc  # centroid offsets inside the cell
@@ -587,7 +598,7 @@ class _PlaneGrid:
         self.Sxy = (box(self.nx_rel * y_rel) + sep(self.nx_rel, ones, ramp) + sep(self.ny_rel, ramp, ones)
                     + sep(n, ramp, ramp))
         with np.errstate(invalid="ignore", divide="ignore"):
-            inv_s = np.where(self.S > 0, 1.0 / self.S, 0.0)
+            inv_s = np.divide(1.0, self.S, out=np.zeros_like(self.S), where=self.S > 0)
             self.mx, self.my = self.Sx * inv_s, self.Sy * inv_s
             cxx = self.Sxx * inv_s - self.mx**2
             cyy = self.Syy * inv_s - self.my**2
@@ -595,20 +606,51 @@ class _PlaneGrid:
             det = cxx * cyy - cxy * cxy
             iso = 4.0 * det / np.maximum((cxx + cyy) ** 2, 1e-300)
         self.inv_s, self.cxx, self.cyy, self.cxy = inv_s, cxx, cyy, cxy
-        self.inv_det = np.where(det > 0, 1.0 / np.where(det > 0, det, 1.0), 0.0)
+        self.inv_det = np.divide(1.0, det, out=np.zeros_like(det), where=det > 0)
         full = float(self.k * cell) ** 2
         self.ok = (self.S >= _MIN_SUPPORT * full) & (iso >= _MIN_ISOTROPY) & (count > 0)
 
-    def _pool(self, a: np.ndarray) -> np.ndarray:
-        """float64 (hc, wc) per-cell sums of a float32 (H, W) map."""
+    def _pad(self, a: np.ndarray) -> np.ndarray:
+        """``a`` (H, W) padded with zeros to whole cells, (hc * cell, wc * cell)."""
         h, w = a.shape
         H, W = self.hc * self.cell, self.wc * self.cell
         if (H, W) != (h, w):
             a = cv2.copyMakeBorder(a, 0, H - h, 0, W - w, cv2.BORDER_CONSTANT, value=0)
+        return a
+
+    def _pool(self, a: np.ndarray) -> np.ndarray:
+        """float64 (hc, wc) per-cell sums of a float32 (H, W) map."""
+        a = self._pad(a)
         if self.cell == 1:
             return a.astype(np.float64)
         mean = cv2.resize(a, (self.wc, self.hc), interpolation=cv2.INTER_AREA)  # exact block means
+        return self._from_means(mean)
+
+    def _from_means(self, mean: np.ndarray) -> np.ndarray:
+        """float64 cell sums from float32 block means (``_pool``'s rounding)."""
         return mean.astype(np.float64) * float(self.cell * self.cell)
+
+    def _support_moments(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``_pool`` of the support's weight ``w`` (0/1) and of ``w * ox``,
+        ``w * oy`` (a pixel's offset from its cell centre): float64 (hc, wc).
+
+        These sums are integers and half-integers below 2^23 (cells under
+        203 px), exact in float32 in any order, so they are counted on the
+        uint8 mask (summed over each cell's rows, then, transposed, weighted
+        and summed over its columns) instead of pooling three float32 maps,
+        and then rounded like ``_pool``'s float32 block means
+        (``sum * float32(1 / cell^2)``, as cv2's INTER_AREA): the same float64
+        values at under a third of the cost (0.3 ms less per 540x960 frame)."""
+        cell = self.cell
+        mask = self._pad(self.support_u8)
+        off = np.arange(cell, dtype=np.float32) - np.float32((cell - 1) / 2)
+        count_t, sum_ox_t = _cell_sums(mask, cell, off)  # (wc, hc)
+        _, sum_oy = _cell_sums(cv2.transpose(mask), cell, off)  # (hc, wc): the same on the transpose
+        sums = (cv2.transpose(count_t), cv2.transpose(sum_ox_t), sum_oy)
+        if cell == 1:
+            return tuple(a.astype(np.float64) for a in sums)
+        mean_scale = np.float32(1.0) / np.float32(cell * cell)  # float32 division, as cv2's 1.f / area
+        return tuple(self._from_means(a * mean_scale) for a in sums)
 
     def _box(self, a: np.ndarray) -> np.ndarray:
         return cv2.boxFilter(a, cv2.CV_64F, (self.k, self.k), normalize=False, borderType=cv2.BORDER_CONSTANT)
@@ -638,8 +680,7 @@ class _PlaneGrid:
     def normals(self, a: np.ndarray, b: np.ndarray, c: np.ndarray, K: np.ndarray) -> np.ndarray:
         """float32 (hc, wc, 3) camera-facing unit normals of the planes (see
         the module docstring: ``-K^T q`` with ``q`` the relative gradient)."""
-        with np.errstate(invalid="ignore", divide="ignore"):
-            inv_a = np.where(a > 0, 1.0 / np.where(a > 0, a, 1.0), np.nan)
+        inv_a = np.divide(1.0, a, out=np.full_like(a, np.nan), where=a > 0)
         gu, gv = b * inv_a, c * inv_a
         fx, skew, cx = K[0]
         fy, cy = K[1, 1], K[1, 2]

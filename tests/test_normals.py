@@ -348,3 +348,27 @@ def test_residual_flags_an_offset_patch_whose_normals_look_right():
     assert np.nanmean(planes.residual_px[patch]) > 1.0
     assert np.nanmedian(planes.residual_px[~patch]) < 0.05
     assert np.nanmean(planes.residual_px[patch] > 1.0) >= 0.8
+
+
+@pytest.mark.parametrize("cell", [1, 2, 3, 4, 5, 6, 9])
+def test_support_moments_equal_pooled_float_maps(cell):
+    """The plane grid counts its support's moments on the uint8 mask; they
+    must be the float64 values that pooling the float32 maps (weight and
+    weight times the pixel's offset from its cell centre) with cv2's
+    INTER_AREA gives, to the last bit (the planes, and so the stored codes,
+    are computed from them)."""
+    from stereo_data_engine.normals import _PlaneGrid
+
+    rng = np.random.default_rng(cell)
+    for h, w in [(54, 96), (37, 53), (3, 7)]:
+        support = rng.random((h, w)) < 0.7
+        support[: h // 3, : w // 2] = False  # an empty region, as sky
+        grid = _PlaneGrid(support, cell, 1)
+        weight = support.astype(np.float32)
+        off = np.arange(cell, dtype=np.float32) - np.float32((cell - 1) / 2)
+        ox = np.tile(off, grid.wc)[:w][None, :]
+        oy = np.tile(off, grid.hc)[:h][:, None]
+        want = (grid._pool(weight), grid._pool(weight * ox), grid._pool(weight * oy))
+        for got, ref in zip(grid._support_moments(), want):
+            assert got.dtype == np.float64 and got.shape == (grid.hc, grid.wc)
+            assert np.array_equal(got.view(np.int64), ref.view(np.int64))  # bitwise, signs of zero included
