@@ -372,3 +372,30 @@ def test_support_moments_equal_pooled_float_maps(cell):
         for got, ref in zip(grid._support_moments(), want):
             assert got.dtype == np.float64 and got.shape == (grid.hc, grid.wc)
             assert np.array_equal(got.view(np.int64), ref.view(np.int64))  # bitwise, signs of zero included
+
+
+def test_scaled_hypot_float32_is_bit_identical_to_hypot():
+    """The plane deviation's hypot takes a fast path (sqrt of the squares)
+    wherever float32 rounding cannot tell it from np.hypot; values built to
+    sit on float32 rounding boundaries, extremes and non-finite values must
+    come out exactly as np.hypot's."""
+    from stereo_data_engine.normals import _scaled_hypot_float32
+
+    rng = np.random.default_rng(5)
+    n = 200_000
+    f = rng.uniform(0.01, 100, n).astype(np.float32).astype(np.float64)
+    mid = f + np.spacing(f.astype(np.float32)).astype(np.float64) / 2  # halfway between two float32
+    angle = rng.uniform(0, np.pi / 2, n)
+    cases = [
+        (rng.normal(size=n) * 1e-2, rng.normal(size=n)),
+        (mid * np.cos(angle), mid * np.sin(angle)),
+        (rng.choice([-1, 1], n) * 10.0 ** rng.uniform(-320, 300, n), 10.0 ** rng.uniform(-320, 300, n)),
+        (rng.choice([np.nan, np.inf, -np.inf, 0.0, -0.0, 1.0, 1e200, 5e-324], n),
+         rng.choice([np.nan, np.inf, 0.0, -1.0, 3e155, 1e-160], n)),
+    ]
+    for x, y in cases:
+        for scale in (14.0, 1.0, 0.5, 3.5):
+            with np.errstate(over="ignore", invalid="ignore"):
+                want = (scale * np.hypot(x, y)).astype(np.float32)
+                got = _scaled_hypot_float32(x, y, scale)
+            assert got.dtype == np.float32 and np.array_equal(got.view(np.uint32), want.view(np.uint32))
