@@ -20,7 +20,10 @@ monocular maps through ``files:``, heuristic sky) and reports
   run serially (one thread) with each stage's thread CPU time; the models'
   share (teacher and mono: here the map reads) is subtracted to give the
   engine's CPU per frame, and the cores one GPU needs for a teacher at 50 ms
-  and at 500 ms per frame (``engine ms / teacher ms``);
+  and at 500 ms per frame (``engine ms / teacher ms``); a second reading,
+  ``worker_shard_ms_per_frame``, is the worker's own CPU for the 48-frame
+  shard (``cpu_s`` in its ``stats.json``: all its threads, no start-up, no
+  differencing of two noisy runs);
 - the default SGBM teacher's whole run (``sgbm_vs_hand_loop``): CPU of the
   ``sde curate`` process tree with default options (``--mono none``; only
   ``--min-consistent 0``, so every frame is encoded as in the loop) over the
@@ -207,17 +210,20 @@ def _stage_cpu(clip, teacher: str, frames: int) -> dict:
 def _cpu_per_frame(clip, work: Path, frames: int, short: int, reps: int, teacher: str, mono: bool = True) -> dict:
     """Process-tree CPU seconds of `sde curate` at two run lengths (best of
     ``reps`` each), differenced: start-up excluded."""
-    runs = {}
+    runs, worker = {}, []
     for n in (short, frames):
         best = None
         for r in range(reps):
             got = _curate(clip, work / f"cpu-{n}", workers=1, shards=1, frames=frames, teacher=teacher,
                           extra=("--max-frames", str(n)), mono=mono)
             best = got if best is None or got["cpu_s"] < best["cpu_s"] else best
+            if n == frames:  # the worker's own account of the shard (stats.json cpu_s)
+                worker.append(json.loads((work / f"cpu-{n}" / "shard-000000.stats.json").read_text())["cpu_s"])
         runs[n] = best
     per = (runs[frames]["cpu_s"] - runs[short]["cpu_s"]) / (frames - short)
     return {"cpu_ms_per_frame": 1000.0 * per, "cpu_s": {f"{n}_frames": runs[n]["cpu_s"] for n in runs},
-            "startup_cpu_s": runs[short]["cpu_s"] - short * per}
+            "startup_cpu_s": runs[short]["cpu_s"] - short * per,
+            "worker_shard_ms_per_frame": 1000.0 * min(worker) / frames}
 
 
 def _hand_loop(clip, out: Path, frames: int) -> float:
@@ -348,6 +354,9 @@ def cpu_markdown(cpu: dict) -> str:
         f"| models (the `files:` map reads) | {c['models_ms_per_frame']:.1f} |",
         f"| **engine** (whole run minus models) | **{c['engine_ms_per_frame']:.1f}** "
         f"({c['engine_ms_per_frame_without_sky']:.1f} without the sky heuristic) |",
+        f"| the worker's own CPU for its shard (`cpu_s` in `stats.json`), minus models | "
+        f"{c['engine_worker_ms_per_frame']:.1f} ({c['worker_shard_ms_per_frame']:.1f} with the map reads) |"
+        if "engine_worker_ms_per_frame" in c else None,
         "| by stage (one shard in-process, one thread) | "
         + " · ".join(f"{names.get(k, k)} {st[k]:.1f}" for k in order) + " |",
         f"| cores per GPU, teacher at 50 / 500 ms per frame | {c['cores_per_gpu']['teacher_50ms']:.2f} / "
@@ -362,7 +371,7 @@ def cpu_markdown(cpu: dict) -> str:
             f"| the same with a mono model (`files:`; normals and plane maps on top) | "
             f"{m['ratio_incl_startup']:.2f}x with start-up, {m['ratio_excl_startup']:.2f}x without "
             f"({m['engine_ms_per_frame']:.0f} ms per frame) |")
-    return "\n".join(lines)
+    return "\n".join(line for line in lines if line is not None)
 
 
 def _cpu_section(clip, work: Path, args) -> dict:
@@ -378,6 +387,9 @@ def _cpu_section(clip, work: Path, args) -> dict:
         "models_ms_per_frame": round(models, 1),
         "engine_ms_per_frame": round(engine, 1),
         "engine_ms_per_frame_without_sky": round(engine - stages["ms_per_frame"]["sky"], 1),
+        # The same work as the worker accounts it (its shard's cpu_s, best of --reps): no differencing.
+        "worker_shard_ms_per_frame": round(whole["worker_shard_ms_per_frame"], 1),
+        "engine_worker_ms_per_frame": round(whole["worker_shard_ms_per_frame"] - models, 1),
         "startup_cpu_s": round(whole["startup_cpu_s"], 2),
         "stages_in_process": stages,
         "cores_per_gpu": {f"teacher_{t}ms": round(engine / t, 2) for t in (50, 500)},

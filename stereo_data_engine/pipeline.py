@@ -552,7 +552,7 @@ def process_shard(unit: ShardUnit, plan: WorkPlan, backends: Backends, cfg: Cura
     crashed its worker before). ``serial`` runs one frame at a time through
     all stages in this thread, so at most one frame is in flight (used to
     find the frame that crashes a worker)."""
-    started = time.perf_counter()
+    started, started_cpu = time.perf_counter(), time.process_time()
     source_errors: list[dict] = []
     identities = backends.identities()
     skip = dict(skip or {})
@@ -704,5 +704,7 @@ def process_shard(unit: ShardUnit, plan: WorkPlan, backends: Backends, cfg: Cura
                 "source_errors": source_errors,
                 "backends": identities,
                 "elapsed_s": round(time.perf_counter() - started, 3),
+                # The worker's CPU (all its threads: one shard runs at a time): cores per GPU, from a real run.
+                "cpu_s": round(time.process_time() - started_cpu, 3),
             }
         )

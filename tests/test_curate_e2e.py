@@ -214,6 +214,11 @@ def test_stats_json_and_tables(curated):
     assert "consistent_fraction" in s["distributions"]
     table = runner.invoke(app, ["stats", str(out)])
     assert table.exit_code == 0 and "rejected by reason" in table.output
+    for path in out.glob("shard-*.stats.json"):  # the worker's CPU for its shard: at least the models' share
+        shard = json.loads(path.read_text())
+        rows = pq.read_table(path.with_name(path.name.replace(".stats.json", ".frames.parquet"))).to_pylist()
+        teacher_s = sum(r["teacher_ms"] or 0.0 for r in rows) / 1000.0
+        assert 0.25 * teacher_s < shard["cpu_s"] < 4 * shard["elapsed_s"] + 1.0, (shard["cpu_s"], teacher_s)
 
 
 def test_inspect_writes_a_panel(curated, tmp_path):

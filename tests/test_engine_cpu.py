@@ -11,7 +11,6 @@ import os
 import subprocess
 import sys
 import textwrap
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -92,22 +91,25 @@ def test_frames_handed_between_pipeline_threads_reuse_the_heap_without_page_faul
     assert int(out.stdout.strip()) < 40 * 30, out.stdout
 
 
-@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="/proc")
 def test_local_workers_start_with_the_allocator_settings_and_the_users_values_win(tmp_path, monkeypatch):
     from stereo_data_engine import local_executor
     from stereo_data_engine.config import CurateConfig
     from stereo_data_engine.plan import WorkPlan
     from stereo_data_engine.storage import OutputStore
 
+    started = []
+    real_popen = subprocess.Popen
+
+    def popen(*args, **kwargs):  # the real worker process, its environment noted
+        started.append(kwargs["env"])
+        return real_popen(*args, **kwargs)
+
+    monkeypatch.setattr(local_executor.subprocess, "Popen", popen)
     monkeypatch.setenv("MALLOC_TRIM_THRESHOLD_", "12345")  # the user's own tuning
-    pool = local_executor._LocalPool(CurateConfig(), WorkPlan(sources=(), shards=(), fingerprint="", sources_digest=""), OutputStore(str(tmp_path)),
-                                     threads=1, gpus=0, staging_root=str(tmp_path))
-    child = pool.spawn(0, send=False)
-    try:
-        environ = dict(kv.split("=", 1) for kv in
-                       (Path(f"/proc/{child.process.pid}/environ").read_bytes().decode().split("\0")) if "=" in kv)
-    finally:
-        pool.kill(child)
+    pool = local_executor._LocalPool(CurateConfig(), WorkPlan(sources=(), shards=(), fingerprint="", sources_digest=""),
+                                     OutputStore(str(tmp_path)), threads=1, gpus=0, staging_root=str(tmp_path))
+    pool.kill(pool.spawn(0, send=False))
+    (environ,) = started
     assert environ["MALLOC_ARENA_MAX"] == "1"
     assert int(environ["MALLOC_MMAP_THRESHOLD_"]) >= 32 << 20  # above any frame-sized array
     assert environ["MALLOC_TRIM_THRESHOLD_"] == "12345"
