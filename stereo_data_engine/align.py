@@ -169,7 +169,7 @@ def fit_scale_shift(
         np.divide(r, c, out=weights)  # u = r / c
         weights *= weights
         np.subtract(1.0, weights, out=weights)
-        np.clip(weights, 0.0, None, out=weights)
+        np.maximum(weights, 0.0, out=weights)  # np.clip(., 0, None) is this ufunc, behind a Python wrapper
         weights *= weights  # weights = clip(1 - u * u, 0, None) ** 2
         new_scale, new_shift = _weighted_line(p, t, weights)
         change = abs(new_scale - scale) * p_mag + abs(new_shift - shift)
@@ -290,7 +290,8 @@ def _usable_samples(
         raise ValueError(f"min_pixels must be >= 2 (two parameters), got {min_pixels}")
     if max_samples < min_pixels:
         raise ValueError(f"max_samples ({max_samples}) must be >= min_pixels ({min_pixels})")
-    usable = np.isfinite(prediction) & np.isfinite(target)
+    usable = np.isfinite(prediction)
+    usable &= np.isfinite(target)  # in place: full-resolution temporaries cost as much as the tests
     if valid is not None:
         valid = np.asarray(valid)
         if valid.dtype != bool:
@@ -319,11 +320,12 @@ def _median_destroying(a: np.ndarray) -> float:
     for even ``N``."""
     n = a.size
     half = n // 2
+    a.partition(half)
     if n % 2:
-        a.partition(half)
         return float(a[half])
-    a.partition((half - 1, half))
-    return float((a[half - 1] + a[half]) / 2.0)
+    # The lower middle element is then the largest of a[:half]: a pass
+    # instead of a second selection.
+    return float((a[:half].max() + a[half]) / 2.0)
 
 
 def _weighted_line(p: np.ndarray, t: np.ndarray, w: np.ndarray | None = None) -> tuple[float, float]:

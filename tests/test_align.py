@@ -211,3 +211,14 @@ def test_bin_medians_equal_per_chunk_medians():
         got = _bin_medians(a, bins)
         assert got.shape == (2, bins)
         assert np.array_equal(got, want)
+
+
+def test_median_destroying_equals_np_median():
+    """The fit's medians (one partition, the lower middle as a max) are
+    np.median's values, for odd and even sizes, ties included."""
+    from stereo_data_engine.align import _median_destroying
+
+    rng = np.random.default_rng(4)
+    for n in [1, 2, 3, 4, 7, 8, 100, 8191, 8192]:
+        for a in (np.abs(rng.normal(size=n)), rng.integers(0, 3, n).astype(np.float64)):
+            assert _median_destroying(a.copy()) == np.median(a)
