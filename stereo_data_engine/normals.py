@@ -575,15 +575,16 @@ def _scaled_hypot_float32(x: np.ndarray, y: np.ndarray, scale: float) -> np.ndar
     return out
 
 
-def _cell_sums(mask: np.ndarray, cell: int, off: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _cell_sums(mask: np.ndarray, cell: int, *weights: np.ndarray) -> tuple[np.ndarray, ...]:
     """Per ``cell`` x ``cell`` block of a 0/1 ``uint8 (R * cell, C * cell)``
-    mask: its count and ``sum(off[column in block])`` over its set pixels,
-    ``float32 (C, R)`` each (transposed), exact (below 2^23)."""
+    mask and per float32 ``(cell,)`` weight vector ``wt``: ``sum(wt[column
+    in block])`` over its set pixels, ``float32 (C, R)`` (transposed), exact
+    while below 2^23."""
     rows, cols = mask.shape[0] // cell, mask.shape[1] // cell
     # The big step on uint8, row blocks (no overflow: a column holds <= cell set pixels).
     by_column = np.add.reduce(mask.reshape(rows, cell, -1), axis=1, dtype=np.min_scalar_type(cell))  # (R, C*cell)
     by_column = cv2.transpose(by_column).reshape(cols, cell, rows).astype(np.float32)
-    return np.ones(cell, np.float32) @ by_column, off @ by_column
+    return tuple(wt @ by_column for wt in weights)
 
 
 class _PlaneGrid:
@@ -673,8 +674,8 @@ class _PlaneGrid:
         cell = self.cell
         mask = self._pad(self.support_u8)
         off = np.arange(cell, dtype=np.float32) - np.float32((cell - 1) / 2)
-        count_t, sum_ox_t = _cell_sums(mask, cell, off)  # (wc, hc)
-        _, sum_oy = _cell_sums(cv2.transpose(mask), cell, off)  # (hc, wc): the same on the transpose
+        count_t, sum_ox_t = _cell_sums(mask, cell, np.ones(cell, np.float32), off)  # (wc, hc)
+        (sum_oy,) = _cell_sums(cv2.transpose(mask), cell, off)  # (hc, wc): the same on the transpose
         sums = (cv2.transpose(count_t), cv2.transpose(sum_ox_t), sum_oy)
         if cell == 1:
             return tuple(a.astype(np.float64) for a in sums)
