@@ -552,8 +552,8 @@ def local_plane_normals(inverse_depth: np.ndarray, K: np.ndarray, *, window_px: 
 
 
 def _scaled_hypot_float32(x: np.ndarray, y: np.ndarray, scale: float) -> np.ndarray:
-    """``(scale * np.hypot(x, y)).astype(np.float32)``, bit for bit, at a
-    fifth of the cost (libm's hypot takes ~20 ns a value): float64 ``x, y``
+    """``(scale * np.hypot(x, y)).astype(np.float32)``, bit for bit, at about
+    half the cost (libm's hypot takes up to ~20 ns a value): float64 ``x, y``
     of one shape, ``0 < scale < 1e90``.
 
     ``scale * sqrt(x*x + y*y)`` is within 2^-50 (relative) of ``scale *
