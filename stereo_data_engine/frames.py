@@ -152,23 +152,30 @@ def eye_size_for_layout(frame_w: int, frame_h: int, layout: str, path: str = "")
     }[layout]
 
 
-def split_packed(frame_rgb: np.ndarray, layout: str, swap_eyes: bool = False) -> tuple[np.ndarray, np.ndarray]:
-    """Split one packed frame (H, W, 3) into (left, right) eyes.
+def split_packed(frame: np.ndarray, layout: str, swap_eyes: bool = False, *,
+                 from_bgr: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """Split one packed frame (H, W, 3) into (left, right) eyes, contiguous
+    RGB arrays.
 
     Half layouts are stretched back to the full frame size (each eye was
-    squeezed to half its width or height when packed).
+    squeezed to half its width or height when packed). ``from_bgr``: the
+    frame is as OpenCV decodes it (BGR); each eye is converted as it is cut
+    out, which writes it contiguous in the same pass (converting the whole
+    frame and then copying the halves out costs three passes).
     """
-    h, w = frame_rgb.shape[:2]
+    h, w = frame.shape[:2]
     if layout in ("sbs", "sbs-half"):
-        a, b = frame_rgb[:, : w // 2], frame_rgb[:, w // 2 :]
+        a, b = frame[:, : w // 2], frame[:, w // 2 :]
     elif layout in ("tb", "tb-half"):
-        a, b = frame_rgb[: h // 2], frame_rgb[h // 2 :]
+        a, b = frame[: h // 2], frame[h // 2 :]
     else:
         raise ValueError(f"unknown layout {layout!r}")
-    if layout.endswith("-half"):
+    if layout.endswith("-half"):  # per-channel interpolation: converting before or after is the same
         a = cv2.resize(a, (w, h), interpolation=cv2.INTER_LINEAR)
         b = cv2.resize(b, (w, h), interpolation=cv2.INTER_LINEAR)
-    else:
+    if from_bgr:
+        a, b = _bgr_to_rgb(a), _bgr_to_rgb(b)
+    elif not layout.endswith("-half"):
         a, b = np.ascontiguousarray(a), np.ascontiguousarray(b)
     return (b, a) if swap_eyes else (a, b)
 
@@ -852,7 +859,7 @@ def _iter_video(spec: SourceSpec, frame_indices: range, expected_end: int | None
                 if spec.swap_eyes:
                     left, right = right, left
             else:
-                left, right = split_packed(_bgr_to_rgb(images[0]), spec.layout, spec.swap_eyes)
+                left, right = split_packed(images[0], spec.layout, spec.swap_eyes, from_bgr=True)
             yield StereoFrame(idx, ts, left, right)
     finally:
         for cap in caps:

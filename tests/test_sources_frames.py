@@ -71,6 +71,18 @@ def test_split_packed_is_exact_for_full_layouts():
     assert np.array_equal(top, img[:2]) and np.array_equal(bottom, img[2:])
 
 
+@pytest.mark.parametrize("layout", ["sbs", "tb", "sbs-half", "tb-half"])
+@pytest.mark.parametrize("swap", [False, True])
+def test_splitting_a_decoded_bgr_frame_equals_converting_it_first(layout, swap):
+    import cv2
+
+    bgr = np.random.default_rng(3).integers(0, 256, size=(36, 64, 3), dtype=np.uint8)
+    want = split_packed(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), layout, swap)
+    got = split_packed(bgr, layout, swap, from_bgr=True)
+    for g, w in zip(got, want):
+        assert g.flags.c_contiguous and g.shape == w.shape and np.array_equal(g, w)
+
+
 def test_odd_packed_sizes_are_source_errors():
     # OpenCV's writers round odd sizes, so check the rule itself.
     with pytest.raises(SourceReadError, match="odd side-by-side width 97"):
