@@ -651,11 +651,12 @@ def encode_mask_flags(masks: FrameMasks, lr_checked: bool | None = None) -> np.n
     elif lr_checked and not masks.lr_checked:
         raise ValueError("lr_checked=True but the teacher ran no left-right check (masks.lr_checked is False)")
     code = masks.teacher_valid.astype(np.uint8)  # bit 1
-    code |= masks.normal_consistent.view(np.uint8) << np.uint8(1)
-    code |= masks.sky.view(np.uint8) << np.uint8(2)
-    if lr_checked:
-        code |= masks.lr_consistent.view(np.uint8) << np.uint8(3)
-    code |= masks.sky_undecided.view(np.uint8) << np.uint8(4)
+    bits = [(masks.normal_consistent, 1), (masks.sky, 2), *([(masks.lr_consistent, 3)] if lr_checked else []),
+            (masks.sky_undecided, 4)]
+    for mask, bit in bits:
+        # code += mask << bit, in place in one OpenCV pass: the bits are
+        # disjoint, so the sum is their OR (exact, at most 31).
+        cv2.scaleAdd(mask.view(np.uint8), float(1 << bit), code, dst=code)
     return code
 
 

@@ -243,6 +243,20 @@ def test_thresholds_are_checked():
 # ---------------------------------------------------------------- flags and label
 
 
+@pytest.mark.parametrize("lr_checked", [False, True])
+def test_every_flag_combination_is_stored_as_the_or_of_its_bits(lr_checked):
+    rng = np.random.default_rng(int(lr_checked))
+    names = ("teacher_valid", "normal_consistent", "sky", "lr_consistent", "sky_undecided")
+    raw = {n: rng.random((54, 96)) < 0.5 for n in names}  # all 32 combinations occur, overlaps included
+    m = FrameMasks(**raw, mono_known=np.ones((54, 96), bool), normal_check_skipped=False, lr_checked=lr_checked)
+    want = np.zeros((54, 96), np.uint8)
+    for name, flag in zip(names, (MaskFlag.TEACHER_VALID, MaskFlag.NORMAL_CONSISTENT, MaskFlag.SKY,
+                                  MaskFlag.LR_CONSISTENT, MaskFlag.SKY_UNDECIDED)):
+        if name != "lr_consistent" or lr_checked:
+            want |= raw[name].astype(np.uint8) * np.uint8(int(flag))
+    assert np.array_equal(encode_mask_flags(m), want)
+
+
 def test_flags_round_trip():
     disparity, lr, sky, angle, mono_known = _frame()
     m = compute_masks(disparity, lr, sky, angle, threshold_deg=30.0, mono_known=mono_known)
