@@ -317,7 +317,8 @@ def _usable_samples(
 def _median_destroying(a: np.ndarray) -> float:
     """``np.median`` of a finite float64 ``(N,)`` array, reordering ``a`` in
     place (no copy): the same value, the mean of the two middle elements
-    for even ``N``."""
+    for even ``N`` (for the absolute residuals it is given; with both signs
+    of zero in ``a`` only a zero median's sign could differ)."""
     n = a.size
     half = n // 2
     a.partition(half)
