@@ -395,9 +395,8 @@ def _best_start(p: np.ndarray, t: np.ndarray, trim_steps: int, *, bins: int = 16
     i, j = np.triu_indices(ap.size, k=1)
     ok = ap[j] > ap[i]
     slopes = (at[j][ok] - at[i][ok]) / (ap[j][ok] - ap[i][ok])
-    candidates.extend(zip(slopes, at[i][ok] - slopes * ap[i][ok]))
-
-    cand = np.asarray(candidates, dtype=np.float64)  # (M, 2)
+    anchor_lines = np.column_stack((slopes, at[i][ok] - slopes * ap[i][ok]))
+    cand = np.concatenate((np.asarray(candidates, dtype=np.float64), anchor_lines))  # (M, 2)
     h = max(ps.size // 2, 2)
     # res = (ts - (s * ps + b)) ** 2 per candidate, (M, n_score), in one
     # buffer: the same operations in the same order, without the temporaries.
