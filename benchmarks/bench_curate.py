@@ -31,6 +31,10 @@ monocular maps through ``files:``, heuristic sky) and reports
   on the pair and on the mirrored pair with the engine's matcher and search
   ranges, JPEG + PNG encoding), with and without start-up: ``--reps``
   pairs (engine run, then the loop), the median of the pairs' ratios;
+  without start-up two ways: the process tree minus the differenced
+  start-up (``ratio_excl_startup``, from other runs, so drift moves it) and
+  the worker's own shard CPU (``ratio_worker_shard``, ``cpu_s`` of the
+  pair's run: both sides of the ratio measured in the same pair);
   ``sgbm_with_mono_vs_hand_loop`` is the same run with the
   ``files:`` mono (normals and plane maps on top of the loop's work).
 
@@ -339,6 +343,13 @@ def main() -> None:
     print(json.dumps(result, indent=1))
 
 
+def _without_startup(h: dict) -> str:
+    if "ratio_worker_shard" not in h:  # a JSON from before the worker's cpu_s
+        return f"{h['ratio_excl_startup']:.2f}x without"
+    return (f"{h['ratio_worker_shard']:.2f}x without (the worker's shard CPU; "
+            f"{h['ratio_excl_startup']:.2f}x with start-up differenced out)")
+
+
 def cpu_markdown(cpu: dict) -> str:
     """The README's "Engine CPU per frame" table from the ``cpu`` and
     ``sgbm_vs_hand_loop`` figures (``--markdown``)."""
@@ -362,14 +373,14 @@ def cpu_markdown(cpu: dict) -> str:
         f"| cores per GPU, teacher at 50 / 500 ms per frame | {c['cores_per_gpu']['teacher_50ms']:.2f} / "
         f"{c['cores_per_gpu']['teacher_500ms']:.2f} |",
         f"| default SGBM teacher, default options: whole run / hand-written loop ({h['frames']} frames) | "
-        f"{h['ratio_incl_startup']:.2f}x with start-up, {h['ratio_excl_startup']:.2f}x without "
+        f"{h['ratio_incl_startup']:.2f}x with start-up, {_without_startup(h)} "
         f"({h['engine_ms_per_frame']:.0f} vs {h['hand_loop_ms_per_frame']:.0f} ms per frame) |",
     ]
     m = cpu.get("sgbm_with_mono_vs_hand_loop")
     if m is not None:
         lines.append(
             f"| the same with a mono model (`files:`; normals and plane maps on top) | "
-            f"{m['ratio_incl_startup']:.2f}x with start-up, {m['ratio_excl_startup']:.2f}x without "
+            f"{m['ratio_incl_startup']:.2f}x with start-up, {_without_startup(m)} "
             f"({m['engine_ms_per_frame']:.0f} ms per frame) |")
     return "\n".join(line for line in lines if line is not None)
 
@@ -401,10 +412,14 @@ def _cpu_section(clip, work: Path, args) -> dict:
         sg = _cpu_per_frame(clip, work, args.frames, args.short, args.reps, "sgbm", mono=mono)
         # Engine run and hand loop in turn, ``--reps`` pairs: the machine's
         # speed drifts, so the ratio is taken pair by pair (median).
-        pairs = []
+        pairs, worker_pairs = [], []
         for _ in range(args.reps):
             run = _curate(clip, work / "sgbm-full", workers=1, shards=1, frames=args.frames, mono=mono)
-            pairs.append((run["cpu_s"], _hand_loop(clip, work / "sgbm-full", args.frames)))
+            hand = _hand_loop(clip, work / "sgbm-full", args.frames)
+            pairs.append((run["cpu_s"], hand))
+            # The worker's own CPU for the shard: start-up excluded within the pair itself.
+            shard_cpu = json.loads((work / "sgbm-full" / "shard-000000.stats.json").read_text())["cpu_s"]
+            worker_pairs.append((shard_cpu, hand))
         engine_s = float(np.median([e for e, _ in pairs]))
         hand_s = float(np.median([h for _, h in pairs]))
         kept = ds.dataset(sorted(str(p) for p in (work / "sgbm-full").glob("shard-*.frames.parquet")),
@@ -417,6 +432,7 @@ def _cpu_section(clip, work: Path, args) -> dict:
             "hand_loop_cpu_s": round(hand_s, 2),
             "ratio_incl_startup": round(float(np.median([e / h for e, h in pairs])), 3),
             "ratio_excl_startup": round(float(np.median([(e - sg["startup_cpu_s"]) / h for e, h in pairs])), 3),
+            "ratio_worker_shard": round(float(np.median([e / h for e, h in worker_pairs])), 3),
             "engine_ms_per_frame": round(sg["cpu_ms_per_frame"], 1),
             "hand_loop_ms_per_frame": round(1000.0 * hand_s / max(kept, 1), 1),
         }
