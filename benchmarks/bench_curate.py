@@ -373,15 +373,15 @@ def cpu_markdown(cpu: dict) -> str:
         f"| cores per GPU, teacher at 50 / 500 ms per frame | {c['cores_per_gpu']['teacher_50ms']:.2f} / "
         f"{c['cores_per_gpu']['teacher_500ms']:.2f} |",
         f"| default SGBM teacher, default options: whole run / hand-written loop ({h['frames']} frames) | "
-        f"{h['ratio_incl_startup']:.2f}x with start-up, {_without_startup(h)} "
-        f"({h['engine_ms_per_frame']:.0f} vs {h['hand_loop_ms_per_frame']:.0f} ms per frame) |",
+        f"{h['ratio_incl_startup']:.2f}x with start-up, {_without_startup(h)}; "
+        f"the loop: {h['hand_loop_ms_per_frame']:.0f} ms per frame |",
     ]
     m = cpu.get("sgbm_with_mono_vs_hand_loop")
     if m is not None:
         lines.append(
             f"| the same with a mono model (`files:`; normals and plane maps on top) | "
-            f"{m['ratio_incl_startup']:.2f}x with start-up, {_without_startup(m)} "
-            f"({m['engine_ms_per_frame']:.0f} ms per frame) |")
+            f"{m['ratio_incl_startup']:.2f}x with start-up, {_without_startup(m)}; "
+            f"the loop: {m['hand_loop_ms_per_frame']:.0f} ms per frame |")
     return "\n".join(line for line in lines if line is not None)
 
 
