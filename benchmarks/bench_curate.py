@@ -23,7 +23,10 @@ monocular maps through ``files:``, heuristic sky) and reports
   and at 500 ms per frame (``engine ms / teacher ms``); a second reading,
   ``worker_shard_ms_per_frame``, is the worker's own CPU for the 48-frame
   shard (``cpu_s`` in its ``stats.json``: all its threads, no start-up, no
-  differencing of two noisy runs);
+  differencing of two noisy runs); ``thread_overlap``, what a worker's
+  three pipeline threads cost over one thread: the same shard threaded and
+  serial in turn in one process started like a worker, the median of the
+  pairs' ratios;
 - the default SGBM teacher's whole run (``sgbm_vs_hand_loop``): CPU of the
   ``sde curate`` process tree with default options (``--mono none``; only
   ``--min-consistent 0``, so every frame is encoded as in the loop) over the
@@ -211,6 +214,48 @@ def _stage_cpu(clip, teacher: str, frames: int) -> dict:
             "total_ms_per_frame": round(1000.0 * total / n, 2)}
 
 
+_OVERLAP_CODE = """
+import json, sys, tempfile, time
+from pathlib import Path
+from stereo_data_engine import pipeline, unit_runner
+from stereo_data_engine.config import CurateConfig
+from stereo_data_engine.plan import make_plan
+from stereo_data_engine.sources import resolve_sources
+video, gt, mono, fov, frames, reps = sys.argv[1:7]
+unit_runner._set_threads(1)
+unit_runner.tune_malloc()
+cfg = CurateConfig(stride=1, fov_deg=float(fov), teacher=f"files:{gt}", mono=f"files:{mono}", mono_output="inverse",
+                   samples_per_shard=int(frames), max_frames=int(frames), min_consistent=0.0)
+specs = list(resolve_sources([video], layout="sbs", right=None, swap_eyes=False, calib=None))
+plan = make_plan(specs, cfg)
+backends = unit_runner.build_worker_backends(cfg, "cpu")
+def shard(serial):
+    t0 = time.process_time()
+    pipeline.process_shard(plan.shards[0], plan, backends, cfg, Path(tempfile.mkdtemp()), serial=serial)
+    return time.process_time() - t0
+shard(False)  # the heap grows to its threaded size once, as in a worker's first shard
+print(json.dumps([(shard(False), shard(True)) for _ in range(int(reps))]))
+"""
+
+
+def _overlap_cost(clip, frames: int, reps: int) -> dict:
+    """What a worker's threads cost: one process started like a worker
+    (its allocator environment), one warm-up shard, then ``reps`` pairs of
+    the same shard threaded (decode | models | encode) and serial (one
+    thread), each pair's ratio of process CPU; the median ratio and the
+    difference per frame."""
+    from stereo_data_engine.unit_runner import worker_malloc_env
+
+    env = dict(os.environ, **worker_malloc_env(), PYTHONPATH=str(ROOT))
+    got = subprocess.run([sys.executable, "-c", _OVERLAP_CODE, str(clip.video), str(clip.gt_dir), str(clip.mono_dir),
+                          str(clip.rig.fov_deg), str(frames), str(reps)], env=env, capture_output=True, text=True,
+                         check=True)
+    pairs = json.loads(got.stdout.strip().splitlines()[-1])
+    return {"pairs": len(pairs), "threaded_over_serial": round(float(np.median([t / s for t, s in pairs])), 3),
+            "extra_ms_per_frame": round(float(np.median([1000.0 * (t - s) / frames for t, s in pairs])), 1),
+            "serial_ms_per_frame": round(float(np.median([1000.0 * s / frames for _, s in pairs])), 1)}
+
+
 def _cpu_per_frame(clip, work: Path, frames: int, short: int, reps: int, teacher: str, mono: bool = True) -> dict:
     """Process-tree CPU seconds of `sde curate` at two run lengths (best of
     ``reps`` each), differenced: start-up excluded."""
@@ -370,6 +415,10 @@ def cpu_markdown(cpu: dict) -> str:
         if "engine_worker_ms_per_frame" in c else None,
         "| by stage (one shard in-process, one thread) | "
         + " · ".join(f"{names.get(k, k)} {st[k]:.1f}" for k in order) + " |",
+        (f"| what a worker's three threads cost (the same shard threaded / serial in one process, median of "
+         f"{c['thread_overlap']['pairs']} pairs) | {c['thread_overlap']['threaded_over_serial']:.2f}x: "
+         f"+{c['thread_overlap']['extra_ms_per_frame']:.1f} over {c['thread_overlap']['serial_ms_per_frame']:.1f} "
+         f"(map reads included) |" if "thread_overlap" in c else None),
         f"| cores per GPU, teacher at 50 / 500 ms per frame | {c['cores_per_gpu']['teacher_50ms']:.2f} / "
         f"{c['cores_per_gpu']['teacher_500ms']:.2f} |",
         f"| default SGBM teacher, default options: whole run / hand-written loop ({h['frames']} frames) | "
@@ -392,6 +441,7 @@ def _cpu_section(clip, work: Path, args) -> dict:
     stages = _stage_cpu(clip, files_teacher, args.frames)
     models = stages["ms_per_frame"]["teacher"] + stages["ms_per_frame"]["mono"]
     engine = whole["cpu_ms_per_frame"] - models
+    overlap = _overlap_cost(clip, args.frames, max(3, args.reps))
     cpu = {
         "what": "files: teacher and mono (every frame kept), 1 worker x 1 thread; CPU ms per frame",
         "whole_run_ms_per_frame": round(whole["cpu_ms_per_frame"], 1),
@@ -404,6 +454,7 @@ def _cpu_section(clip, work: Path, args) -> dict:
         "startup_cpu_s": round(whole["startup_cpu_s"], 2),
         "stages_in_process": stages,
         "cores_per_gpu": {f"teacher_{t}ms": round(engine / t, 2) for t in (50, 500)},
+        "thread_overlap": overlap,
     }
     out = {"cpu": cpu}
     # The default run (--mono none: the hand loop has no mono either), then
