@@ -72,9 +72,12 @@ def worker_device(device: str, worker_index: int, gpus: int) -> str:
 # and frames handed from thread to thread emptied them every few frames:
 # ~800-1900 page faults and 3-5 ms of system CPU per frame. The threads'
 # allocations are few and large, so sharing one lock costs nothing measurable.
-_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD, _M_ARENA_MAX = -1, -3, -8
 MALLOC_MMAP_THRESHOLD = 64 << 20
 MALLOC_TRIM_THRESHOLD = 256 << 20
+# (mallopt option, the environment variable glibc reads at start-up, value)
+_MALLOC_SETTINGS = ((-3, "MALLOC_MMAP_THRESHOLD_", MALLOC_MMAP_THRESHOLD),
+                    (-1, "MALLOC_TRIM_THRESHOLD_", MALLOC_TRIM_THRESHOLD),
+                    (-8, "MALLOC_ARENA_MAX", 1))
 
 
 def tune_malloc() -> bool:
@@ -90,9 +93,7 @@ def tune_malloc() -> bool:
 
     try:
         libc = ctypes.CDLL("libc.so.6")
-        settings = ((_M_MMAP_THRESHOLD, MALLOC_MMAP_THRESHOLD), (_M_TRIM_THRESHOLD, MALLOC_TRIM_THRESHOLD),
-                    (_M_ARENA_MAX, 1))
-        return all([bool(libc.mallopt(option, value)) for option, value in settings])  # every one is tried
+        return all([bool(libc.mallopt(option, value)) for option, _, value in _MALLOC_SETTINGS])  # each is tried
     except (OSError, AttributeError):  # not glibc (musl has no mallopt)
         return False
 
@@ -103,9 +104,7 @@ def worker_malloc_env() -> dict[str, str]:
     thread (importing OpenCV starts two) has taken an arena of its own,
     which a later ``mallopt`` cannot take back. Values already in the
     environment are the user's and win."""
-    wanted = {"MALLOC_ARENA_MAX": "1", "MALLOC_MMAP_THRESHOLD_": str(MALLOC_MMAP_THRESHOLD),
-              "MALLOC_TRIM_THRESHOLD_": str(MALLOC_TRIM_THRESHOLD)}
-    return {k: os.environ.get(k, v) for k, v in wanted.items()}
+    return {name: os.environ.get(name, str(value)) for _, name, value in _MALLOC_SETTINGS}
 
 
 def _set_threads(threads: int) -> None:
