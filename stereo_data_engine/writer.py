@@ -23,6 +23,7 @@ import hashlib
 import io
 import json
 import os
+import struct
 import tarfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -32,6 +33,7 @@ import cv2
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
+from isal import isal_zlib
 
 import schemas
 
@@ -102,29 +104,49 @@ def encode_image(image_rgb: np.ndarray, fmt: str, jpeg_quality: int = 95) -> byt
     return buf.tobytes()
 
 
-# zlib level 1, run-length strategy and ONE fixed row filter: libpng's
-# default tries all five filters on every row, which costs more than the
-# compression itself. Measured at 540x960 (benchmarks/bench_curate.py,
-# README "Engine CPU per frame"): SGBM disp.png 12.3 -> 7.8 ms for +15%
-# bytes with Sub (the left neighbour predicts a disparity well; None doubles
-# the size), mask.png 3.5 -> 1.4 ms for +5% bytes with None (flags are runs
-# of equal bytes already). The pixels stored are the same.
-_PNG_PARAMS = {
-    2: [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE,
-        cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_SUB],
-    1: [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE,
-        cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_NONE],
-}
+# The single-channel maps (disp.png, mask.png, the plane maps) are written
+# here, not by cv2.imencode: libpng with OpenCV's bundled zlib 1.2.11 cost
+# 6-13 ms for one 540x960 disp.png, more than the JPEGs, the masks and the
+# stage's bookkeeping together. A grey PNG is three chunks; the deflate is
+# ISA-L's (python-isal), level 1, 5-10x faster than zlib's at a similar
+# size. Every row uses the Up filter (the row above predicts a disparity,
+# a flag or a cell code about as well as the left neighbour on smooth
+# labels, and better on SGBM's noisy ones): at 540x960 SGBM's disp.png
+# 13.1 -> 3.2 ms and 243 -> 233 kB, a smooth label's 5.7 -> 0.6 ms and
+# 54 -> 38 kB, mask.png 1.5-3.8 -> 0.1-0.9 ms (benchmarks/bench_png.py).
+# The bytes are a pure function of the pixels for one ISA-L build and CPU
+# kind; ISA-L picks its code path by CPU features, so another CPU kind may
+# compress differently (the pixels read back are the same everywhere).
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+_PNG_FILTER_UP = 2
+_PNG_DEFLATE_LEVEL = 1
+
+
+def _png_chunk(tag: bytes, data: bytes) -> bytes:
+    """One PNG chunk: length, tag, data, CRC-32 of tag and data."""
+    return b"".join((struct.pack(">I", len(data)), tag, data,
+                     struct.pack(">I", isal_zlib.crc32(data, isal_zlib.crc32(tag)))))
 
 
 def encode_png(array: np.ndarray) -> bytes:
-    """uint8 or uint16 (H, W) → single-channel PNG bytes."""
-    if array.ndim != 2 or array.dtype not in (np.uint8, np.uint16):
+    """uint8 or uint16 (H, W) → single-channel (grey, 8- or 16-bit) PNG bytes.
+
+    Any PNG reader decodes them (``cv2.imread(..., IMREAD_UNCHANGED)``,
+    Pillow, libpng); uint16 is stored big-endian, as PNG requires."""
+    if array.ndim != 2 or array.dtype.kind != "u" or array.dtype.itemsize not in (1, 2):
         raise ValueError(f"expected uint8/uint16 (H, W), got {array.dtype} {array.shape}")
-    ok, buf = cv2.imencode(".png", array, _PNG_PARAMS[array.dtype.itemsize])
-    if not ok:
-        raise RuntimeError("OpenCV failed to encode a PNG")
-    return buf.tobytes()
+    h, w = array.shape
+    if h == 0 or w == 0:
+        raise ValueError(f"cannot encode an empty {array.shape} image as PNG")
+    depth = 8 * array.dtype.itemsize
+    raw = np.ascontiguousarray(array, dtype=">u2" if depth == 16 else np.uint8).view(np.uint8).reshape(h, -1)
+    rows = np.empty((h, 1 + raw.shape[1]), np.uint8)  # each row: its filter byte, then the filtered bytes
+    rows[:, 0] = _PNG_FILTER_UP
+    rows[0, 1:] = raw[0]  # the row above the first is zeros
+    np.subtract(raw[1:], raw[:-1], out=rows[1:, 1:])  # Up: byte minus the byte above, mod 256
+    ihdr = struct.pack(">IIBBBBB", w, h, depth, 0, 0, 0, 0)  # grey, deflate, filter method 0, no interlace
+    return b"".join((_PNG_SIGNATURE, _png_chunk(b"IHDR", ihdr),
+                     _png_chunk(b"IDAT", isal_zlib.compress(rows, _PNG_DEFLATE_LEVEL)), _png_chunk(b"IEND", b"")))
 
 
 @dataclass

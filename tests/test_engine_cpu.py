@@ -115,15 +115,39 @@ def test_local_workers_start_with_the_allocator_settings_and_the_users_values_wi
     assert environ["MALLOC_TRIM_THRESHOLD_"] == "12345"
 
 
-@pytest.mark.parametrize("dtype", [np.uint8, np.uint16])
-def test_png_members_round_trip_exactly(dtype):
-    import cv2
+@pytest.mark.parametrize("dtype", [np.uint8, np.uint16, np.dtype(">u2")])
+@pytest.mark.parametrize("shape", [(54, 96), (1, 1), (1, 37), (29, 1), (540, 960)])
+def test_png_members_round_trip_exactly_in_opencv_and_pillow(dtype, shape):
+    """Our PNG writer (Up filter, ISA-L deflate) against two independent
+    decoders: libpng through OpenCV and Pillow's own (which also checks
+    every chunk's CRC in ``verify``). Full-range values, runs, and strided
+    input (a column slice)."""
+    import io
 
-    rng = np.random.default_rng(0)
-    a = rng.integers(0, np.iinfo(dtype).max, size=(54, 96), dtype=dtype)
-    a[10:30] = 7  # runs, as in flags and disparities
-    back = cv2.imdecode(np.frombuffer(encode_png(a), np.uint8), cv2.IMREAD_UNCHANGED)
-    assert back.dtype == dtype and np.array_equal(back, a)
+    import cv2
+    from PIL import Image
+
+    rng = np.random.default_rng(shape[0] * 1000 + shape[1])
+    top = np.iinfo(np.dtype(dtype).newbyteorder("=")).max
+    wide = rng.integers(0, top, size=(shape[0], 2 * shape[1]), endpoint=True).astype(dtype)
+    wide[: max(1, shape[0] // 3)] = 7  # runs, as in flags and disparities
+    wide.reshape(-1)[:2] = (0, top)
+    a = wide[:, ::2]  # not contiguous
+    data = encode_png(a)
+    assert data == encode_png(np.ascontiguousarray(a))  # a pure function of the pixels
+    back = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED).reshape(shape)
+    assert back.dtype.itemsize == np.dtype(dtype).itemsize and np.array_equal(back, a)
+    Image.open(io.BytesIO(data)).verify()
+    with Image.open(io.BytesIO(data)) as im:
+        assert im.size == (shape[1], shape[0])
+        assert np.array_equal(np.asarray(im).astype(np.int64), a.astype(np.int64))
+
+
+@pytest.mark.parametrize("bad", [np.zeros((0, 5), np.uint8), np.zeros((4, 0), np.uint16), np.zeros((4, 5, 3), np.uint8),
+                                 np.zeros((4, 5), np.float32), np.zeros((4, 5), np.int16), np.zeros(5, np.uint8)])
+def test_png_writer_refuses_what_it_cannot_store(bad):
+    with pytest.raises(ValueError, match="PNG|expected"):
+        encode_png(bad)
 
 
 @pytest.mark.parametrize("n_labelled", [1, 2, 7, 5000])
