@@ -14,8 +14,10 @@ back and re-encodes each map two ways, in turn on the same arrays:
 
 For each teacher and member: the median milliseconds per encode (one
 thread), the bytes, and the engine/opencv ratios; ``per_frame`` sums a
-sample's maps. Every engine PNG is decoded again and compared with its
-array (exact). Usage: python benchmarks/bench_png.py [--frames 12] [--reps 7]
+sample's maps. ``views_png`` does the same for ``--image-format png``'s
+left view (the stored JPEG's pixels as a natural-looking RGB image; opencv:
+``cv2.imencode`` at level 3 with libpng's adaptive filters, as before).
+Every engine PNG is decoded again and compared with its array (exact). Usage: python benchmarks/bench_png.py [--frames 12] [--reps 7]
 """
 
 from __future__ import annotations
@@ -46,9 +48,14 @@ _OPENCV_PARAMS = {
         cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_NONE],
 }
 MAPS = ("disp.png", "mask.png", "angle.png", "planedev.png", "planeres.png")
+VIEW = "left.jpg"
 
 
 def _opencv_png(array: np.ndarray) -> bytes:
+    if array.ndim == 3:  # a view: the engine's old encode_image(..., "png")
+        ok, buf = cv2.imencode(".png", cv2.cvtColor(array, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_PNG_COMPRESSION, 3])
+        assert ok
+        return buf.tobytes()
     ok, buf = cv2.imencode(".png", array, _OPENCV_PARAMS[array.dtype.itemsize])
     assert ok
     return buf.tobytes()
@@ -66,10 +73,11 @@ def _curated_maps(clip, out: Path, teacher: str, frames: int) -> list[dict[str, 
         with tarfile.open(tar_path) as tar:
             for member in tar.getmembers():
                 key, ext = member.name.split(".", 1)
-                if ext in MAPS:
+                if ext in MAPS or ext == VIEW:
                     data = np.frombuffer(tar.extractfile(member).read(), np.uint8)
-                    samples.setdefault(key, {})[ext] = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
-    return [s for _, s in sorted(samples.items()) if set(s) == set(MAPS)]
+                    image = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
+                    samples.setdefault(key, {})[ext] = image[..., ::-1].copy() if ext == VIEW else image
+    return [s for _, s in sorted(samples.items()) if set(s) == {*MAPS, VIEW}]
 
 
 def _median_ms(fn, array: np.ndarray) -> float:
@@ -78,29 +86,32 @@ def _median_ms(fn, array: np.ndarray) -> float:
     return 1000.0 * (time.thread_time() - t0)
 
 
-def measure(samples: list[dict[str, np.ndarray]], reps: int) -> dict:
+def measure(samples: list[dict[str, np.ndarray]], reps: int, members=MAPS) -> dict:
     """Per member: median ms of each encoder (alternating, ``reps`` rounds over
     every sample) and the mean bytes."""
-    times = {m: {"engine": [], "opencv": []} for m in MAPS}
-    sizes = {m: {"engine": [], "opencv": []} for m in MAPS}
+    times = {m: {"engine": [], "opencv": []} for m in members}
+    sizes = {m: {"engine": [], "opencv": []} for m in members}
     for s in samples:
-        for m in MAPS:
+        for m in members:
             new = encode_png(s[m])
             back = cv2.imdecode(np.frombuffer(new, np.uint8), cv2.IMREAD_UNCHANGED)
+            back = back[..., ::-1] if back.ndim == 3 else back  # OpenCV reads colour as BGR
             assert back.dtype == s[m].dtype and np.array_equal(back, s[m]), m
             sizes[m]["engine"].append(len(new))
             sizes[m]["opencv"].append(len(_opencv_png(s[m])))
     for _ in range(reps):
         for s in samples:
-            for m in MAPS:
+            for m in members:
                 times[m]["engine"].append(_median_ms(encode_png, s[m]))
                 times[m]["opencv"].append(_median_ms(_opencv_png, s[m]))
     out = {}
-    for m in MAPS:
+    for m in members:
         e_ms, o_ms = float(np.median(times[m]["engine"])), float(np.median(times[m]["opencv"]))
         e_b, o_b = float(np.mean(sizes[m]["engine"])), float(np.mean(sizes[m]["opencv"]))
         out[m] = {"engine_ms": round(e_ms, 3), "opencv_ms": round(o_ms, 3), "ratio_ms": round(e_ms / o_ms, 3),
                   "engine_kB": round(e_b / 1000, 1), "opencv_kB": round(o_b / 1000, 1), "ratio_bytes": round(e_b / o_b, 3)}
+    if members != MAPS:
+        return out
     total = {k: sum(out[m][k] for m in MAPS) for k in ("engine_ms", "opencv_ms", "engine_kB", "opencv_kB")}
     out["per_frame"] = {**{k: round(v, 2) for k, v in total.items()},
                         "ratio_ms": round(total["engine_ms"] / total["opencv_ms"], 3),
@@ -121,6 +132,8 @@ def main() -> None:
     for name, teacher in (("smooth_labels_files_teacher", f"files:{clip.gt_dir}"), ("sgbm_teacher", "sgbm")):
         samples = _curated_maps(clip, work / name, teacher, args.frames)
         result[name] = {"samples": len(samples), **measure(samples, args.reps)}
+        if name.startswith("smooth"):
+            result["views_png"] = measure(samples, max(1, args.reps // 2), members=(VIEW,))[VIEW]
     print(json.dumps(result, indent=1))
 
 

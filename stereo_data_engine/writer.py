@@ -93,32 +93,37 @@ def write_json_atomic(path: Path, obj: Any) -> None:
 
 
 def encode_image(image_rgb: np.ndarray, fmt: str, jpeg_quality: int = 95) -> bytes:
-    """uint8 (H, W, 3) RGB → JPEG or PNG bytes (deterministic encoders)."""
-    bgr = cv2.cvtColor(image_rgb, cv2.COLOR_RGB2BGR)
-    if fmt == "jpg":
-        ok, buf = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality])
-    else:
-        ok, buf = cv2.imencode(".png", bgr, [cv2.IMWRITE_PNG_COMPRESSION, 3])
+    """uint8 (H, W, 3) RGB → JPEG (libjpeg-turbo through OpenCV) or PNG
+    (:func:`encode_png`) bytes, both deterministic."""
+    if fmt == "png":
+        return encode_png(image_rgb)
+    if fmt != "jpg":
+        raise ValueError(f"image format must be jpg or png, got {fmt!r}")
+    ok, buf = cv2.imencode(".jpg", cv2.cvtColor(image_rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality])
     if not ok:
         raise RuntimeError(f"OpenCV failed to encode a {image_rgb.shape} image as {fmt}")
     return buf.tobytes()
 
 
-# The single-channel maps (disp.png, mask.png, the plane maps) are written
-# here, not by cv2.imencode: libpng with OpenCV's bundled zlib 1.2.11 cost
-# 6-13 ms for one 540x960 disp.png, more than the JPEGs, the masks and the
-# stage's bookkeeping together. A grey PNG is three chunks; the deflate is
-# ISA-L's (python-isal), level 1, 5-10x faster than zlib's at a similar
-# size. Every row uses the Up filter (the row above predicts a disparity,
-# a flag or a cell code about as well as the left neighbour on smooth
-# labels, and better on SGBM's noisy ones): at 540x960 SGBM's disp.png
-# 13.1 -> 3.2 ms and 243 -> 233 kB, a smooth label's 5.7 -> 0.6 ms and
-# 54 -> 38 kB, mask.png 1.5-3.8 -> 0.1-0.9 ms (benchmarks/bench_png.py).
+# PNGs are written here, not by cv2.imencode: libpng with the zlib 1.2.11
+# OpenCV's wheel bundles cost 6-15 ms for one 540x960 disp.png, more than
+# the JPEGs, the masks and the stage's bookkeeping together, and ~60 ms
+# for a view with --image-format png. A PNG is three chunks; the deflate is
+# ISA-L's (python-isal) at level 1, 5-10x faster than zlib's. One fixed
+# filter per kind, chosen on measurements (benchmarks/bench_png.py):
+# - maps (disp.png, mask.png, the plane maps): Up. The row above predicts a
+#   disparity, a flag or a cell code about as well as the left neighbour
+#   on smooth labels and better on SGBM's noisy ones: SGBM's disp.png
+#   15 -> 3 ms at +2 % bytes, a smooth label's 7 -> 0.7 ms at -30 %.
+# - RGB views: Sub (the left neighbour; 2.4x faster to deflate than Up on
+#   natural images): ~12 % more bytes than libpng's adaptive filters at
+#   level 3, for 1/10 of the CPU (58 -> 6 ms per 540x960 view).
 # The bytes are a pure function of the pixels for one ISA-L build and CPU
 # kind; ISA-L picks its code path by CPU features, so another CPU kind may
 # compress differently (the pixels read back are the same everywhere).
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
-_PNG_FILTER_UP = 2
+_PNG_FILTER_SUB, _PNG_FILTER_UP = 1, 2
+_PNG_COLOUR_GREY, _PNG_COLOUR_RGB = 0, 2
 _PNG_DEFLATE_LEVEL = 1
 
 
@@ -129,22 +134,32 @@ def _png_chunk(tag: bytes, data: bytes) -> bytes:
 
 
 def encode_png(array: np.ndarray) -> bytes:
-    """uint8 or uint16 (H, W) → single-channel (grey, 8- or 16-bit) PNG bytes.
+    """uint8 or uint16 (H, W) grey or (H, W, 3) RGB → PNG bytes (8- or 16-bit).
 
-    Any PNG reader decodes them (``cv2.imread(..., IMREAD_UNCHANGED)``,
-    Pillow, libpng); uint16 is stored big-endian, as PNG requires."""
-    if array.ndim != 2 or array.dtype.kind != "u" or array.dtype.itemsize not in (1, 2):
-        raise ValueError(f"expected uint8/uint16 (H, W), got {array.dtype} {array.shape}")
-    h, w = array.shape
+    Any PNG reader decodes them (``cv2.imread(..., IMREAD_UNCHANGED)``, which
+    returns colour as BGR, Pillow, libpng); 16 bits are stored big-endian, as
+    PNG requires."""
+    colour = array.ndim == 3 and array.shape[2] == 3
+    if not (array.ndim == 2 or colour) or array.dtype.kind != "u" or array.dtype.itemsize not in (1, 2):
+        raise ValueError(f"expected uint8/uint16 (H, W) or (H, W, 3), got {array.dtype} {array.shape}")
+    h, w = array.shape[:2]
     if h == 0 or w == 0:
         raise ValueError(f"cannot encode an empty {array.shape} image as PNG")
     depth = 8 * array.dtype.itemsize
     raw = np.ascontiguousarray(array, dtype=">u2" if depth == 16 else np.uint8).view(np.uint8).reshape(h, -1)
     rows = np.empty((h, 1 + raw.shape[1]), np.uint8)  # each row: its filter byte, then the filtered bytes
-    rows[:, 0] = _PNG_FILTER_UP
-    rows[0, 1:] = raw[0]  # the row above the first is zeros
-    np.subtract(raw[1:], raw[:-1], out=rows[1:, 1:])  # Up: byte minus the byte above, mod 256
-    ihdr = struct.pack(">IIBBBBB", w, h, depth, 0, 0, 0, 0)  # grey, deflate, filter method 0, no interlace
+    out = rows[:, 1:]
+    if colour:  # Sub: byte minus the same channel's byte one pixel left (mod 256)
+        step = 3 * array.dtype.itemsize
+        rows[:, 0] = _PNG_FILTER_SUB
+        out[:, :step] = raw[:, :step]
+        np.subtract(raw[:, step:], raw[:, :-step], out=out[:, step:])
+    else:  # Up: byte minus the byte above (mod 256); above the first row is zeros
+        rows[:, 0] = _PNG_FILTER_UP
+        out[0] = raw[0]
+        np.subtract(raw[1:], raw[:-1], out=out[1:])
+    ihdr = struct.pack(">IIBBBBB", w, h, depth, _PNG_COLOUR_RGB if colour else _PNG_COLOUR_GREY,
+                       0, 0, 0)  # deflate, filter method 0, no interlace
     return b"".join((_PNG_SIGNATURE, _png_chunk(b"IHDR", ihdr),
                      _png_chunk(b"IDAT", isal_zlib.compress(rows, _PNG_DEFLATE_LEVEL)), _png_chunk(b"IEND", b"")))
 

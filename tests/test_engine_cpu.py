@@ -116,12 +116,12 @@ def test_local_workers_start_with_the_allocator_settings_and_the_users_values_wi
 
 
 @pytest.mark.parametrize("dtype", [np.uint8, np.uint16, np.dtype(">u2")])
-@pytest.mark.parametrize("shape", [(54, 96), (1, 1), (1, 37), (29, 1), (540, 960)])
-def test_png_members_round_trip_exactly_in_opencv_and_pillow(dtype, shape):
-    """Our PNG writer (Up filter, ISA-L deflate) against two independent
-    decoders: libpng through OpenCV and Pillow's own (which also checks
-    every chunk's CRC in ``verify``). Full-range values, runs, and strided
-    input (a column slice)."""
+@pytest.mark.parametrize("shape", [(54, 96), (1, 1), (1, 37), (29, 1), (540, 960), (54, 96, 3), (1, 1, 3), (7, 1, 3)])
+def test_png_round_trips_exactly_in_opencv_and_pillow(dtype, shape):
+    """Our PNG writer (grey maps Up-filtered, RGB views Sub-filtered, ISA-L
+    deflate) against two independent decoders: libpng through OpenCV and
+    Pillow's own (which also checks every chunk's CRC in ``verify``).
+    Full-range values, runs, and strided input (a column slice)."""
     import io
 
     import cv2
@@ -129,21 +129,39 @@ def test_png_members_round_trip_exactly_in_opencv_and_pillow(dtype, shape):
 
     rng = np.random.default_rng(shape[0] * 1000 + shape[1])
     top = np.iinfo(np.dtype(dtype).newbyteorder("=")).max
-    wide = rng.integers(0, top, size=(shape[0], 2 * shape[1]), endpoint=True).astype(dtype)
+    wide = rng.integers(0, top, size=(shape[0], 2 * shape[1], *shape[2:]), endpoint=True).astype(dtype)
     wide[: max(1, shape[0] // 3)] = 7  # runs, as in flags and disparities
     wide.reshape(-1)[:2] = (0, top)
     a = wide[:, ::2]  # not contiguous
     data = encode_png(a)
     assert data == encode_png(np.ascontiguousarray(a))  # a pure function of the pixels
     back = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED).reshape(shape)
+    if len(shape) == 3:
+        back = back[..., ::-1]  # OpenCV reads colour as BGR
     assert back.dtype.itemsize == np.dtype(dtype).itemsize and np.array_equal(back, a)
     Image.open(io.BytesIO(data)).verify()
+    if len(shape) == 3 and np.dtype(dtype).itemsize == 2:
+        return  # Pillow has no 16-bit RGB mode (it reads such files as 8-bit)
     with Image.open(io.BytesIO(data)) as im:
         assert im.size == (shape[1], shape[0])
         assert np.array_equal(np.asarray(im).astype(np.int64), a.astype(np.int64))
 
 
-@pytest.mark.parametrize("bad", [np.zeros((0, 5), np.uint8), np.zeros((4, 0), np.uint16), np.zeros((4, 5, 3), np.uint8),
+def test_png_views_decode_to_the_rgb_the_engine_stored():
+    """``--image-format png``: the stored view is exactly the RGB frame, read
+    back the way the README and the loader read views (BGR, flipped)."""
+    import cv2
+
+    from stereo_data_engine.writer import encode_image
+
+    rgb = np.random.default_rng(3).integers(0, 256, size=(33, 70, 3), dtype=np.uint8)
+    back = cv2.imdecode(np.frombuffer(encode_image(rgb, "png"), np.uint8), cv2.IMREAD_COLOR)[..., ::-1]
+    assert np.array_equal(back, rgb)
+    with pytest.raises(ValueError, match="jpg or png"):
+        encode_image(rgb, "webp")
+
+
+@pytest.mark.parametrize("bad", [np.zeros((0, 5), np.uint8), np.zeros((4, 0), np.uint16), np.zeros((4, 5, 4), np.uint8),
                                  np.zeros((4, 5), np.float32), np.zeros((4, 5), np.int16), np.zeros(5, np.uint8)])
 def test_png_writer_refuses_what_it_cannot_store(bad):
     with pytest.raises(ValueError, match="PNG|expected"):
