@@ -20,7 +20,6 @@ atomic on POSIX file systems), the tar and parquet before the stats file.
 from __future__ import annotations
 
 import hashlib
-import io
 import json
 import os
 import struct
@@ -174,14 +173,29 @@ class Sample:
 
 
 class _TarStream:
-    """One tar written as a stream under ``<name>.tmp``, with fixed member metadata."""
+    """One tar written as a stream under ``<name>.tmp``, with fixed member
+    metadata, hashed as it is written.
+
+    The headers are :class:`tarfile.TarInfo`'s own (USTAR); the members'
+    bytes go to the file in one write each, and the archive ends as
+    :class:`tarfile.TarFile` ends one (two zero blocks, then zeros to a
+    multiple of its record size), so the bytes are the ``tarfile`` module's:
+    its stream mode copies every member through a growing buffer in 16 kB
+    pieces, ~2 ms per 540x960 sample."""
 
     def __init__(self, final: Path) -> None:
         self.final = final
         self.tmp = final.with_name(final.name + TMP_SUFFIX)
         self.count = 0
+        self._size = 0
+        self._digest = hashlib.sha256()
         self._fh = open(self.tmp, "wb")
-        self._tar = tarfile.open(fileobj=self._fh, mode="w|", format=tarfile.USTAR_FORMAT)
+        self._open = True
+
+    def _write(self, data: bytes) -> None:
+        self._fh.write(data)
+        self._digest.update(data)
+        self._size += len(data)
 
     def add(self, sample: Sample) -> None:
         if "." in sample.key:
@@ -191,21 +205,27 @@ class _TarStream:
         for ext in sorted(members):
             if "/" in ext or ext.startswith("."):
                 raise ValueError(f"bad member extension {ext!r}")
+        for ext in sorted(members):
             data = members[ext]
             info = tarfile.TarInfo(f"{sample.key}.{ext}")
             # Fixed metadata: tars are identical whoever runs the job, whenever.
             info.size, info.mtime, info.mode = len(data), FIXED_MTIME, 0o444
             info.uid = info.gid = 0
             info.uname = info.gname = "sde"
-            self._tar.addfile(info, io.BytesIO(data))
+            self._write(info.tobuf(tarfile.USTAR_FORMAT, tarfile.ENCODING, "surrogateescape"))
+            self._write(data)
+            if len(data) % tarfile.BLOCKSIZE:
+                self._write(tarfile.NUL * (tarfile.BLOCKSIZE - len(data) % tarfile.BLOCKSIZE))
         self.count += 1
 
     def close(self) -> None:
-        """Close the tar and its file (safe to call twice)."""
+        """End the archive and close its file (safe to call twice)."""
         try:
-            if self._tar is not None:
-                tar, self._tar = self._tar, None
-                tar.close()
+            if self._open:
+                self._open = False
+                self._write(tarfile.NUL * (2 * tarfile.BLOCKSIZE))
+                if self._size % tarfile.RECORDSIZE:
+                    self._write(tarfile.NUL * (tarfile.RECORDSIZE - self._size % tarfile.RECORDSIZE))
         finally:
             if not self._fh.closed:
                 self._fh.close()
@@ -213,13 +233,8 @@ class _TarStream:
     def publish(self) -> tuple[int, str]:
         """Close, fsync and rename into place; returns (bytes, sha256)."""
         self.close()
-        digest = hashlib.sha256()
-        with open(self.tmp, "rb") as fh:
-            for chunk in iter(lambda: fh.read(1 << 20), b""):
-                digest.update(chunk)
-        size = self.tmp.stat().st_size
         _fsync_rename(self.tmp, self.final)
-        return size, digest.hexdigest()
+        return self._size, self._digest.hexdigest()
 
 
 @dataclass

@@ -238,3 +238,42 @@ def test_finite_positive_is_the_numpy_rule_for_every_dtype_and_edge_value():
             assert np.all(np.isnan(got) | (np.isfinite(got) & (got > 0)))
             assert got.dtype == np.float32 and got.shape == want.shape
             assert np.array_equal(got.view(np.uint32), want.view(np.uint32)), (dtype, arr.shape)
+
+
+def test_shard_tars_are_the_bytes_the_tarfile_module_writes(tmp_path):
+    """The shard writer formats headers with ``TarInfo`` and writes the
+    members itself (``tarfile``'s stream mode copied them in 16 kB pieces):
+    the archive must be byte for byte what ``tarfile.open(mode="w|")``
+    writes for the same members, for every count of samples and member
+    sizes on and around the 512-byte block and 10 kB record boundaries,
+    and its reported size and sha256 those of the file."""
+    import hashlib
+    import io
+    import json
+    import tarfile
+
+    from stereo_data_engine.writer import FIXED_MTIME, Sample, _TarStream
+
+    rng = np.random.default_rng(0)
+    samples = [Sample("k" * n, {"left.jpg": rng.bytes(a), "disp.png": rng.bytes(b), "x": b""}, {"n": n})
+               for n, a, b in [(1, 0, 1), (50, 511, 512), (90, 513, 100000), (80, 10240, 3), (85, 7, 10239)]]
+    for k in range(len(samples) + 1):
+        stream = _TarStream(tmp_path / f"{k}.tar")
+        for s in samples[:k]:
+            stream.add(s)
+        size, sha = stream.publish()
+        ref = io.BytesIO()
+        with tarfile.open(fileobj=ref, mode="w|", format=tarfile.USTAR_FORMAT) as tar:
+            for s in samples[:k]:
+                members = {**s.members, "json": json.dumps(s.metadata, sort_keys=True).encode()}
+                for ext in sorted(members):
+                    info = tarfile.TarInfo(f"{s.key}.{ext}")
+                    info.size, info.mtime, info.mode = len(members[ext]), FIXED_MTIME, 0o444
+                    info.uid = info.gid = 0
+                    info.uname = info.gname = "sde"
+                    tar.addfile(info, io.BytesIO(members[ext]))
+        written = (tmp_path / f"{k}.tar").read_bytes()
+        assert written == ref.getvalue()
+        assert (size, sha) == (len(written), hashlib.sha256(written).hexdigest())
+    with tarfile.open(tmp_path / f"{len(samples)}.tar") as tar:  # and it reads back
+        assert tar.extractfile(f"{'k' * 90}.disp.png").read() == samples[2].members["disp.png"]
