@@ -294,7 +294,7 @@ class SGBMTeacher:
             keep &= textured
         # Fixed point with 4 fractional bits: the scaling is exact.
         disp = cv2.multiply(raw, 1.0, scale=1 / 16, dtype=cv2.CV_32F)
-        return cv2.copyTo(self._nans(disp.shape), cv2.bitwise_not(keep), disp)
+        return cv2.copyTo(self._nans(disp.shape), cv2.bitwise_not(keep, dst=keep), disp)
 
     def _nans(self, shape: tuple[int, int]) -> np.ndarray:
         """A float32 ``shape`` array of NaN, kept between calls (read only)."""
@@ -316,8 +316,8 @@ class SGBMTeacher:
         # Whole-pixel coordinates, so nearest-neighbour remap is a gather;
         # off the view it reads NaN.
         d_r = cv2.remap(disp_r, xr, rows, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=np.nan)
-        # NaN on either side -> inconsistent
-        return cv2.absdiff(disp_l, d_r) <= self.lr_threshold_px
+        # NaN on either side -> inconsistent (the difference in place: d_r is ours)
+        return cv2.absdiff(disp_l, d_r, dst=d_r) <= self.lr_threshold_px
 
 
 @functools.lru_cache(maxsize=1024)
@@ -376,10 +376,13 @@ def _window_energy(luma: np.ndarray, block_size: int) -> np.ndarray:
     (box filtering may round a flat window a hair below 0)."""
     # Blurring the uint8 luma straight into float32 is faster but rounds
     # differently (a flat row would get a gradient).
-    grey = cv2.GaussianBlur(luma.astype(np.float32), (0, 0), 1.0, borderType=cv2.BORDER_REFLECT)
+    grey = luma.astype(np.float32)
+    cv2.GaussianBlur(grey, (0, 0), 1.0, dst=grey, borderType=cv2.BORDER_REFLECT)
     # One rounding of 0.5 * (b - a) in any tap order: Sobel's value.
     gx = cv2.filter2D(grey, -1, _DIFF_TAPS, borderType=cv2.BORDER_REFLECT)
-    return cv2.boxFilter(cv2.multiply(gx, gx, dst=gx), -1, (block_size, block_size), borderType=cv2.BORDER_REFLECT)
+    # The rest in place: two float images live instead of four.
+    cv2.multiply(gx, gx, dst=gx)
+    return cv2.boxFilter(gx, -1, (block_size, block_size), dst=gx, borderType=cv2.BORDER_REFLECT)
 
 
 def texture_energy(image: np.ndarray, block_size: int) -> np.ndarray:
@@ -428,10 +431,11 @@ def _luma_noise(luma: np.ndarray) -> float:
     response = np.abs(response, out=response).view(np.uint16)
     # Dead pixels (a 3x3 neighbourhood of one value: clipped, synthetic or a
     # bar) carry no noise, and the operator ignores straight edges, so a
-    # window that reaches one would read low: skip them.
-    square = np.ones((3, 3), np.uint8)
-    dead = cv2.compare(cv2.dilate(luma, square), cv2.erode(luma, square), cv2.CMP_EQ)
-    alive = cv2.dilate(dead, np.ones((9, 9), np.uint8))[::2, ::2] == 0
+    # window that reaches one would read low: skip them. A pixel is dead
+    # where its 3x3 spread (max - min) is 0, so a window is alive where the
+    # least spread over the 9x9 around its centre is not.
+    spread = cv2.morphologyEx(luma, cv2.MORPH_GRADIENT, np.ones((3, 3), np.uint8))
+    alive = cv2.erode(spread, np.ones((9, 9), np.uint8))[::2, ::2] != 0
     # Every other window in each direction: they overlap, so the percentile
     # barely moves, and it costs a quarter. The estimate is monotone in the
     # window sum, so the windows are chosen and ranked by their integer sums
@@ -440,6 +444,7 @@ def _luma_noise(luma: np.ndarray) -> float:
     # again in int32.
     for depth in (cv2.CV_16U, cv2.CV_32S):
         sums = cv2.boxFilter(response, depth, (7, 7), normalize=False, borderType=cv2.BORDER_REFLECT)[::2, ::2]
+        sums = np.ascontiguousarray(sums)  # the selection below runs twice as fast on it
         kept = sums[(sums >= _NOISE_MIN_SUM) & alive]
         if kept.size < 0.01 * sums.size:
             return 0.0
