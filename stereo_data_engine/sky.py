@@ -43,7 +43,7 @@ class SkyOutput:
 def _hsv_of_mean(rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """float32 (..., 3) RGB 0-255 -> hue (degrees, [0, 360)), saturation
     ([0, 1], ``(max - min) / max``) and value (0-255)."""
-    r, g, b = rgb[..., 0], rgb[..., 1], rgb[..., 2]
+    r, g, b = np.moveaxis(rgb, -1, 0).copy()  # contiguous planes: the element-wise maths below is faster on them
     # Pairwise, not rgb.max(axis=-1): numpy reduces a length-3 last axis
     # element by element (several times slower).
     v = np.maximum(np.maximum(r, g), b)
@@ -52,7 +52,7 @@ def _hsv_of_mean(rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     hue = np.where(v == r, ((g - b) / safe) % 6.0, np.where(v == g, (b - r) / safe + 2.0, (r - g) / safe + 4.0))
     hue = np.where(c > 0, hue * np.float32(60.0), np.float32(0.0))
     sat = np.where(v > 0, c / np.maximum(v, np.float32(1e-6)), np.float32(0.0))
-    return hue.astype(np.float32), sat.astype(np.float32), v.astype(np.float32)
+    return hue, sat, v  # float32 throughout: NumPy keeps float32 with Python-float operands
 
 
 def robust_min_disparity(disparity: np.ndarray, percentile: float = 1.0, step: int = 2) -> float | None:
@@ -214,48 +214,61 @@ def detect_sky_heuristic(
     if w > max_working_width:
         k = -(-w // max_working_width)  # an integer factor: OpenCV's fast INTER_AREA path
         work = cv2.resize(work, (max(3, w // k), max(3, h // k)), interpolation=cv2.INTER_AREA)
-    if gray is None or work.shape[:2] != (h, w):
-        gray = cv2.cvtColor(work, cv2.COLOR_RGB2GRAY)
-    work_h, work_w = gray.shape
-    # L1 gradient |gx| + |gy| (central-difference scale, grey levels per
-    # pixel), stored as uint8 in quarter levels: int16 Sobel and saturating
-    # uint8 arithmetic are ~4x faster than float magnitudes, and values
-    # saturate only above 63 levels/px, far beyond any threshold.
-    gx = cv2.Sobel(gray, cv2.CV_16S, 1, 0, ksize=3, borderType=cv2.BORDER_REPLICATE)
-    gy = cv2.Sobel(gray, cv2.CV_16S, 0, 1, ksize=3, borderType=cv2.BORDER_REPLICATE)
-    quarter_levels = cv2.add(cv2.convertScaleAbs(gx, alpha=0.5), cv2.convertScaleAbs(gy, alpha=0.5))
-
+    work_h, work_w = work.shape[:2]
     grid = (max(1, -(-work_w // cell_px)), max(1, -(-work_h // cell_px)))  # (cols, rows) for cv2
-    texture = cv2.resize(quarter_levels, grid, interpolation=cv2.INTER_AREA).astype(np.float32)
-    texture = cv2.blur(texture, (3, 3), borderType=cv2.BORDER_REPLICATE)
-    texture *= np.float32(0.25)
+    tiles = (work_h, work_w) == (grid[1] * cell_px, grid[0] * cell_px)  # the cells tile the working image
 
     reference = infinity_disparity if infinity_disparity is not None else robust_min_disparity(disparity)
     limit = np.float32((reference if reference is not None else 0.0) + max_sky_disparity)
     far255 = _far_u8(disparity, limit)  # uint8 (H, W): 255 far or unmatched, 0 near
-    far_share = cv2.resize(far255, grid, interpolation=cv2.INTER_AREA)
+    far_cells = _mostly_far(far255, grid, cell_px)
+    far_rows = np.flatnonzero(far_cells.any(axis=1))
+    if far_rows.size == 0:  # nothing far: no candidate, so no sky and nothing undecided
+        return _no_sky(h, w)
+
+    # Texture only on the cell rows that can hold a candidate (down to the
+    # last one with a far cell) and one more, which their 3x3 average reads
+    # (all rows when the cells do not tile the image); the gradient of those
+    # pixel rows reads one pixel row more. L1 gradient |gx| + |gy|
+    # (central-difference scale, grey levels per pixel), stored as uint8 in
+    # quarter levels: int16 Sobel and saturating uint8 arithmetic are ~4x
+    # faster than float magnitudes, and values saturate only above 63
+    # levels/px, far beyond any threshold.
+    texture_rows = min(grid[1], int(far_rows[-1]) + 2) if tiles else grid[1]
+    y_end = min(work_h, texture_rows * cell_px + 1)
+    gray = cv2.cvtColor(work[:y_end], cv2.COLOR_RGB2GRAY) if gray is None or work.shape[:2] != (h, w) else gray[:y_end]
+    gx = cv2.Sobel(gray, cv2.CV_16S, 1, 0, ksize=3, borderType=cv2.BORDER_REPLICATE)
+    gy = cv2.Sobel(gray, cv2.CV_16S, 0, 1, ksize=3, borderType=cv2.BORDER_REPLICATE)
+    quarter_levels = cv2.add(cv2.convertScaleAbs(gx, alpha=0.5), cv2.convertScaleAbs(gy, alpha=0.5))
+    texture = cv2.resize(quarter_levels[: texture_rows * cell_px], (grid[0], texture_rows),
+                         interpolation=cv2.INTER_AREA).astype(np.float32)
+    texture = cv2.blur(texture, (3, 3), borderType=cv2.BORDER_REPLICATE)  # exact: sums of integers
+    texture *= np.float32(0.25)
 
     min_cells = min_area_fraction * grid[0] * grid[1]
-    candidate = ((texture < texture_threshold) & (far_share >= 128)).astype(np.uint8)
-    count, labels, stats, _ = cv2.connectedComponentsWithStats(candidate, connectivity=8)
+    candidate = np.zeros((grid[1], grid[0]), dtype=np.uint8)  # rows below texture_rows hold no far cell
+    candidate[:texture_rows] = (texture < texture_threshold) & far_cells[:texture_rows]
+    count, labels = cv2.connectedComponents(candidate, connectivity=8)
     touching = np.unique(labels[0])
     touching = touching[touching != 0]  # label 0 is the background
     keep = np.zeros(count, dtype=bool)
-    keep[touching[stats[touching, cv2.CC_STAT_AREA] >= min_cells]] = True
-    region = keep[labels]  # bool (rows, cols) cells
+    keep[touching[_label_areas(labels, touching) >= min_cells]] = True
+    region = np.take(keep, labels)  # bool (rows, cols) cells; np.take: ~2x faster than keep[labels]
     if not region.any():  # nothing smooth, far and top-connected: no sky, nothing undecided
-        none = np.zeros((h, w), dtype=bool)
-        return SkyOutput(none, none.copy())
+        return _no_sky(h, w)
 
     # Positive evidence: the cell's mean colour (noise averaged away) is blue
-    # and as bright as the rest of the frame. Brightness is needed for every
-    # cell (the median of the rest), hue and saturation only inside the region.
-    mean_rgb = cv2.resize(work, grid, interpolation=cv2.INTER_AREA)  # uint8 (rows, cols, 3)
-    brightness = cv2.max(cv2.max(mean_rgb[..., 0], mean_rgb[..., 1]), mean_rgb[..., 2])  # uint8 HSV value
-    rest_median = _median_u8(brightness, ~region)
-    inside = np.flatnonzero(region)
-    hue, sat, val = _hsv_of_mean(mean_rgb.reshape(-1, 3)[inside].astype(np.float32))
-    blue_inside = (hue >= lo_hue) & (hue <= hi_hue) & (sat >= np.float32(min_saturation)) & (val >= rest_median)
+    # and as bright as the rest of the frame. Exact means (uint8 (band, cols,
+    # 3)) only on the cell rows that hold the region (it touches the top row;
+    # all rows unless the cells tile the image and cell_px is 2 or 4): below
+    # them only the brightness median needs them (see _rest_median).
+    band = int(np.flatnonzero(region.any(axis=1))[-1]) + 1 if tiles and cell_px in (2, 4) else grid[1]
+    mean_rgb = cv2.resize(work[: band * cell_px], (grid[0], band), interpolation=cv2.INTER_AREA)
+    inside = np.flatnonzero(region)  # flat cell indices, all in the band
+    hue, sat, val = _hsv_of_mean(np.take(mean_rgb.reshape(-1, 3), inside, axis=0).astype(np.float32))  # take: ~4x [inside]
+    coloured = (hue >= lo_hue) & (hue <= hi_hue) & (sat >= np.float32(min_saturation))
+    rest_median = _rest_median(work, _brightness(mean_rgb), region, cell_px, tested=val[coloured])
+    blue_inside = coloured & (val >= rest_median)
     blue = np.zeros(region.size, dtype=bool)
     blue[inside[blue_inside]] = True
     blue = blue.reshape(region.shape)
@@ -263,21 +276,25 @@ def detect_sky_heuristic(
     seeded = np.zeros(count, dtype=bool)
     seeded[np.unique(groups.reshape(-1)[inside[blue_inside & (sat >= np.float32(seed_saturation))]])] = True
     seeded[0] = False  # label 0 is the background
-    sky_cells = seeded[groups]
+    sky_cells = np.take(seeded, groups)
 
     # Both masks in one uint8 code per cell (bit 0 sky, bit 1 candidate region;
-    # sky cells lie inside the region), upsampled (nearest) once.
-    code = _upsample_nearest(sky_cells.view(np.uint8) | (region.view(np.uint8) << np.uint8(1)), work_h, work_w)
+    # sky cells lie inside the region), upsampled (nearest) once, and only on
+    # the pixel rows that show region cells: both masks are False elsewhere.
+    cells = sky_cells.view(np.uint8) | (region.view(np.uint8) << np.uint8(1))
+    shows = _nearest_rows(grid[1], work_h)  # (work_h,) the cell row each pixel row shows, non-decreasing
+    region_rows = np.flatnonzero(region.any(axis=1))
+    y0, y1 = (int(y) for y in np.searchsorted(shows, (region_rows[0], region_rows[-1] + 1)))
+    code = cv2.resize(cells, (work_w, grid[1]), interpolation=cv2.INTER_NEAREST)[shows[y0:y1]]  # rows y0:y1
     sky_rows = np.flatnonzero(sky_cells.any(axis=1))
     if sky_rows.size:
         # Cells straddling a low-contrast edge (sky over a beige wall) mix both
         # colours: keep only pixels that are themselves sky-coloured (half the
         # cell saturation: camera noise moves a pixel's saturation by ~0.03).
         # OpenCV's uint8 HSV (~10x faster than float; hue in 1/256 turns,
-        # saturation in 1/255), on the rows the sky cells cover (and a row more).
-        y0 = max(0, int(sky_rows[0]) * work_h // grid[1] - 1)
-        y1 = min(work_h, -(-(int(sky_rows[-1]) + 1) * work_h // grid[1]) + 1)
-        px_hsv = cv2.cvtColor(work[y0:y1], cv2.COLOR_RGB2HSV_FULL)
+        # saturation in 1/255), on the pixel rows that show sky cells.
+        s0, s1 = (int(y) for y in np.searchsorted(shows, (sky_rows[0], sky_rows[-1] + 1)))
+        px_hsv = cv2.cvtColor(work[s0:s1], cv2.COLOR_RGB2HSV_FULL)
         lo_px = min(256, int(np.ceil(lo_hue * 256 / 360)))
         hi_px = min(255, int(np.floor(hi_hue * 256 / 360)))
         sat_px = int(np.ceil(0.5 * min_saturation * 255))
@@ -285,23 +302,31 @@ def detect_sky_heuristic(
             blue_px = cv2.inRange(px_hsv, (lo_px, sat_px, 0), (hi_px, 255, 255))  # uint8 255 = sky-coloured
         else:  # a hue range narrower than one OpenCV hue step
             blue_px = np.zeros(px_hsv.shape[:2], dtype=np.uint8)
-        rows = code[y0:y1]
+        rows = code[s0 - y0 : s1 - y0]
         np.bitwise_and(rows, blue_px | np.uint8(0xFE), out=rows)  # clear the sky bit of other pixels
-    if (work_h, work_w) != (h, w):
-        code = _upsample_nearest(code, h, w)
-    cv2.bitwise_and(code, far255, dst=code)  # both masks hold only far-or-unmatched pixels
-    return SkyOutput(code == 3, code == 2)
+    f0, f1 = y0, y1  # the frame's rows that show the region
+    if (work_h, work_w) != (h, w):  # the reduced working image's rows y0:y1, upsampled to the frame
+        shows = _nearest_rows(work_h, h)
+        f0, f1 = (int(y) for y in np.searchsorted(shows, (y0, y1)))
+        code = cv2.resize(code, (w, y1 - y0), interpolation=cv2.INTER_NEAREST)[shows[f0:f1] - y0]
+    cv2.bitwise_and(code, far255[f0:f1], dst=code)  # both masks hold only far-or-unmatched pixels
+    out = _no_sky(h, w)
+    np.equal(code, 3, out=out.sky[f0:f1])
+    np.equal(code, 2, out=out.undecided[f0:f1])
+    return out
 
 
-def _upsample_nearest(cells: np.ndarray, h: int, w: int) -> np.ndarray:
-    """``cv2.resize(cells, (w, h), interpolation=cv2.INTER_NEAREST)`` for uint8
-    ``(rows, cols)`` cells: OpenCV along the rows only, then each output row
-    copied from the source row OpenCV's own nearest mapping picks (read off a
-    resized column of row numbers) -- the same array, about 3x faster."""
-    rows = cells.shape[0]
-    wide = cv2.resize(cells, (w, rows), interpolation=cv2.INTER_NEAREST)  # (rows, w)
-    pick = cv2.resize(np.arange(rows, dtype=np.float32).reshape(rows, 1), (1, h), interpolation=cv2.INTER_NEAREST)
-    return wide[pick.reshape(-1).astype(np.intp)]
+def _no_sky(h: int, w: int) -> SkyOutput:
+    """No sky and nothing undecided: two separate all-False ``(h, w)`` masks."""
+    return SkyOutput(np.zeros((h, w), dtype=bool), np.zeros((h, w), dtype=bool))
+
+
+def _nearest_rows(rows: int, h: int) -> np.ndarray:
+    """intp ``(h,)``: the source row that ``cv2.resize(..., interpolation=
+    cv2.INTER_NEAREST)`` from ``rows`` to ``h`` rows copies into each output
+    row (read off a resized column of row numbers: OpenCV's own mapping)."""
+    column = np.arange(rows, dtype=np.float32).reshape(rows, 1)
+    return cv2.resize(column, (1, h), interpolation=cv2.INTER_NEAREST).reshape(-1).astype(np.intp)
 
 
 def _far_u8(disparity: np.ndarray, limit: np.float32) -> np.ndarray:
@@ -312,13 +337,97 @@ def _far_u8(disparity: np.ndarray, limit: np.float32) -> np.ndarray:
     return (~(disparity >= limit)).view(np.uint8) * np.uint8(255)
 
 
-def _median_u8(values: np.ndarray, where: np.ndarray) -> np.float32:
-    """``np.median`` of the uint8 ``values[where]`` as float32 (0 when
-    ``where`` is empty), from a histogram: exact, as the values are integers."""
-    counts = np.bincount(values[where], minlength=256)
+def _mostly_far(far255: np.ndarray, grid: tuple[int, int], cell_px: int) -> np.ndarray:
+    """bool ``(rows, cols)``: cells with at least half of their pixels far,
+    ``cv2.resize(far255, grid, interpolation=cv2.INTER_AREA) >= 128``.
+
+    When the cells tile the image exactly and ``cell_px`` is 2, 4 or 8, the
+    far pixels are counted instead: the mask scaled to ``cell_px**2`` per far
+    pixel (at most 64: uint8) and halved (area) ``log2(cell_px)`` times,
+    each halving an exact mean (no rounding), ends at the count per cell.
+    OpenCV's 2x area path is vectorised, ~3x faster than one larger area
+    step. The area mean ``255 n / cell_px**2`` rounds to 128 or more exactly
+    when ``2 n >= cell_px**2`` (127.5, half to even, is 128)."""
+    cols, rows = grid
+    if cell_px not in (2, 4, 8) or far255.shape != (rows * cell_px, cols * cell_px):
+        return cv2.resize(far255, grid, interpolation=cv2.INTER_AREA) >= 128
+    count = cv2.bitwise_and(far255, cell_px * cell_px)  # uint8 (H, W): cell_px**2 far, 0 near
+    while count.shape[0] > rows:
+        count = cv2.resize(count, (count.shape[1] // 2, count.shape[0] // 2), interpolation=cv2.INTER_AREA)
+    return count >= cell_px * cell_px // 2
+
+
+def _label_areas(labels: np.ndarray, which: np.ndarray) -> np.ndarray:
+    """int ``(len(which),)``: the number of cells of each label in ``which``
+    (``cv2.connectedComponentsWithStats``' area, which costs ~4x the labelling
+    itself; the labels touching the top row are usually few)."""
+    if which.size > 8:
+        return np.bincount(labels.reshape(-1), minlength=int(which.max()) + 1)[which]
+    return np.array([np.count_nonzero(labels == label) for label in which], dtype=np.intp)
+
+
+def _brightness(mean_rgb: np.ndarray) -> np.ndarray:
+    """uint8 ``(rows, cols)``: the HSV value (largest channel) of uint8 ``(rows, cols, 3)`` colours."""
+    return cv2.max(cv2.max(mean_rgb[..., 0], mean_rgb[..., 1]), mean_rgb[..., 2])
+
+
+def _rest_median(work: np.ndarray, brightness: np.ndarray, region: np.ndarray, cell_px: int, *,
+                 tested: np.ndarray) -> np.float32:
+    """The median brightness of the cells outside ``region`` (0 when there
+    are none) -- or, when that saves computing it, another threshold that
+    gives every value of ``tested`` the same ``>=`` outcome.
+
+    Args:
+        work: uint8 ``(H, W, 3)`` RGB working image; when ``band < rows``
+            the cells tile it and ``cell_px`` is 2 or 4.
+        brightness: uint8 ``(band, cols)``, the exact brightness (largest
+            channel of the cell's area mean, :func:`_brightness`) of the first
+            ``band`` cell rows, which hold all of ``region``.
+        region: bool ``(rows, cols)`` cells.
+        tested: float32, the brightness values the caller compares with the
+            result (the region's sky-coloured cells).
+
+    Below the band (usually most of the frame) the cell means come from
+    ``log2(cell_px)`` 2x area halvings instead (OpenCV's vectorised path,
+    ~4x faster than one larger area step). One or two roundings put each
+    brightness within 1 of the exact one, so the median lies in
+    ``[lo, hi]``, the medians with those values 1 lower and 1 higher. A
+    tested value at or above ``hi`` is at least the median, one below ``lo``
+    is below it; only when one lies in ``[lo, hi)`` are the exact means
+    below the band computed (the same area step as the band's)."""
+    band, cols = brightness.shape
+    counts = _histogram_u8(brightness, ~region[:band])
+    below = work[band * cell_px :]
+    if below.size == 0:
+        return _median_of_counts(counts)
+    halved = below
+    for _ in range(cell_px.bit_length() - 1):
+        halved = cv2.resize(halved, (halved.shape[1] // 2, halved.shape[0] // 2), interpolation=cv2.INTER_AREA)
+    near = _histogram_u8(_brightness(halved))
+    lower, higher = np.zeros_like(near), np.zeros_like(near)  # each value 1 lower, 1 higher (kept in 0..255)
+    lower[:-1], higher[1:] = near[1:], near[:-1]
+    lower[0] += near[0]
+    higher[-1] += near[-1]
+    lo, hi = _median_of_counts(counts + lower), _median_of_counts(counts + higher)
+    if not np.any((tested >= lo) & (tested < hi)):
+        return hi
+    exact = cv2.resize(below, (cols, below.shape[0] // cell_px), interpolation=cv2.INTER_AREA)
+    return _median_of_counts(counts + _histogram_u8(_brightness(exact)))
+
+
+def _histogram_u8(values: np.ndarray, where: np.ndarray | None = None) -> np.ndarray:
+    """int64 ``(256,)``: the counts of each value of the uint8 ``values``
+    (only where the bool ``where`` is True, when given); cv2.calcHist is
+    ~3x faster than np.bincount and exact (float32 counts) up to 2**24."""
+    mask = None if where is None else where.view(np.uint8)
+    return cv2.calcHist([values], [0], mask, [256], [0, 256]).reshape(-1).astype(np.int64)
+
+
+def _median_of_counts(counts: np.ndarray) -> np.float32:
+    """``np.median`` of the integers 0..255 that ``counts`` (``(256,)``) holds,
+    as float32 (0 when there are none): exact, as the values are integers."""
     n = int(counts.sum())
     if n == 0:
         return np.float32(0.0)
-    cum = np.cumsum(counts)
-    lo, hi = np.searchsorted(cum, (n - 1) // 2, side="right"), np.searchsorted(cum, n // 2, side="right")
+    lo, hi = np.searchsorted(np.cumsum(counts), ((n - 1) // 2, n // 2), side="right")
     return np.float32((int(lo) + int(hi)) / 2)

@@ -1,9 +1,14 @@
 """The classical sky detector's fast path equals its plain definition.
 
-:func:`stereo_data_engine.sky.detect_sky_heuristic` computes hue and
-saturation only inside the candidate region, the per-pixel colour test only
-on the rows the sky cells cover, the rest-of-frame median from a histogram
-and both masks from one upsampled code. :func:`_reference_sky` below is the
+:func:`stereo_data_engine.sky.detect_sky_heuristic` counts far pixels per
+cell by exact 2x halvings, computes the texture only on the cell rows that
+hold a far cell (and one more), the exact cell colours only on the cell rows
+that hold the candidate region (below them, bounds on the rest-of-frame
+median from approximate halvings, exact only when a cell's brightness lies
+between the bounds), hue and saturation only inside the region, the
+per-pixel colour test only on the rows the sky cells cover, the
+rest-of-frame median from a histogram, and both masks from one upsampled
+code on the rows that show the region. :func:`_reference_sky` below is the
 rule written plainly (every cell, every pixel, ``np.median``); the two must
 agree bit for bit on real-looking scenes, on every option that changes the
 path taken, and on every disparity dtype.
@@ -227,3 +232,53 @@ def test_a_luma_the_caller_has_gives_the_same_masks(scenes):
         detect_sky_heuristic(left, disparity, gray=gray[:-1])
     with pytest.raises(ValueError, match="gray must be uint8"):
         detect_sky_heuristic(left, disparity, gray=gray.astype(np.float32))
+
+
+def test_far_cells_counted_by_halvings_equal_the_area_mean_rule():
+    """At least half of a cell's pixels far: exactly ``cv2.resize(far255, grid,
+    INTER_AREA) >= 128``, for every cell size and tiled or not (the ties of
+    exactly half are in)."""
+    from stereo_data_engine.sky import _mostly_far
+
+    rng = np.random.default_rng(3)
+    for trial in range(300):
+        cell = int(rng.choice([1, 2, 3, 4, 4, 8]))
+        rows, cols = rng.integers(1, 30, 2)
+        h, w = rows * cell, cols * cell
+        if trial % 4 == 0:
+            h, w = h + int(rng.integers(0, cell)), w + int(rng.integers(0, cell))  # cells not tiling the image
+        grid = (-(-w // cell), -(-h // cell))
+        p = rng.uniform(0.2, 0.8)
+        far255 = np.where(rng.random((h, w)) < p, 255, 0).astype(np.uint8)
+        if trial % 3 == 0:  # blocks of exactly half far pixels per cell
+            half = np.zeros((cell, cell), np.uint8)
+            half.reshape(-1)[rng.permutation(cell * cell)[: cell * cell // 2]] = 255
+            far255 = np.tile(half, (-(-h // cell), -(-w // cell)))[:h, :w].copy()
+        expected = cv2.resize(far255, grid, interpolation=cv2.INTER_AREA) >= 128
+        assert np.array_equal(_mostly_far(far255, grid, cell), expected), (cell, h, w)
+
+
+def test_rest_median_bounds_decide_like_the_exact_median():
+    """:func:`_rest_median` (approximate halvings below the band, exact only
+    when a tested value lies between the bounds) gives every tested value the
+    ``>=`` outcome of the exact median of the non-region cells' brightness;
+    both of its ways are taken."""
+    from stereo_data_engine.sky import _brightness, _rest_median
+
+    rng = np.random.default_rng(5)
+    ways = {"bounds": 0, "exact": 0}
+    for trial in range(300):
+        cell = int(rng.choice([2, 4]))
+        rows, cols = int(rng.integers(2, 24)), int(rng.integers(1, 24))
+        image = rng.normal(rng.uniform(40, 215), rng.uniform(0, 40), (rows * cell, cols * cell, 3))
+        image = np.clip(image, 0, 255).astype(np.uint8)
+        exact = _brightness(cv2.resize(image, (cols, rows), interpolation=cv2.INTER_AREA))
+        band = int(rng.integers(1, rows))
+        region = np.zeros((rows, cols), bool)
+        region[:band] = rng.random((band, cols)) < 0.7
+        median = np.float32(np.median(exact[~region]))
+        tested = (median + rng.integers(-4, 5, int(rng.integers(0, 6))) * np.float32(0.5)).astype(np.float32)
+        got = _rest_median(image, exact[:band], region, cell, tested=tested)
+        assert np.array_equal(tested >= got, tested >= median), (trial, median, got, tested)
+        ways["exact" if got == median else "bounds"] += 1
+    assert ways["bounds"] >= 20 and ways["exact"] >= 20, ways
