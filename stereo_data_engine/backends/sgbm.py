@@ -245,7 +245,10 @@ class SGBMTeacher:
         # min_d < 0) invalid because part of the range falls off the image.
         # Zero padding gives those pixels a full range: pixels whose match
         # truly is outside the right view get garbage, which the LR check
-        # flags, and all the others get an answer.
+        # flags, and all the others get an answer. This is the least padding
+        # that labels every column (one column less leaves one invalid; more
+        # moves where the paths start, which changes answers) and it costs
+        # what the extra columns do: 5.5 % of a pass at 960 px and 48 px.
         pad_l = max(min_d + num_d, 0)
         pad_r = max(-min_d, 0)
 
