@@ -38,6 +38,10 @@ monocular maps through ``files:``, heuristic sky) and reports
   start-up (``ratio_excl_startup``, from other runs, so drift moves it) and
   the worker's own shard CPU (``ratio_worker_shard``, ``cpu_s`` of the
   pair's run: both sides of the ratio measured in the same pair);
+  ``ratio_worker_shard_same_columns`` is the latter against the loop with
+  its matcher inputs zero-padded as the engine pads them, so that both
+  label the same columns (unpadded, the loop leaves the ``min_d + num_d``
+  leftmost columns without a label);
   ``sgbm_with_mono_vs_hand_loop`` is the same run with the
   ``files:`` mono (normals and plane maps on top of the loop's work).
 
@@ -275,12 +279,14 @@ def _cpu_per_frame(clip, work: Path, frames: int, short: int, reps: int, teacher
             "worker_shard_ms_per_frame": 1000.0 * min(worker) / frames}
 
 
-def _hand_loop(clip, out: Path, frames: int) -> float:
+def _hand_loop(clip, out: Path, frames: int, same_columns: bool = False) -> float:
     """CPU seconds of a careful hand-written loop over the frames the engine
     kept: decode (OpenCV, sequential), SGBM on the pair and on the mirrored
     pair (the engine's matcher and each frame's search range from its
     parquet row), JPEG x2 and 16-bit + 8-bit PNG. Run in this process after
-    its imports; only the loop is timed."""
+    its imports; only the loop is timed. ``same_columns``: the matcher's
+    inputs zero-padded as the engine pads them, so that the loop labels the
+    same columns (without it, the ``min_d + num_d`` left columns get none)."""
     import cv2
 
     from stereo_data_engine.backends.sgbm import SGBMTeacher
@@ -301,10 +307,16 @@ def _hand_loop(clip, out: Path, frames: int) -> float:
             continue
         w = frame.shape[1] // 2
         left, right = np.ascontiguousarray(frame[:, :w]), np.ascontiguousarray(frame[:, w:])
-        m.setMinDisparity(int(r["search_min_disparity"]))
-        m.setNumDisparities(int(r["search_num_disparities"]))
-        d_left = m.compute(left, right)
-        d_right = m.compute(np.ascontiguousarray(right[:, ::-1]), np.ascontiguousarray(left[:, ::-1]))
+        min_d, num_d = int(r["search_min_disparity"]), int(r["search_num_disparities"])
+        m.setMinDisparity(min_d)
+        m.setNumDisparities(num_d)
+        pairs = ((left, right), (np.ascontiguousarray(right[:, ::-1]), np.ascontiguousarray(left[:, ::-1])))
+        if same_columns:
+            pad_l, pad_r = max(min_d + num_d, 0), max(-min_d, 0)
+            pad = lambda a: cv2.copyMakeBorder(a, 0, 0, pad_l, pad_r, cv2.BORDER_CONSTANT, value=0)  # noqa: E731
+            d_left, d_right = (m.compute(pad(a), pad(b))[:, pad_l:pad_l + w] for a, b in pairs)
+        else:
+            d_left, d_right = (m.compute(a, b) for a, b in pairs)
         code = np.clip(d_left.astype(np.int32) * 4, 0, 65535).astype(np.uint16)  # 1/16 px -> 1/64 px
         flags = ((d_left > 0) & (d_right[:, ::-1] > 0)).astype(np.uint8)
         cv2.imencode(".jpg", left, [cv2.IMWRITE_JPEG_QUALITY, 95])
@@ -391,8 +403,13 @@ def main() -> None:
 def _without_startup(h: dict) -> str:
     if "ratio_worker_shard" not in h:  # a JSON from before the worker's cpu_s
         return f"{h['ratio_excl_startup']:.2f}x without"
-    return (f"{h['ratio_worker_shard']:.2f}x without (the worker's shard CPU; "
+    text = (f"{h['ratio_worker_shard']:.2f}x without (the worker's shard CPU; "
             f"{h['ratio_excl_startup']:.2f}x with start-up differenced out)")
+    if "ratio_worker_shard_same_columns" in h:
+        text += (f"; {h['ratio_worker_shard_same_columns']:.2f}x without start-up against the loop labelling the "
+                 f"same columns (its matcher inputs padded as the engine pads them: "
+                 f"{h['hand_loop_same_columns_ms_per_frame']:.0f} ms per frame)")
+    return text
 
 
 def cpu_markdown(cpu: dict) -> str:
@@ -463,14 +480,16 @@ def _cpu_section(clip, work: Path, args) -> dict:
         sg = _cpu_per_frame(clip, work, args.frames, args.short, args.reps, "sgbm", mono=mono)
         # Engine run and hand loop in turn, ``--reps`` pairs: the machine's
         # speed drifts, so the ratio is taken pair by pair (median).
-        pairs, worker_pairs = [], []
+        pairs, worker_pairs, padded_pairs = [], [], []
         for _ in range(args.reps):
             run = _curate(clip, work / "sgbm-full", workers=1, shards=1, frames=args.frames, mono=mono)
             hand = _hand_loop(clip, work / "sgbm-full", args.frames)
+            hand_padded = _hand_loop(clip, work / "sgbm-full", args.frames, same_columns=True)
             pairs.append((run["cpu_s"], hand))
             # The worker's own CPU for the shard: start-up excluded within the pair itself.
             shard_cpu = json.loads((work / "sgbm-full" / "shard-000000.stats.json").read_text())["cpu_s"]
             worker_pairs.append((shard_cpu, hand))
+            padded_pairs.append((shard_cpu, hand_padded))
         engine_s = float(np.median([e for e, _ in pairs]))
         hand_s = float(np.median([h for _, h in pairs]))
         kept = ds.dataset(sorted(str(p) for p in (work / "sgbm-full").glob("shard-*.frames.parquet")),
@@ -484,8 +503,12 @@ def _cpu_section(clip, work: Path, args) -> dict:
             "ratio_incl_startup": round(float(np.median([e / h for e, h in pairs])), 3),
             "ratio_excl_startup": round(float(np.median([(e - sg["startup_cpu_s"]) / h for e, h in pairs])), 3),
             "ratio_worker_shard": round(float(np.median([e / h for e, h in worker_pairs])), 3),
+            # The loop labelling the same columns as the engine (its matcher inputs padded the same way).
+            "ratio_worker_shard_same_columns": round(float(np.median([e / h for e, h in padded_pairs])), 3),
             "engine_ms_per_frame": round(sg["cpu_ms_per_frame"], 1),
             "hand_loop_ms_per_frame": round(1000.0 * hand_s / max(kept, 1), 1),
+            "hand_loop_same_columns_ms_per_frame": round(
+                1000.0 * float(np.median([h for _, h in padded_pairs])) / max(kept, 1), 1),
         }
     return out
 
