@@ -254,15 +254,16 @@ def detect_sky_heuristic(
     keep = np.zeros(count, dtype=bool)
     keep[touching[_label_areas(labels, touching) >= min_cells]] = True
     region = np.take(keep, labels)  # bool (rows, cols) cells; np.take: ~2x faster than keep[labels]
-    if not region.any():  # nothing smooth, far and top-connected: no sky, nothing undecided
+    region_rows = np.flatnonzero(region.any(axis=1))  # from 0: the region touches the top row
+    if region_rows.size == 0:  # nothing smooth, far and top-connected: no sky, nothing undecided
         return _no_sky(h, w)
 
     # Positive evidence: the cell's mean colour (noise averaged away) is blue
     # and as bright as the rest of the frame. Exact means (uint8 (band, cols,
-    # 3)) only on the cell rows that hold the region (it touches the top row;
-    # all rows unless the cells tile the image and cell_px is 2 or 4): below
-    # them only the brightness median needs them (see _rest_median).
-    band = int(np.flatnonzero(region.any(axis=1))[-1]) + 1 if tiles and cell_px in (2, 4) else grid[1]
+    # 3)) only on the cell rows that hold the region (all rows unless the
+    # cells tile the image and cell_px is 2 or 4): below them only the
+    # brightness median needs them (see _rest_median).
+    band = int(region_rows[-1]) + 1 if tiles and cell_px in (2, 4) else grid[1]
     mean_rgb = cv2.resize(work[: band * cell_px], (grid[0], band), interpolation=cv2.INTER_AREA)
     inside = np.flatnonzero(region)  # flat cell indices, all in the band
     hue, sat, val = _hsv_of_mean(np.take(mean_rgb.reshape(-1, 3), inside, axis=0).astype(np.float32))  # take: ~4x [inside]
@@ -283,9 +284,10 @@ def detect_sky_heuristic(
     # the pixel rows that show region cells: both masks are False elsewhere.
     cells = sky_cells.view(np.uint8) | (region.view(np.uint8) << np.uint8(1))
     shows = _nearest_rows(grid[1], work_h)  # (work_h,) the cell row each pixel row shows, non-decreasing
-    region_rows = np.flatnonzero(region.any(axis=1))
-    y0, y1 = (int(y) for y in np.searchsorted(shows, (region_rows[0], region_rows[-1] + 1)))
-    code = cv2.resize(cells, (work_w, grid[1]), interpolation=cv2.INTER_NEAREST)[shows[y0:y1]]  # rows y0:y1
+    last = int(region_rows[-1])
+    y0, y1 = (int(y) for y in np.searchsorted(shows, (region_rows[0], last + 1)))
+    wide = cv2.resize(cells[: last + 1], (work_w, last + 1), interpolation=cv2.INTER_NEAREST)  # along the rows only
+    code = wide[shows[y0:y1]]  # uint8 (y1 - y0, work_w), the working image's rows y0:y1
     sky_rows = np.flatnonzero(sky_cells.any(axis=1))
     if sky_rows.size:
         # Cells straddling a low-contrast edge (sky over a beige wall) mix both
