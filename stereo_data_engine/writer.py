@@ -106,17 +106,17 @@ def encode_image(image_rgb: np.ndarray, fmt: str, jpeg_quality: int = 95) -> byt
 
 # PNGs are written here, not by cv2.imencode: libpng with the zlib 1.2.11
 # OpenCV's wheel bundles cost 6-15 ms for one 540x960 disp.png, more than
-# the JPEGs, the masks and the stage's bookkeeping together, and ~60 ms
+# the JPEGs, the masks and the stage's bookkeeping together, and ~45 ms
 # for a view with --image-format png. A PNG is three chunks; the deflate is
 # ISA-L's (python-isal) at level 1, 5-10x faster than zlib's. One fixed
 # filter per kind, chosen on measurements (benchmarks/bench_png.py):
 # - maps (disp.png, mask.png, the plane maps): Up. The row above predicts a
 #   disparity, a flag or a cell code about as well as the left neighbour
 #   on smooth labels and better on SGBM's noisy ones: SGBM's disp.png
-#   15 -> 3 ms at +2 % bytes, a smooth label's 7 -> 0.7 ms at -30 %.
+#   12.5 -> 2.6 ms at +3 % bytes, a smooth label's 6.7 -> 0.8 ms at -34 %.
 # - RGB views: Sub (the left neighbour; 2.4x faster to deflate than Up on
-#   natural images): ~12 % more bytes than libpng's adaptive filters at
-#   level 3, for 1/10 of the CPU (58 -> 6 ms per 540x960 view).
+#   natural images): ~11 % more bytes than libpng's adaptive filters at
+#   level 3, for 1/9 of the CPU (44 -> 4.8 ms per 540x960 view).
 # The bytes are a pure function of the pixels for one ISA-L build and CPU
 # kind; ISA-L picks its code path by CPU features, so another CPU kind may
 # compress differently (the pixels read back are the same everywhere).
