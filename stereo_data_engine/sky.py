@@ -347,7 +347,7 @@ def _mostly_far(far255: np.ndarray, grid: tuple[int, int], cell_px: int) -> np.n
     far pixels are counted instead: the mask scaled to ``cell_px**2`` per far
     pixel (at most 64: uint8) and halved (area) ``log2(cell_px)`` times,
     each halving an exact mean (no rounding), ends at the count per cell.
-    OpenCV's 2x area path is vectorised, ~3x faster than one larger area
+    OpenCV's 2x area path is vectorised, ~2x faster than one larger area
     step. The area mean ``255 n / cell_px**2`` rounds to 128 or more exactly
     when ``2 n >= cell_px**2`` (127.5, half to even, is 128)."""
     cols, rows = grid
