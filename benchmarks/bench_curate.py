@@ -14,16 +14,17 @@ monocular maps through ``files:``, heuristic sky) and reports
 - the engine's CPU per frame (``cpu``): with precomputed teacher and mono
   maps (``files:``, the clip's ground truth and simulated mono) every frame
   is kept; the whole ``sde curate`` process tree's CPU seconds (wait4) at two
-  run lengths of the same clip (``--max-frames``), differenced, exclude
-  start-up; the best of ``--reps`` runs of each length (a shared machine
-  only ever adds time). The split by stage comes from one in-process shard
+  run lengths of the same clip (``--max-frames``), run in turn ``--reps``
+  times, each pair differenced (start-up excluded), the median of the
+  pairs (a pair shares the machine's drift). The split by stage comes from one in-process shard
   run serially (one thread) with each stage's thread CPU time; the models'
   share (teacher and mono: here the map reads) is subtracted to give the
   engine's CPU per frame, and the cores one GPU needs for a teacher at 50 ms
   and at 500 ms per frame (``engine ms / teacher ms``); a second reading,
-  ``worker_shard_ms_per_frame``, is the worker's own CPU for the 48-frame
-  shard (``cpu_s`` in its ``stats.json``: all its threads, no start-up, no
-  differencing of two noisy runs); ``thread_overlap``, what a worker's
+  ``worker_shard_ms_per_frame``, is the worker's own CPU for its shard
+  (``cpu_s`` in its ``stats.json``: all its threads, no start-up),
+  differenced between the same pairs of runs (the shard's fixed costs drop
+  out too); ``thread_overlap``, what a worker's
   three pipeline threads cost over one thread: the same shard threaded and
   serial in turn in one process started like a worker, the median of the
   pairs' ratios;
@@ -261,22 +262,27 @@ def _overlap_cost(clip, frames: int, reps: int) -> dict:
 
 
 def _cpu_per_frame(clip, work: Path, frames: int, short: int, reps: int, teacher: str, mono: bool = True) -> dict:
-    """Process-tree CPU seconds of `sde curate` at two run lengths (best of
-    ``reps`` each), differenced: start-up excluded."""
-    runs, worker = {}, []
-    for n in (short, frames):
-        best = None
-        for r in range(reps):
-            got = _curate(clip, work / f"cpu-{n}", workers=1, shards=1, frames=frames, teacher=teacher,
+    """Process-tree CPU seconds of `sde curate` at two run lengths, run in
+    turn ``reps`` times; each pair differenced (start-up excluded) and the
+    median of the pairs taken (the machine's speed drifts between runs: a
+    pair shares its drift). The same from the worker's own account of its
+    shard (``cpu_s`` in ``stats.json``), which also leaves out the shard's
+    fixed costs (opening the source, the first frames' allocations)."""
+    tree, worker, short_cpu = [], [], []
+    for _ in range(reps):
+        got = {}
+        for n in (short, frames):
+            run = _curate(clip, work / f"cpu-{n}", workers=1, shards=1, frames=frames, teacher=teacher,
                           extra=("--max-frames", str(n)), mono=mono)
-            best = got if best is None or got["cpu_s"] < best["cpu_s"] else best
-            if n == frames:  # the worker's own account of the shard (stats.json cpu_s)
-                worker.append(json.loads((work / f"cpu-{n}" / "shard-000000.stats.json").read_text())["cpu_s"])
-        runs[n] = best
-    per = (runs[frames]["cpu_s"] - runs[short]["cpu_s"]) / (frames - short)
-    return {"cpu_ms_per_frame": 1000.0 * per, "cpu_s": {f"{n}_frames": runs[n]["cpu_s"] for n in runs},
-            "startup_cpu_s": runs[short]["cpu_s"] - short * per,
-            "worker_shard_ms_per_frame": 1000.0 * min(worker) / frames}
+            got[n] = (run["cpu_s"], json.loads((work / f"cpu-{n}" / "shard-000000.stats.json").read_text())["cpu_s"])
+        tree.append((got[frames][0] - got[short][0]) / (frames - short))
+        worker.append((got[frames][1] - got[short][1]) / (frames - short))
+        short_cpu.append(got[short][0])
+    per = float(np.median(tree))
+    return {"cpu_ms_per_frame": 1000.0 * per, "cpu_ms_per_frame_pairs": [round(1000.0 * t, 1) for t in tree],
+            "startup_cpu_s": float(np.median(short_cpu)) - short * per,
+            "worker_shard_ms_per_frame": 1000.0 * float(np.median(worker)),
+            "worker_shard_ms_per_frame_pairs": [round(1000.0 * w, 1) for w in worker]}
 
 
 def _hand_loop(clip, out: Path, frames: int, same_columns: bool = False) -> float:
@@ -423,11 +429,14 @@ def cpu_markdown(cpu: dict) -> str:
     lines = [
         "| figure | CPU ms per frame |",
         "|---|---|",
-        f"| whole run, start-up differenced out (teacher and mono: `files:`) | {c['whole_run_ms_per_frame']:.1f} |",
+        f"| whole run, start-up differenced out (teacher and mono: `files:`; median of "
+        f"{len(c.get('whole_run_ms_per_frame_pairs', [])) or '?'} pairs) | {c['whole_run_ms_per_frame']:.1f}"
+        + (f" (pairs: {', '.join(f'{x:.0f}' for x in c['whole_run_ms_per_frame_pairs'])})"
+           if c.get("whole_run_ms_per_frame_pairs") else "") + " |",
         f"| models (the `files:` map reads) | {c['models_ms_per_frame']:.1f} |",
         f"| **engine** (whole run minus models) | **{c['engine_ms_per_frame']:.1f}** "
         f"({c['engine_ms_per_frame_without_sky']:.1f} without the sky heuristic) |",
-        f"| the worker's own CPU for its shard (`cpu_s` in `stats.json`), minus models | "
+        f"| the worker's own CPU for its shard (`cpu_s` in `stats.json`, differenced the same way), minus models | "
         f"{c['engine_worker_ms_per_frame']:.1f} ({c['worker_shard_ms_per_frame']:.1f} with the map reads) |"
         if "engine_worker_ms_per_frame" in c else None,
         "| by stage (one shard in-process, one thread) | "
@@ -466,7 +475,9 @@ def _cpu_section(clip, work: Path, args) -> dict:
         "engine_ms_per_frame": round(engine, 1),
         "engine_ms_per_frame_without_sky": round(engine - stages["ms_per_frame"]["sky"], 1),
         # The same work as the worker accounts it (its shard's cpu_s, best of --reps): no differencing.
+        "whole_run_ms_per_frame_pairs": whole["cpu_ms_per_frame_pairs"],
         "worker_shard_ms_per_frame": round(whole["worker_shard_ms_per_frame"], 1),
+        "worker_shard_ms_per_frame_pairs": whole["worker_shard_ms_per_frame_pairs"],
         "engine_worker_ms_per_frame": round(whole["worker_shard_ms_per_frame"] - models, 1),
         "startup_cpu_s": round(whole["startup_cpu_s"], 2),
         "stages_in_process": stages,
