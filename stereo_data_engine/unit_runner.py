@@ -85,17 +85,28 @@ def tune_malloc() -> bool:
     worker's threads (glibc only; a no-op elsewhere). A thread keeps the
     arena it first allocated from, so the arena limit only holds for
     threads that had not allocated yet: worker processes are started with
-    :func:`worker_malloc_env` as well. Returns whether the allocator took
-    the settings."""
+    :func:`worker_malloc_env` as well. A value the user set in the
+    environment (``MALLOC_ARENA_MAX`` ...) wins here too. Returns whether
+    the allocator took the settings."""
     if not sys.platform.startswith("linux"):
         return False
     import ctypes
 
     try:
         libc = ctypes.CDLL("libc.so.6")
-        return all([bool(libc.mallopt(option, value)) for option, _, value in _MALLOC_SETTINGS])  # each is tried
+        return all([bool(libc.mallopt(option, value)) for option, value in _malloc_values()])  # each is tried
     except (OSError, AttributeError):  # not glibc (musl has no mallopt)
         return False
+
+
+def _malloc_values() -> list[tuple[int, int]]:
+    """(mallopt option, value) of each setting: the environment's value where
+    the user set one glibc would read (a whole number), else ours."""
+    out = []
+    for option, name, value in _MALLOC_SETTINGS:
+        mine = os.environ.get(name, "").strip()
+        out.append((option, int(mine) if mine.isdigit() else value))
+    return out
 
 
 def worker_malloc_env() -> dict[str, str]:

@@ -47,6 +47,16 @@ def test_a_tuned_worker_reuses_frame_sized_arrays_without_page_faults():
     assert faults["tuned"] < faults["default"] / 20, faults
 
 
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's mallopt")
+def test_the_users_allocator_settings_win_over_the_workers():
+    """A user who sets glibc's variables (here: map every array over 128 KiB)
+    keeps them: tune_malloc applies the environment's value, not ours, so
+    frame-sized temporaries are mapped afresh again."""
+    env = dict(os.environ, MALLOC_MMAP_THRESHOLD_="131072")
+    out = subprocess.run([sys.executable, "-c", _FAULTS, "tuned"], capture_output=True, text=True, check=True, env=env)
+    assert int(out.stdout.strip()) > 30 * 500
+
+
 _THREAD_FAULTS = textwrap.dedent("""
     import queue, resource, sys, threading
     import numpy as np
