@@ -65,8 +65,10 @@ def worker_device(device: str, worker_index: int, gpus: int) -> str:
 # glibc malloc: arrays above the mmap threshold (128 KiB .. 32 MiB, adaptive)
 # are mapped and unmapped per allocation, and freed heap tops are trimmed, so
 # each frame's full-size temporaries page-fault afresh: ~12-16 ms of system
-# CPU per 540x960 frame. Keeping them in the heap removes that; the memory
-# kept is bounded by the trim threshold (measured in bench_curate).
+# CPU per 540x960 frame. Keeping them in the heap removes that. The heap
+# grows over a worker's first ~50 frames (frames in flight in the shard's
+# threads, and their fragments) and then stays flat: ~590 MB at 540x960
+# with the fast files: teacher, ~290 MB with SGBM (README, third pass).
 # One arena: a shard's pipeline threads (decode | models | encode) each got
 # an arena of their own, whose 64 MiB heaps are unmapped whenever they empty,
 # and frames handed from thread to thread emptied them every few frames:
