@@ -19,6 +19,7 @@ import time
 from pathlib import Path
 
 import cv2
+import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
@@ -54,6 +55,31 @@ def _curate(clip, out, **kw):
 def _digests(out: Path) -> dict[str, str]:
     return {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(out.iterdir())
             if p.suffix == ".tar" or p.name == "index.json"}
+
+
+def _tar_differences(out: Path, reference: Path) -> str:
+    """Which members of which tars differ from the reference, and whether a
+    differing PNG's pixels differ too (bytes only: the encoder; pixels: the
+    labels): the message of a failed identity check."""
+    lines = []
+    for ref_tar in sorted(reference.glob("*.tar")):
+        def members(path: Path) -> dict[str, bytes]:
+            if not path.exists():
+                return {}
+            with tarfile.open(path) as tar:
+                return {m.name: tar.extractfile(m).read() for m in tar.getmembers()}
+        got, want = members(out / ref_tar.name), members(ref_tar)
+        for name in sorted(set(got) | set(want)):
+            if got.get(name) == want.get(name):
+                continue
+            note = "missing" if name not in got else "extra" if name not in want else "bytes differ"
+            if note == "bytes differ" and name.endswith(".png"):
+                a, b = (cv2.imdecode(np.frombuffer(x, np.uint8), cv2.IMREAD_UNCHANGED) for x in (got[name], want[name]))
+                note += f", {int(np.count_nonzero(a != b))} pixel values differ" if a.shape == b.shape else ", shapes differ"
+            elif note == "bytes differ" and name.endswith(".json"):
+                note += f": {got[name][:400]!r} vs {want[name][:400]!r}"
+            lines.append(f"{ref_tar.name}/{name}: {note}")
+    return "\n".join(lines) or "tars equal (index.json differs)"
 
 
 def _rows(path: Path) -> list[dict]:
@@ -117,7 +143,7 @@ def test_worker_killed_mid_shard_is_retried_to_identical_output(clip, reference,
     assert len(killer.killed) == 1, "the fault was not injected"
     assert not Path(f"/proc/{killer.killed[0]}").exists()
     assert summary.exit_code == 0 and summary.retries == 1 and summary.failed_shards == ()
-    assert _digests(out) == _digests(reference)
+    assert _digests(out) == _digests(reference), _tar_differences(out, reference)
     assert not list(out.glob("*.tmp"))
     report = validate_output(out)
     assert report["ok"], report["problems"]
@@ -151,7 +177,7 @@ def test_shard_that_always_kills_its_worker_is_recorded_then_retried_alone(clip,
     again = _curate(clip, out, workers=1)
     assert again.resumed and again.shards_run == 1 and again.exit_code == 0
     assert {n: os.stat(out / n).st_ino for n in untouched} == untouched
-    assert _digests(out) == _digests(reference)
+    assert _digests(out) == _digests(reference), _tar_differences(out, reference)
     assert validate_output(out)["ok"]
 
 
@@ -222,7 +248,7 @@ def test_output_that_cannot_grow_stops_the_run_cleanly_then_resumes(clip, refere
     assert sorted(p.name for p in out.iterdir()) == ["plan.json"]  # nothing partial, nothing temporary
     again = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert again.returncode == 0, again.stderr[-2000:]
-    assert _digests(out) == _digests(reference)
+    assert _digests(out) == _digests(reference), _tar_differences(out, reference)
     assert validate_output(out)["ok"]
 
 
