@@ -202,10 +202,11 @@ class _TarStream:
             raise ValueError(f"sample key {sample.key!r} contains a dot")
         members = dict(sample.members)
         members["json"] = json.dumps(sample.metadata, sort_keys=True).encode()
-        for ext in sorted(members):
+        names = sorted(members)
+        for ext in names:  # all checked before any is written: no half-written sample
             if "/" in ext or ext.startswith("."):
                 raise ValueError(f"bad member extension {ext!r}")
-        for ext in sorted(members):
+        for ext in names:
             data = members[ext]
             info = tarfile.TarInfo(f"{sample.key}.{ext}")
             # Fixed metadata: tars are identical whoever runs the job, whenever.
