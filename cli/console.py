@@ -8,7 +8,10 @@ import typer
 from rich.console import Console
 from rich.markup import escape
 
-console = Console(stderr=True)  # progress, errors and tables meant for a person
+# soft_wrap: a message stays one line however narrow the terminal (it wraps
+# it itself) and in a log or a pipe, where rich would otherwise break it at
+# 80 columns, in the middle of a path or of the words a script greps for.
+console = Console(stderr=True, soft_wrap=True)  # progress, errors and tables meant for a person
 out_console = Console()  # results on stdout (tables, --json)
 
 

@@ -135,7 +135,7 @@ class FrameProgress:
         """The numbers of one progress line."""
         with self.lock:
             rate = self.rate()
-            left = (self.planned - self.done) if self.planned is not None else None
+            left = max(self.planned - self.done, 0) if self.planned is not None else None
             eta = (left / rate) if (left is not None and rate) else (0.0 if left == 0 else None)
             return {"done": self.done, "planned": self.planned, "kept": self.kept, "errors": self.error,
                     "frames_per_s": rate, "eta_s": eta, "shards_done": self.shards_done,

@@ -208,8 +208,8 @@ class ShardBook:
         self.on_frame = on_frame
         planned = [planned_frames(plan, i) for i in range(len(plan.shards))]
         self.tally = FrameTally(None if None in planned else sum(planned))
-        for stats in results.values():
-            self._count(stats, +1)
+        for index, stats in results.items():
+            self._count(index, stats, +1)
         self.in_flight: dict[int, dict[str, FrameEvent]] = {}  # shard index -> key -> last event
         self.written: dict[int, Counter] = {}  # shard index -> status -> rows of the running attempt
         self.suspects: dict[int, set[str]] = {}  # keys in flight when a worker died on the shard
@@ -246,9 +246,19 @@ class ShardBook:
         if self.on_frame:
             self.on_frame(event, self.tally)
 
-    def _count(self, stats: dict, sign: int) -> None:
+    def _count(self, index: int, stats: dict, sign: int) -> None:
+        """Add (or take back) a finished shard's rows: kept, rejected and
+        error as written, and as ``done`` the frames it was planned with
+        (a source it could not read is one error row, not a frame done)."""
+        rows = 0
         for status in ("kept", "rejected", "error"):
-            self.tally.add(status, sign * int(stats.get(f"frames_{status}", 0)))
+            n = int(stats.get(f"frames_{status}", 0))
+            rows += n
+            self.tally.add(status, sign * n)
+        frames = planned_frames(self.plan, index)
+        if frames is None:  # a length unknown until decoded: its rows, less those of sources the plan found broken
+            frames = rows - sum(1 for seg in self.plan.shards[index].segments if seg.error is not None)
+        self.tally.done += sign * (max(frames, 0) - rows)
 
     def _take_back(self, index: int) -> None:
         """Forget the rows of the running attempt (retried or replaced by its stats)."""
@@ -259,7 +269,7 @@ class ShardBook:
     def succeeded(self, index: int, stats: dict) -> None:
         self._take_back(index)
         self.results[index] = stats
-        self._count(stats, +1)
+        self._count(index, stats, +1)
         if self.on_shard_done:
             self.on_shard_done(stats)
 

@@ -39,3 +39,20 @@ def test_curate_error_shows_the_value_as_written(tmp_path):
                                       "--layout", BRACKETED])
     assert result.exit_code == 2, result.output
     assert f"unknown layout '{BRACKETED}'" in _error_text(result)
+
+
+def test_a_long_error_stays_one_line_in_a_log(tmp_path):
+    """stderr piped to a log at 40 columns: rich would break the message at
+    the width, in the middle of the path a user greps for."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    deep = tmp_path / ("a-long-folder-name-" * 4) / "out"
+    result = subprocess.run([sys.executable, "-m", "cli.main", "stats", str(deep)],
+                            cwd=Path(__file__).resolve().parents[1], capture_output=True, text=True, timeout=120,
+                            env={**os.environ, "COLUMNS": "40", "TERM": "dumb"})
+    assert result.returncode == 2, result.stderr
+    lines = [line for line in result.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1 and lines[0].startswith("error:") and str(deep) in lines[0], result.stderr

@@ -138,3 +138,17 @@ def test_plain_lines_keep_coming_while_no_frame_finishes_and_the_rate_decays():
     assert len(lines) >= 4 and all(lines)
     assert all(m.group(1, 2) == ("4", "100") for m in lines[-3:])
     assert slow < fast / 3 and lines[-1].group(6) != "?"
+
+
+def test_an_unreadable_source_is_an_error_not_a_frame_done(pairs, tmp_path):
+    """A source the plan cannot read becomes one error row: counted among the
+    errors, not among the frames done (no ``11/10 frames``, no negative ETA)."""
+    missing = tmp_path / "gone.mp4"
+    res = _sde(["curate", str(pairs), str(missing), "--out", str(tmp_path / "out"), "--progress-every", "0.05"], {})
+    assert res.returncode == 1, res.stderr  # a source could not be read
+    lines = [LINE.search(line) for line in res.stderr.splitlines() if line.startswith("curate: ")]
+    assert lines and all(lines), res.stderr
+    assert all(int(m.group(1)) <= int(m.group(2)) == 10 for m in lines), res.stderr
+    assert all(not m.group(6).startswith("-") for m in lines), res.stderr
+    last = lines[-1]
+    assert last.group(1, 2) == ("10", "10") and last.group(4) == "1" and last.group(6) == "0s", res.stderr
