@@ -27,7 +27,9 @@ monocular maps through ``files:``, heuristic sky) and reports
   out too); ``thread_overlap``, what a worker's
   three pipeline threads cost over one thread: the same shard threaded and
   serial in turn in one process started like a worker, the median of the
-  pairs' ratios;
+  pairs' ratios; ``pinning``, the worker's shard CPU pinned to its CPU (the
+  default) over left to the kernel (``--no-pin-workers``), whole runs in
+  turn, the median of the pairs' ratios;
 - the default SGBM teacher's whole run (``sgbm_vs_hand_loop``): CPU of the
   ``sde curate`` process tree with default options (``--mono none``; only
   ``--min-consistent 0``, so every frame is encoded as in the loop) over the
@@ -261,6 +263,24 @@ def _overlap_cost(clip, frames: int, reps: int) -> dict:
             "serial_ms_per_frame": round(float(np.median([1000.0 * s / frames for _, s in pairs])), 1)}
 
 
+def _pinning_cost(clip, work: Path, frames: int, reps: int) -> dict:
+    """What pinning a worker to its CPU saves: whole ``sde curate`` runs (1
+    worker x 1 thread, ``files:`` teacher and mono) with ``--no-pin-workers``
+    and with the default (pinned) in turn, ``reps`` pairs; the worker's own
+    CPU for its shard (``cpu_s``), the median of the pairs' ratios."""
+    pairs = []
+    for _ in range(reps):
+        got = []
+        for extra in (("--no-pin-workers",), ()):
+            _curate(clip, work / "pin", workers=1, shards=1, frames=frames, teacher=f"files:{clip.gt_dir}",
+                    extra=("--max-frames", str(frames), *extra))
+            got.append(json.loads((work / "pin" / "shard-000000.stats.json").read_text())["cpu_s"])
+        pairs.append(tuple(got))
+    return {"pairs": len(pairs), "pinned_over_free": round(float(np.median([p / f for f, p in pairs])), 3),
+            "free_ms_per_frame": round(1000.0 * float(np.median([f for f, _ in pairs])) / frames, 1),
+            "pinned_ms_per_frame": round(1000.0 * float(np.median([p for _, p in pairs])) / frames, 1)}
+
+
 def _cpu_per_frame(clip, work: Path, frames: int, short: int, reps: int, teacher: str, mono: bool = True) -> dict:
     """Process-tree CPU seconds of `sde curate` at two run lengths, run in
     turn ``reps`` times; each pair differenced (start-up excluded) and the
@@ -445,6 +465,10 @@ def cpu_markdown(cpu: dict) -> str:
          f"{c['thread_overlap']['pairs']} pairs) | {c['thread_overlap']['threaded_over_serial']:.2f}x: "
          f"+{c['thread_overlap']['extra_ms_per_frame']:.1f} over {c['thread_overlap']['serial_ms_per_frame']:.1f} "
          f"(map reads included) |" if "thread_overlap" in c else None),
+        (f"| the worker pinned to its CPU (the default) / left to the kernel (`--no-pin-workers`), whole runs, "
+         f"median of {c['pinning']['pairs']} pairs | {c['pinning']['pinned_over_free']:.2f}x: "
+         f"{c['pinning']['pinned_ms_per_frame']:.1f} / {c['pinning']['free_ms_per_frame']:.1f} "
+         f"(the shard's `cpu_s`, map reads included) |" if "pinning" in c else None),
         f"| cores per GPU, teacher at 50 / 500 ms per frame | {c['cores_per_gpu']['teacher_50ms']:.2f} / "
         f"{c['cores_per_gpu']['teacher_500ms']:.2f} |",
         f"| default SGBM teacher, default options: whole run / hand-written loop ({h['frames']} frames) | "
@@ -483,6 +507,8 @@ def _cpu_section(clip, work: Path, args) -> dict:
         "stages_in_process": stages,
         "cores_per_gpu": {f"teacher_{t}ms": round(engine / t, 2) for t in (50, 500)},
         "thread_overlap": overlap,
+        # The runs above are pinned (the default); the same worker left to the kernel's placement:
+        "pinning": _pinning_cost(clip, work, args.frames, args.reps),
     }
     out = {"cpu": cpu}
     # The default run (--mono none: the hand loop has no mono either), then

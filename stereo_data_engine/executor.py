@@ -15,7 +15,6 @@ The pieces, each in its own module:
 
 from __future__ import annotations
 
-import os
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -25,7 +24,7 @@ from .backends import MONO_KINDS, SKY_KINDS, TEACHER_KINDS, parse_spec
 from .config import CurateConfig
 from .frame_events import FrameEvent, FrameTally, merge_examples
 from .index import write_index
-from .local_executor import run_local
+from .local_executor import allowed_cpus, run_local
 from .plan import WorkPlan
 from .run_state import CurationError, ShardBook, clear_output, open_plan, scan_output
 from .sources import SourceSpec
@@ -77,7 +76,9 @@ def validate_specs(cfg: CurateConfig) -> None:
 
 
 def default_threads(cfg: CurateConfig) -> int:
-    return max(1, (os.cpu_count() or 1) // cfg.workers)
+    """Threads per local worker: the CPUs this process may use (a
+    container's cpuset, not the host's core count) shared by the workers."""
+    return max(1, len(allowed_cpus()) // cfg.workers)
 
 
 def run_curation(
@@ -86,6 +87,7 @@ def run_curation(
     out_dir: Path | str,
     *,
     threads_per_worker: int | None = None,
+    pin_workers: bool = True,
     on_shard_done: Callable[[dict], None] | None = None,
     on_plan: Callable[[WorkPlan, int], None] | None = None,
     on_frame: Callable[[FrameEvent, FrameTally], None] | None = None,
@@ -98,7 +100,9 @@ def run_curation(
     ``on_frame(event, tally)`` (each frame entering a stage or written, with
     the run's frames done of planned, kept, rejected and errors so far) and
     ``on_start(tally)`` (once, before any shard runs: the frames of the
-    shards already done, when resuming) let the CLI draw progress without this module knowing about terminals. Raises
+    shards already done, when resuming) let the CLI draw progress without this module knowing about terminals.
+    ``pin_workers``: each local worker on its own ``threads_per_worker`` CPUs
+    where they fit (:func:`~stereo_data_engine.local_executor.worker_cpu_sets`). Raises
     :class:`~stereo_data_engine.run_state.OutputFullError` when the output medium fills,
     :class:`~stereo_data_engine.plan.PlanMismatchError` for an OUT holding
     another run, and re-raises bugs from workers."""
@@ -131,7 +135,7 @@ def run_curation(
 
             run_on_ray(book, threads_per_worker)  # the cluster's cores, not this machine's
         else:
-            run_local(book, threads_per_worker or default_threads(cfg))
+            run_local(book, threads_per_worker or default_threads(cfg), pin=pin_workers)
 
     index = write_index(store, plan, cfg, results)
     source_errors = [e for i in range(len(plan.shards)) for e in results[i].get("source_errors", [])]

@@ -38,7 +38,38 @@ from .storage import OutputStore
 from .unit_runner import PROJECT_ROOT, ShardOptions, UnitRunner, gpu_count, worker_malloc_env
 
 _SHUTDOWN_GRACE_S = 5.0
-_WORKER_CODE = "import sys; from stereo_data_engine.local_executor import worker_entry; worker_entry(int(sys.argv[1]))"
+# argv: the socket's fd, then the worker's CPUs ("" for none): the affinity
+# is set first, so every thread the worker starts (BLAS, OpenCV, the
+# shard's stages) inherits it.
+_WORKER_CODE = ("import os, sys; cpus = sys.argv[2]; "
+                "cpus and os.sched_setaffinity(0, [int(c) for c in cpus.split(',')]); "
+                "from stereo_data_engine.local_executor import worker_entry; worker_entry(int(sys.argv[1]))")
+
+
+def allowed_cpus() -> list[int]:
+    """The CPUs this process may run on (its affinity: a container's cpuset,
+    ``taskset``), sorted; all of ``os.cpu_count()`` where the platform
+    cannot say."""
+    try:
+        return sorted(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return list(range(os.cpu_count() or 1))
+
+
+def worker_cpu_sets(cpus: list[int], workers: int, threads: int) -> list[tuple[int, ...]] | None:
+    """The CPUs of each local worker when pinned: ``threads`` of ``cpus``
+    each, disjoint, in order (worker ``i`` gets ``cpus[i*threads:(i+1)*threads]``);
+    None when they do not fit (more workers x threads than CPUs) or when
+    one worker would get them all (nothing to pin).
+
+    Why pin: a frame's three stages run in three threads; free, the kernel
+    spreads them over the machine and every hand-off moves the frame's
+    arrays to another core's cache. On one worker's own cores they stay in
+    that core's cache: 14 % less CPU per frame (benchmarks/bench_curate.py,
+    ``pinning``)."""
+    if workers < 1 or threads < 1 or workers * threads > len(cpus) or (workers == 1 and threads >= len(cpus)):
+        return None
+    return [tuple(cpus[i * threads:(i + 1) * threads]) for i in range(workers)]
 
 
 def _die_with_parent() -> None:
@@ -155,6 +186,7 @@ class _LocalPool:
     threads: int
     gpus: int
     staging_root: str
+    cpu_sets: list[tuple[int, ...]] | None = None  # worker index -> its CPUs (None: not pinned)
     children: list[_Child] = field(default_factory=list)
     init_failures: int = 0
 
@@ -169,7 +201,8 @@ class _LocalPool:
         env.update({k: str(self.threads) for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")})
         env.update(worker_malloc_env())
         try:
-            proc = subprocess.Popen([sys.executable, "-c", _WORKER_CODE, str(theirs.fileno())],
+            cpus = ",".join(map(str, self.cpu_sets[worker_index])) if self.cpu_sets else ""
+            proc = subprocess.Popen([sys.executable, "-c", _WORKER_CODE, str(theirs.fileno()), cpus],
                                     pass_fds=(theirs.fileno(),), stdin=subprocess.DEVNULL, env=env)
         finally:
             theirs.close()
@@ -308,11 +341,13 @@ class _LocalPool:
             raise AssertionError(f"unknown worker message {kind!r}")
 
 
-def run_local(book: ShardBook, threads: int) -> None:
+def run_local(book: ShardBook, threads: int, pin: bool = True) -> None:
     """Run ``book``'s pending shards on ``--workers`` local processes of
-    ``threads`` threads each."""
+    ``threads`` threads each, each on its own ``threads`` CPUs where they
+    fit and ``pin`` (:func:`worker_cpu_sets`)."""
     staging_root = tempfile.mkdtemp(prefix="sde-staging-")
-    pool = _LocalPool(book.cfg, book.plan, book.store, threads, gpu_count(book.cfg), staging_root)
+    cpu_sets = worker_cpu_sets(allowed_cpus(), book.cfg.workers, threads) if pin else None
+    pool = _LocalPool(book.cfg, book.plan, book.store, threads, gpu_count(book.cfg), staging_root, cpu_sets)
     try:
         pool.run(book)
     finally:
