@@ -10,6 +10,7 @@ would. Unmarked files read as usual, so the hook is harmless elsewhere.
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import pyarrow.parquet as pq
@@ -91,3 +92,20 @@ def mark_crash(path: Path, crash: str) -> None:
 def frame_rows(out: Path) -> dict[int, dict]:
     """Every parquet row of OUT by frame index (one source)."""
     return {r["frame_index"]: r for p in sorted(out.glob("*.frames.parquet")) for r in pq.read_table(p).to_pylist()}
+
+
+def worker_pids() -> list[int]:
+    """This process's curation workers, found in /proc (no hook in the code under test)."""
+    me, pids = os.getpid(), []
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit():
+            continue
+        try:
+            stat = Path(f"/proc/{entry}/stat").read_text()
+            cmdline = Path(f"/proc/{entry}/cmdline").read_bytes()
+        except OSError:
+            continue
+        ppid = int(stat.rsplit(")", 1)[1].split()[1])
+        if ppid == me and b"worker_entry" in cmdline:
+            pids.append(int(entry))
+    return pids

@@ -23,7 +23,7 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from crash_hook import frame_rows, mark_crash, write_crash_hook
+from crash_hook import frame_rows, mark_crash, worker_pids, write_crash_hook
 
 from stereo_data_engine.config import CurateConfig
 from stereo_data_engine.executor import run_curation
@@ -94,23 +94,6 @@ def reference(clip, tmp_path_factory):
     return out
 
 
-def _worker_pids() -> list[int]:
-    """This process's curation workers, found in /proc (no hook in the code under test)."""
-    me, pids = os.getpid(), []
-    for entry in os.listdir("/proc"):
-        if not entry.isdigit():
-            continue
-        try:
-            stat = Path(f"/proc/{entry}/stat").read_text()
-            cmdline = Path(f"/proc/{entry}/cmdline").read_bytes()
-        except OSError:
-            continue
-        ppid = int(stat.rsplit(")", 1)[1].split()[1])
-        if ppid == me and b"worker_entry" in cmdline:
-            pids.append(int(entry))
-    return pids
-
-
 class Killer(threading.Thread):
     """Kills the worker (SIGKILL) each time ``trigger`` appears, up to ``times``."""
 
@@ -122,7 +105,7 @@ class Killer(threading.Thread):
         deadline = time.monotonic() + 90
         while len(self.killed) < self.times and not self.stop.is_set() and time.monotonic() < deadline:
             if self.trigger.exists():
-                pids = [p for p in _worker_pids() if p not in self.killed]
+                pids = [p for p in worker_pids() if p not in self.killed]
                 if len(pids) == 1:
                     os.kill(pids[0], signal.SIGKILL)
                     self.killed.append(pids[0])

@@ -5,7 +5,6 @@ they do not fit."""
 
 from __future__ import annotations
 
-import os
 import subprocess
 import sys
 from pathlib import Path
@@ -14,6 +13,7 @@ import pytest
 from typer.testing import CliRunner
 
 from cli.main import app
+from crash_hook import worker_pids
 from stereo_data_engine.config import CurateConfig
 from stereo_data_engine.executor import default_threads, run_curation
 from stereo_data_engine.local_executor import allowed_cpus, worker_cpu_sets
@@ -58,25 +58,13 @@ def _have_taskset() -> bool:
 
 
 def _worker_affinities() -> dict[int, set[str]]:
-    """This process's curation workers (found in /proc): pid -> the
-    ``Cpus_allowed_list`` of each of its threads."""
+    """This process's curation workers: pid -> the ``Cpus_allowed_list`` of each of its threads."""
     out = {}
-    me = os.getpid()
-    for entry in os.listdir("/proc"):
-        if not entry.isdigit():
-            continue
+    for pid in worker_pids():
         try:
-            stat = Path(f"/proc/{entry}/stat").read_text()
-            cmdline = Path(f"/proc/{entry}/cmdline").read_bytes()
-            if int(stat.rsplit(")", 1)[1].split()[1]) != me or b"worker_entry" not in cmdline:
-                continue
-            lists = set()
-            for task in Path(f"/proc/{entry}/task").iterdir():
-                for line in (task / "status").read_text().splitlines():
-                    if line.startswith("Cpus_allowed_list:"):
-                        lists.add(line.split(":", 1)[1].strip())
-            out[int(entry)] = lists
-        except OSError:
+            out[pid] = {line.split(":", 1)[1].strip() for task in Path(f"/proc/{pid}/task").iterdir()
+                        for line in (task / "status").read_text().splitlines() if line.startswith("Cpus_allowed_list:")}
+        except OSError:  # the worker ended meanwhile
             continue
     return out
 
