@@ -47,6 +47,12 @@ monocular maps through ``files:``, heuristic sky) and reports
   leftmost columns without a label);
   ``sgbm_with_mono_vs_hand_loop`` is the same run with the
   ``files:`` mono (normals and plane maps on top of the loop's work).
+  For the default run also: where its CPU goes beyond the loop's work
+  (``engine_beyond_loop_ms_per_frame``: one serial shard split by stage, the
+  loop's work being decode, SGBM's two matcher passes and encoding), and
+  ``in_process``, the engine's shard (serially, one thread) and both loops
+  in turn in this process, ``--reps`` triples, each ratio taken within its
+  triple: the reading the machine's drift moves least.
 
 Usage: python benchmarks/bench_curate.py [--frames 48] [--short 16] [--out DIR] [--reps 3]
 """
@@ -107,16 +113,21 @@ def _stage_ms(out: Path) -> tuple[dict, dict, int]:
     return medians, totals, table.num_rows
 
 
-CPU_STAGES = ("decode", "prepare", "teacher", "mono", "sky", "normals", "masks", "encode", "write")
+CPU_STAGES = ("decode", "prepare", "rect_check", "teacher", "matcher", "mono", "sky", "normals", "masks", "encode",
+              "write")
 
 
-def _stage_cpu(clip, teacher: str, frames: int) -> dict:
+def _stage_cpu(clip, teacher: str, frames: int, mono: bool = True) -> dict:
     """CPU ms per frame by stage: one shard in this process, serially (one
     thread, so each stage's thread CPU time is its own), with the pipeline's
-    stage functions wrapped to add up ``time.thread_time``. ``normals`` is
-    the mono fit and the local-plane comparison, ``masks`` the masks and the
-    keep decision, ``encode`` the members' encoders, ``write`` the tar and
-    parquet writer."""
+    stage functions wrapped to add up ``time.thread_time``. ``prepare`` is
+    the gates (sharpness, duplicates) and the search range, ``rect_check``
+    the sparse-match rectification check, ``teacher`` the teacher backend
+    around its matcher passes (``matcher``: SGBM's two ``compute`` calls and
+    their padding, SGBM only), ``normals`` the mono fit and the local-plane
+    comparison, ``masks`` the masks and the keep decision, ``encode`` the
+    members' encoders, ``write`` the tar and parquet writer. ``mono=False``:
+    the default ``--mono none``."""
     import cv2
 
     from stereo_data_engine import normals, pipeline
@@ -132,13 +143,16 @@ def _stage_cpu(clip, teacher: str, frames: int) -> dict:
     cv2.setNumThreads(1)
     if tune_malloc is not None:
         tune_malloc()
-    cfg = CurateConfig(stride=1, fov_deg=clip.rig.fov_deg, teacher=teacher, mono=f"files:{clip.mono_dir}",
-                       mono_output="inverse", samples_per_shard=frames, max_frames=frames,
+    mono_options = dict(mono=f"files:{clip.mono_dir}", mono_output="inverse") if mono else dict(mono="none")
+    cfg = CurateConfig(stride=1, fov_deg=clip.rig.fov_deg, teacher=teacher, **mono_options,
+                       samples_per_shard=frames, max_frames=frames,
                        min_consistent=0.0 if teacher == "sgbm" else 0.6)
     specs = list(resolve_sources([str(clip.video)], layout="sbs", right=None, swap_eyes=False, calib=None))
     plan = make_plan(specs, cfg)
     backends = build_worker_backends(cfg, "cpu")
     spent = dict.fromkeys(CPU_STAGES, 0.0)
+    if not hasattr(backends.teacher, "_match"):  # not SGBM: no matcher passes to split out
+        del spent["matcher"]
     stack: list[str] = []
 
     def timed(stage: str, fn):
@@ -164,10 +178,13 @@ def _stage_cpu(clip, teacher: str, frames: int) -> dict:
 
     from stereo_data_engine.backends import Backends
 
-    timed_backends = Backends(TimedBackend("teacher", backends.teacher), TimedBackend("mono", backends.mono),
-                              TimedBackend("sky", backends.sky))
+    if "matcher" in spent:  # SGBM's compute passes, nested in the teacher's time
+        backends.teacher._match = timed("matcher", backends.teacher._match)
+    timed_mono = None if backends.mono is None else TimedBackend("mono", backends.mono)
+    timed_backends = Backends(TimedBackend("teacher", backends.teacher), timed_mono, TimedBackend("sky", backends.sky))
     patches = {
         (pipeline, "iter_frames"): None, (pipeline, "prepare_frame"): "prepare",
+        (pipeline, "check_rectification"): "rect_check",
         (pipeline, "fit_scale_shift"): "normals", (pipeline, "apply_scale_shift"): "normals",
         (normals, "compare_local_planes"): "normals",  # called as nrm.compare_local_planes
         (pipeline, "compute_masks"): "masks", (pipeline, "frame_fractions"): "masks",
@@ -353,6 +370,45 @@ def _hand_loop(clip, out: Path, frames: int, same_columns: bool = False) -> floa
     return time.process_time() - t0
 
 
+def _sgbm_in_process(clip, kept_out: Path, frames: int, reps: int) -> dict:
+    """The default run's shard and the hand loops in one process, in turn:
+    ``reps`` triples (the engine's shard serially on one thread as a pinned
+    worker's stages take turns on its CPU, the loop, the loop labelling the
+    same columns), a warm-up shard first. Each ratio is taken within its
+    triple (seconds apart), so the machine's drift moves it least;
+    ``kept_out``: a run's output, whose parquet rows give the loop its frames
+    and search ranges."""
+    from stereo_data_engine import pipeline, unit_runner
+    from stereo_data_engine.config import CurateConfig
+    from stereo_data_engine.plan import make_plan
+    from stereo_data_engine.sources import resolve_sources
+
+    unit_runner._set_threads(1)
+    unit_runner.tune_malloc()
+    cfg = CurateConfig(stride=1, fov_deg=clip.rig.fov_deg, samples_per_shard=frames, max_frames=frames,
+                       min_consistent=0.0)
+    specs = list(resolve_sources([str(clip.video)], layout="sbs", right=None, swap_eyes=False, calib=None))
+    plan = make_plan(specs, cfg)
+    backends = unit_runner.build_worker_backends(cfg, "cpu")
+
+    def shard() -> float:
+        t0 = time.process_time()
+        pipeline.process_shard(plan.shards[0], plan, backends, cfg, Path(tempfile.mkdtemp(prefix="sde-bench-ip-")),
+                               serial=True)
+        return time.process_time() - t0
+
+    shard()
+    triples = [(shard(), _hand_loop(clip, kept_out, frames), _hand_loop(clip, kept_out, frames, same_columns=True))
+               for _ in range(reps)]
+    return {
+        "pairs": reps,
+        "engine_ms_per_frame": round(1000.0 * float(np.median([e for e, _, _ in triples])) / frames, 1),
+        "engine_over_loop": round(float(np.median([e / h for e, h, _ in triples])), 3),
+        "engine_over_loop_same_columns": round(float(np.median([e / p for e, _, p in triples])), 3),
+        "ratios": [round(e / h, 3) for e, h, _ in triples],
+    }
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=48, help="frames of the long clip")
@@ -443,9 +499,11 @@ def cpu_markdown(cpu: dict) -> str:
     ``sgbm_vs_hand_loop`` figures (``--markdown``)."""
     c, h = cpu["cpu"], cpu["sgbm_vs_hand_loop"]
     st = c["stages_in_process"]["ms_per_frame"]
-    order = ("decode", "prepare", "sky", "normals", "masks", "encode", "write", "other")
-    names = {"prepare": "gates + rectification check", "normals": "normals (mono fit + local planes)",
+    order = ("decode", "prepare", "rect_check", "sky", "normals", "masks", "encode", "write", "other")
+    names = {"prepare": "gates + search range", "rect_check": "rectification check", "normals": "normals (mono fit + local planes)",
              "masks": "masks + keep decision", "other": "the rest (finish_frame, queues)"}
+    if "rect_check" not in st:  # a JSON from before the check was split out of prepare
+        names["prepare"] = "gates + rectification check"
     lines = [
         "| figure | CPU ms per frame |",
         "|---|---|",
@@ -460,7 +518,7 @@ def cpu_markdown(cpu: dict) -> str:
         f"{c['engine_worker_ms_per_frame']:.1f} ({c['worker_shard_ms_per_frame']:.1f} with the map reads) |"
         if "engine_worker_ms_per_frame" in c else None,
         "| by stage (one shard in-process, one thread) | "
-        + " · ".join(f"{names.get(k, k)} {st[k]:.1f}" for k in order) + " |",
+        + " · ".join(f"{names.get(k, k)} {st[k]:.1f}" for k in order if k in st) + " |",
         (f"| what a worker's three threads cost (the same shard threaded / serial in one process, median of "
          f"{c['thread_overlap']['pairs']} pairs) | {c['thread_overlap']['threaded_over_serial']:.2f}x: "
          f"+{c['thread_overlap']['extra_ms_per_frame']:.1f} over {c['thread_overlap']['serial_ms_per_frame']:.1f} "
@@ -475,6 +533,24 @@ def cpu_markdown(cpu: dict) -> str:
         f"{h['ratio_incl_startup']:.2f}x with start-up, {_without_startup(h)}; "
         f"the loop: {h['hand_loop_ms_per_frame']:.0f} ms per frame |",
     ]
+    if "engine_beyond_loop_ms_per_frame" in h:
+        ms = h["stages_in_process"]["ms_per_frame"]
+        loop_work = ms["decode"] + ms["matcher"] + ms["encode"]
+        extra = h["engine_beyond_loop_ms_per_frame"]
+        labels = {"prepare": "gates + search range", "rect_check": "rectification check",
+                  "teacher": "SGBM confidence tests", "sky": "sky", "masks": "masks + keep decision",
+                  "write": "tar + parquet", "other": "the rest"}
+        lines.append(
+            f"| the same run, where its CPU goes (one shard in-process, one thread): the loop's work (decode, the "
+            f"two matcher passes, encoding) {loop_work:.1f}; beyond it "
+            + " · ".join(f"{labels.get(k, k)} {v:.1f}" for k, v in extra.items())
+            + f" = {sum(extra.values()):.1f} ({sum(extra.values()) / loop_work:.1%} of the loop's work) |")
+    if "in_process" in h:
+        ip = h["in_process"]
+        lines.append(
+            f"| the same shard and the loop in one process, in turn (median of {ip['pairs']} triples) | "
+            f"{ip['engine_over_loop']:.2f}x the loop; {ip['engine_over_loop_same_columns']:.2f}x the loop labelling "
+            f"the same columns |")
     m = cpu.get("sgbm_with_mono_vs_hand_loop")
     if m is not None:
         lines.append(
@@ -547,6 +623,15 @@ def _cpu_section(clip, work: Path, args) -> dict:
             "hand_loop_same_columns_ms_per_frame": round(
                 1000.0 * float(np.median([h for _, h in padded_pairs])) / max(kept, 1), 1),
         }
+        if not mono:
+            # Where the engine's CPU goes beyond the loop's work (decode, the
+            # matcher passes, encoding): one serial shard, stage by stage.
+            st = _stage_cpu(clip, "sgbm", args.frames, mono=False)
+            ms = st["ms_per_frame"]
+            loop_work = ("decode", "matcher", "encode")
+            out[name]["stages_in_process"] = st
+            out[name]["engine_beyond_loop_ms_per_frame"] = {k: v for k, v in ms.items() if k not in loop_work and v}
+            out[name]["in_process"] = _sgbm_in_process(clip, work / "sgbm-full", args.frames, args.reps)
     return out
 
 if __name__ == "__main__":
