@@ -45,6 +45,10 @@ monocular maps through ``files:``, heuristic sky) and reports
   its matcher inputs zero-padded as the engine pads them, so that both
   label the same columns (unpadded, the loop leaves the ``min_d + num_d``
   leftmost columns without a label);
+  ``ratio_worker_shard_own_window`` against the loop labelling the same
+  columns and finding each frame's search window itself, with the engine's
+  sparse-match estimate (a loop over unknown footage has no parquet row to
+  borrow it from; each window is checked to equal the engine's);
   ``sgbm_with_mono_vs_hand_loop`` is the same run with the
   ``files:`` mono (normals and plane maps on top of the loop's work).
   For the default run also: where its CPU goes beyond the loop's work
@@ -322,17 +326,22 @@ def _cpu_per_frame(clip, work: Path, frames: int, short: int, reps: int, teacher
             "worker_shard_ms_per_frame_pairs": [round(1000.0 * w, 1) for w in worker]}
 
 
-def _hand_loop(clip, out: Path, frames: int, same_columns: bool = False) -> float:
+def _hand_loop(clip, out: Path, frames: int, same_columns: bool = False, own_window: bool = False) -> float:
     """CPU seconds of a careful hand-written loop over the frames the engine
     kept: decode (OpenCV, sequential), SGBM on the pair and on the mirrored
     pair (the engine's matcher and each frame's search range from its
     parquet row), JPEG x2 and 16-bit + 8-bit PNG. Run in this process after
     its imports; only the loop is timed. ``same_columns``: the matcher's
     inputs zero-padded as the engine pads them, so that the loop labels the
-    same columns (without it, the ``min_d + num_d`` left columns get none)."""
+    same columns (without it, the ``min_d + num_d`` left columns get none).
+    ``own_window``: the loop finds each frame's search window itself, with
+    the engine's sparse-match estimate (grey, ``check_rectification``,
+    ``disparity_search_range``), as a loop over unknown footage must, instead
+    of reading it from the engine's rows (it raises if a window differs)."""
     import cv2
 
     from stereo_data_engine.backends.sgbm import SGBMTeacher
+    from stereo_data_engine.rectify import check_rectification, disparity_search_range
     from stereo_data_engine.writer import encode_png
 
     table = ds.dataset(sorted(str(p) for p in out.glob("shard-*.frames.parquet")), format="parquet").to_table()
@@ -351,6 +360,11 @@ def _hand_loop(clip, out: Path, frames: int, same_columns: bool = False) -> floa
         w = frame.shape[1] // 2
         left, right = np.ascontiguousarray(frame[:, :w]), np.ascontiguousarray(frame[:, w:])
         min_d, num_d = int(r["search_min_disparity"]), int(r["search_num_disparities"])
+        if own_window:
+            check = check_rectification(cv2.cvtColor(left, cv2.COLOR_BGR2GRAY), cv2.cvtColor(right, cv2.COLOR_BGR2GRAY))
+            window = disparity_search_range(check)
+            if (window.min_disparity, window.num_disparities) != (min_d, num_d) or window.shift_px:
+                raise SystemExit(f"frame {i}: the loop's window {window} is not the engine's ({min_d}, {num_d})")
         m.setMinDisparity(min_d)
         m.setNumDisparities(num_d)
         pairs = ((left, right), (np.ascontiguousarray(right[:, ::-1]), np.ascontiguousarray(left[:, ::-1])))
@@ -372,10 +386,11 @@ def _hand_loop(clip, out: Path, frames: int, same_columns: bool = False) -> floa
 
 def _sgbm_in_process(clip, kept_out: Path, frames: int, reps: int) -> dict:
     """The default run's shard and the hand loops in one process, in turn:
-    ``reps`` triples (the engine's shard serially on one thread as a pinned
+    ``reps`` rounds (the engine's shard serially on one thread as a pinned
     worker's stages take turns on its CPU, the loop, the loop labelling the
-    same columns), a warm-up shard first. Each ratio is taken within its
-    triple (seconds apart), so the machine's drift moves it least;
+    same columns, the latter finding its own search windows), a warm-up
+    shard first. Each ratio is taken within its round (seconds apart), so
+    the machine's drift moves it least;
     ``kept_out``: a run's output, whose parquet rows give the loop its frames
     and search ranges."""
     from stereo_data_engine import pipeline, unit_runner
@@ -398,14 +413,15 @@ def _sgbm_in_process(clip, kept_out: Path, frames: int, reps: int) -> dict:
         return time.process_time() - t0
 
     shard()
-    triples = [(shard(), _hand_loop(clip, kept_out, frames), _hand_loop(clip, kept_out, frames, same_columns=True))
-               for _ in range(reps)]
+    runs = [(shard(), _hand_loop(clip, kept_out, frames), _hand_loop(clip, kept_out, frames, same_columns=True),
+             _hand_loop(clip, kept_out, frames, same_columns=True, own_window=True)) for _ in range(reps)]
     return {
         "pairs": reps,
-        "engine_ms_per_frame": round(1000.0 * float(np.median([e for e, _, _ in triples])) / frames, 1),
-        "engine_over_loop": round(float(np.median([e / h for e, h, _ in triples])), 3),
-        "engine_over_loop_same_columns": round(float(np.median([e / p for e, _, p in triples])), 3),
-        "ratios": [round(e / h, 3) for e, h, _ in triples],
+        "engine_ms_per_frame": round(1000.0 * float(np.median([r[0] for r in runs])) / frames, 1),
+        "engine_over_loop": round(float(np.median([r[0] / r[1] for r in runs])), 3),
+        "engine_over_loop_same_columns": round(float(np.median([r[0] / r[2] for r in runs])), 3),
+        "engine_over_loop_own_window": round(float(np.median([r[0] / r[3] for r in runs])), 3),
+        "ratios": [round(r[0] / r[1], 3) for r in runs],
     }
 
 
@@ -491,6 +507,9 @@ def _without_startup(h: dict) -> str:
         text += (f"; {h['ratio_worker_shard_same_columns']:.2f}x without start-up against the loop labelling the "
                  f"same columns (its matcher inputs padded as the engine pads them: "
                  f"{h['hand_loop_same_columns_ms_per_frame']:.0f} ms per frame)")
+    if "ratio_worker_shard_own_window" in h:
+        text += (f"; **{h['ratio_worker_shard_own_window']:.2f}x** against the loop labelling the same columns and "
+                 f"finding its own search windows ({h['hand_loop_own_window_ms_per_frame']:.0f} ms per frame)")
     return text
 
 
@@ -548,9 +567,11 @@ def cpu_markdown(cpu: dict) -> str:
     if "in_process" in h:
         ip = h["in_process"]
         lines.append(
-            f"| the same shard and the loop in one process, in turn (median of {ip['pairs']} triples) | "
+            f"| the same shard and the loops in one process, in turn (median of {ip['pairs']} rounds) | "
             f"{ip['engine_over_loop']:.2f}x the loop; {ip['engine_over_loop_same_columns']:.2f}x the loop labelling "
-            f"the same columns |")
+            f"the same columns"
+            + (f"; **{ip['engine_over_loop_own_window']:.2f}x** the loop labelling the same columns and finding its "
+               f"own search windows" if "engine_over_loop_own_window" in ip else "") + " |")
     m = cpu.get("sgbm_with_mono_vs_hand_loop")
     if m is not None:
         lines.append(
@@ -593,16 +614,18 @@ def _cpu_section(clip, work: Path, args) -> dict:
         sg = _cpu_per_frame(clip, work, args.frames, args.short, args.reps, "sgbm", mono=mono)
         # Engine run and hand loop in turn, ``--reps`` pairs: the machine's
         # speed drifts, so the ratio is taken pair by pair (median).
-        pairs, worker_pairs, padded_pairs = [], [], []
+        pairs, worker_pairs, padded_pairs, own_pairs = [], [], [], []
         for _ in range(args.reps):
             run = _curate(clip, work / "sgbm-full", workers=1, shards=1, frames=args.frames, mono=mono)
             hand = _hand_loop(clip, work / "sgbm-full", args.frames)
             hand_padded = _hand_loop(clip, work / "sgbm-full", args.frames, same_columns=True)
+            hand_own = _hand_loop(clip, work / "sgbm-full", args.frames, same_columns=True, own_window=True)
             pairs.append((run["cpu_s"], hand))
             # The worker's own CPU for the shard: start-up excluded within the pair itself.
             shard_cpu = json.loads((work / "sgbm-full" / "shard-000000.stats.json").read_text())["cpu_s"]
             worker_pairs.append((shard_cpu, hand))
             padded_pairs.append((shard_cpu, hand_padded))
+            own_pairs.append((shard_cpu, hand_own))
         engine_s = float(np.median([e for e, _ in pairs]))
         hand_s = float(np.median([h for _, h in pairs]))
         kept = ds.dataset(sorted(str(p) for p in (work / "sgbm-full").glob("shard-*.frames.parquet")),
@@ -622,6 +645,10 @@ def _cpu_section(clip, work: Path, args) -> dict:
             "hand_loop_ms_per_frame": round(1000.0 * hand_s / max(kept, 1), 1),
             "hand_loop_same_columns_ms_per_frame": round(
                 1000.0 * float(np.median([h for _, h in padded_pairs])) / max(kept, 1), 1),
+            # The loop finding its own search windows (the engine's sparse-match estimate), same columns.
+            "ratio_worker_shard_own_window": round(float(np.median([e / h for e, h in own_pairs])), 3),
+            "hand_loop_own_window_ms_per_frame": round(
+                1000.0 * float(np.median([h for _, h in own_pairs])) / max(kept, 1), 1),
         }
         if not mono:
             # Where the engine's CPU goes beyond the loop's work (decode, the
