@@ -54,9 +54,9 @@ monocular maps through ``files:``, heuristic sky) and reports
   For the default run also: where its CPU goes beyond the loop's work
   (``engine_beyond_loop_ms_per_frame``: one serial shard split by stage, the
   loop's work being decode, SGBM's two matcher passes and encoding), and
-  ``in_process``, the engine's shard (serially, one thread) and both loops
-  in turn in this process, ``--reps`` triples, each ratio taken within its
-  triple: the reading the machine's drift moves least.
+  ``in_process``, the engine's shard (serially, one thread) and the three
+  loops in turn in this process, ``--reps`` rounds, each ratio taken within
+  its round: the reading the machine's drift moves least.
 
 Usage: python benchmarks/bench_curate.py [--frames 48] [--short 16] [--out DIR] [--reps 3]
 """
@@ -519,8 +519,9 @@ def cpu_markdown(cpu: dict) -> str:
     c, h = cpu["cpu"], cpu["sgbm_vs_hand_loop"]
     st = c["stages_in_process"]["ms_per_frame"]
     order = ("decode", "prepare", "rect_check", "sky", "normals", "masks", "encode", "write", "other")
-    names = {"prepare": "gates + search range", "rect_check": "rectification check", "normals": "normals (mono fit + local planes)",
-             "masks": "masks + keep decision", "other": "the rest (finish_frame, queues)"}
+    names = {"prepare": "gates + search range", "rect_check": "rectification check",
+             "normals": "normals (mono fit + local planes)", "masks": "masks + keep decision",
+             "other": "the rest (finish_frame, queues)"}
     if "rect_check" not in st:  # a JSON from before the check was split out of prepare
         names["prepare"] = "gates + rectification check"
     lines = [
