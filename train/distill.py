@@ -790,6 +790,14 @@ def _train(cfg: DistillConfig, env: DistEnv, device: torch.device, on_progress) 
     if env.is_main:
         _save_atomic(_unwrap(module).student, student_dir, None)
         logger.close()
+    if env.distributed:
+        # The ranks leave together, and the last collective is one with no
+        # Python-owned tensors: gloo's worker threads release a finished
+        # work's tensors just after the caller's wait returns, and one that
+        # does so while the interpreter finalizes aborts the process
+        # ("terminate called without an active exception", exit -6; seen in
+        # 3 of 60 two-rank runs without this, 1 of 100 with it).
+        dist.barrier()
     del batches  # stops the loader's workers
     return {"run": str(run), "step": cfg.steps, "checkpoint": str(last_ckpt) if last_ckpt else None,
             "student": str(student_dir), "metrics": last}
