@@ -796,7 +796,7 @@ def _train(cfg: DistillConfig, env: DistEnv, device: torch.device, on_progress) 
         # work's tensors just after the caller's wait returns, and one that
         # does so while the interpreter finalizes aborts the process
         # ("terminate called without an active exception", exit -6; seen in
-        # 3 of 60 two-rank runs without this, 1 of 100 with it).
+        # 3 of 60 two-rank runs without this, 1 of 200 with it).
         dist.barrier()
     del batches  # stops the loader's workers
     return {"run": str(run), "step": cfg.steps, "checkpoint": str(last_ckpt) if last_ckpt else None,
