@@ -7,14 +7,17 @@ Curates a generated 540×960 side-by-side clip twice with ``sde curate``
 back and re-encodes each map two ways, in turn on the same arrays:
 
 - ``engine``: :func:`stereo_data_engine.writer.encode_png` (Up filter,
-  ISA-L deflate level 1), what the engine writes;
-- ``opencv``: ``cv2.imencode`` with the settings the engine used before
+  libdeflate level 1), what the engine writes;
+- ``opencv``: ``cv2.imencode`` with the settings the engine used first
   (zlib level 1, run-length strategy, Sub filter for 16-bit and None for
-  8-bit maps; libpng and the zlib that OpenCV's wheel bundles).
+  8-bit maps; libpng and the zlib that OpenCV's wheel bundles);
+- ``isal`` (only where python-isal is installed; it is no dependency any
+  more): the engine's filtered rows deflated by ISA-L at level 1, what the
+  engine wrote until its bytes were found to vary (see ``writer.py``).
 
 For each teacher and member: the median milliseconds per encode (one
-thread), the bytes, and the engine/opencv ratios; ``per_frame`` sums a
-sample's maps. ``views_png`` does the same for ``--image-format png``'s
+thread), the bytes, and the engine/opencv and engine/isal ratios;
+``per_frame`` sums a sample's maps. ``views_png`` does the same for ``--image-format png``'s
 left view (the stored JPEG's pixels as a natural-looking RGB image; opencv:
 ``cv2.imencode`` at level 3 with libpng's adaptive filters, as before).
 Every engine PNG is decoded again and compared with its array (exact). Usage: python benchmarks/bench_png.py [--frames 12] [--reps 7]
@@ -38,7 +41,12 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from stereo_data_engine.synthetic import write_demo_clip  # noqa: E402
-from stereo_data_engine.writer import encode_png  # noqa: E402
+from stereo_data_engine.writer import encode_png, png_filtered_rows, png_from_parts  # noqa: E402
+
+try:
+    from isal import isal_zlib
+except ImportError:  # the comparison with the previous deflate is optional
+    isal_zlib = None
 
 # The engine's settings before its own writer (kept here as the reference).
 _OPENCV_PARAMS = {
@@ -59,6 +67,14 @@ def _opencv_png(array: np.ndarray) -> bytes:
     ok, buf = cv2.imencode(".png", array, _OPENCV_PARAMS[array.dtype.itemsize])
     assert ok
     return buf.tobytes()
+
+
+def _isal_png(array: np.ndarray) -> bytes:
+    ihdr, rows = png_filtered_rows(array)
+    return png_from_parts(ihdr, isal_zlib.compress(rows, 1))
+
+
+ENCODERS = {"engine": encode_png, "opencv": _opencv_png, **({"isal": _isal_png} if isal_zlib else {})}
 
 
 def _curated_maps(clip, out: Path, teacher: str, frames: int) -> list[dict[str, np.ndarray]]:
@@ -89,33 +105,43 @@ def _median_ms(fn, array: np.ndarray) -> float:
 def measure(samples: list[dict[str, np.ndarray]], reps: int, members=MAPS) -> dict:
     """Per member: median ms of each encoder (alternating, ``reps`` rounds over
     every sample) and the mean bytes."""
-    times = {m: {"engine": [], "opencv": []} for m in members}
-    sizes = {m: {"engine": [], "opencv": []} for m in members}
+    times = {m: {e: [] for e in ENCODERS} for m in members}
+    sizes = {m: {e: [] for e in ENCODERS} for m in members}
     for s in samples:
         for m in members:
-            new = encode_png(s[m])
-            back = cv2.imdecode(np.frombuffer(new, np.uint8), cv2.IMREAD_UNCHANGED)
-            back = back[..., ::-1] if back.ndim == 3 else back  # OpenCV reads colour as BGR
-            assert back.dtype == s[m].dtype and np.array_equal(back, s[m]), m
-            sizes[m]["engine"].append(len(new))
-            sizes[m]["opencv"].append(len(_opencv_png(s[m])))
+            for name, encode in ENCODERS.items():
+                data = encode(s[m])
+                back = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+                back = back[..., ::-1] if back.ndim == 3 else back  # OpenCV reads colour as BGR
+                assert back.dtype == s[m].dtype and np.array_equal(back, s[m]), (name, m)
+                sizes[m][name].append(len(data))
     for _ in range(reps):
         for s in samples:
             for m in members:
-                times[m]["engine"].append(_median_ms(encode_png, s[m]))
-                times[m]["opencv"].append(_median_ms(_opencv_png, s[m]))
+                for name, encode in ENCODERS.items():
+                    times[m][name].append(_median_ms(encode, s[m]))
     out = {}
     for m in members:
-        e_ms, o_ms = float(np.median(times[m]["engine"])), float(np.median(times[m]["opencv"]))
-        e_b, o_b = float(np.mean(sizes[m]["engine"])), float(np.mean(sizes[m]["opencv"]))
-        out[m] = {"engine_ms": round(e_ms, 3), "opencv_ms": round(o_ms, 3), "ratio_ms": round(e_ms / o_ms, 3),
-                  "engine_kB": round(e_b / 1000, 1), "opencv_kB": round(o_b / 1000, 1), "ratio_bytes": round(e_b / o_b, 3)}
+        ms = {e: float(np.median(times[m][e])) for e in ENCODERS}
+        kb = {e: float(np.mean(sizes[m][e])) / 1000 for e in ENCODERS}
+        out[m] = {**{f"{e}_ms": round(v, 3) for e, v in ms.items()}, **{f"{e}_kB": round(v, 1) for e, v in kb.items()}}
+        out[m].update(_ratios(ms, kb))
     if members != MAPS:
         return out
-    total = {k: sum(out[m][k] for m in MAPS) for k in ("engine_ms", "opencv_ms", "engine_kB", "opencv_kB")}
-    out["per_frame"] = {**{k: round(v, 2) for k, v in total.items()},
-                        "ratio_ms": round(total["engine_ms"] / total["opencv_ms"], 3),
-                        "ratio_bytes": round(total["engine_kB"] / total["opencv_kB"], 3)}
+    ms = {e: sum(out[m][f"{e}_ms"] for m in MAPS) for e in ENCODERS}
+    kb = {e: sum(out[m][f"{e}_kB"] for m in MAPS) for e in ENCODERS}
+    out["per_frame"] = {**{f"{e}_ms": round(v, 2) for e, v in ms.items()},
+                        **{f"{e}_kB": round(v, 1) for e, v in kb.items()}, **_ratios(ms, kb)}
+    return out
+
+
+def _ratios(ms: dict[str, float], kb: dict[str, float]) -> dict[str, float]:
+    """engine / each other encoder, in time and in bytes."""
+    out = {}
+    for e in ENCODERS:
+        if e != "engine":
+            out[f"ratio_ms_vs_{e}"] = round(ms["engine"] / ms[e], 3)
+            out[f"ratio_bytes_vs_{e}"] = round(kb["engine"] / kb[e], 3)
     return out
 
 

@@ -32,7 +32,7 @@ import cv2
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
-from isal import isal_zlib
+import deflate
 
 import schemas
 
@@ -108,18 +108,18 @@ def encode_image(image_rgb: np.ndarray, fmt: str, jpeg_quality: int = 95) -> byt
 # OpenCV's wheel bundles cost 6-15 ms for one 540x960 disp.png, more than
 # the JPEGs, the masks and the stage's bookkeeping together, and ~45 ms
 # for a view with --image-format png. A PNG is three chunks; the deflate is
-# ISA-L's (python-isal) at level 1, 5-10x faster than zlib's. One fixed
-# filter per kind, chosen on measurements (benchmarks/bench_png.py):
+# libdeflate's (the `deflate` package) at level 1. One fixed filter per
+# kind, chosen on measurements (benchmarks/bench_png.py):
 # - maps (disp.png, mask.png, the plane maps): Up. The row above predicts a
 #   disparity, a flag or a cell code about as well as the left neighbour
-#   on smooth labels and better on SGBM's noisy ones: SGBM's disp.png
-#   12.5 -> 2.6 ms at +3 % bytes, a smooth label's 6.7 -> 0.8 ms at -34 %.
-# - RGB views: Sub (the left neighbour; 2.4x faster to deflate than Up on
-#   natural images): ~11 % more bytes than libpng's adaptive filters at
-#   level 3, for 1/9 of the CPU (44 -> 4.8 ms per 540x960 view).
-# The bytes are a pure function of the pixels for one ISA-L build and CPU
-# kind; ISA-L picks its code path by CPU features, so another CPU kind may
-# compress differently (the pixels read back are the same everywhere).
+#   on smooth labels and better on SGBM's noisy ones.
+# - RGB views: Sub (the left neighbour; faster to deflate than Up on
+#   natural images), for more bytes than libpng's adaptive filters.
+# Why libdeflate and not ISA-L, 2-3x faster: libdeflate's output is a pure
+# function of its input, level and version, on every CPU. ISA-L picks its
+# code path by CPU features, and once wrote another (valid) stream for the
+# same rows in a two-worker run on one machine, so shards of one run were
+# not byte-identical to another's (intel/isa-l#140 asks and is open).
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 _PNG_FILTER_SUB, _PNG_FILTER_UP = 1, 2
 _PNG_COLOUR_GREY, _PNG_COLOUR_RGB = 0, 2
@@ -129,7 +129,7 @@ _PNG_DEFLATE_LEVEL = 1
 def _png_chunk(tag: bytes, data: bytes) -> bytes:
     """One PNG chunk: length, tag, data, CRC-32 of tag and data."""
     return b"".join((struct.pack(">I", len(data)), tag, data,
-                     struct.pack(">I", isal_zlib.crc32(data, isal_zlib.crc32(tag)))))
+                     struct.pack(">I", deflate.crc32(data, deflate.crc32(tag)))))
 
 
 def encode_png(array: np.ndarray) -> bytes:
@@ -138,6 +138,13 @@ def encode_png(array: np.ndarray) -> bytes:
     Any PNG reader decodes them (``cv2.imread(..., IMREAD_UNCHANGED)``, which
     returns colour as BGR, Pillow, libpng); 16 bits are stored big-endian, as
     PNG requires."""
+    ihdr, rows = png_filtered_rows(array)
+    return png_from_parts(ihdr, deflate.zlib_compress(rows, _PNG_DEFLATE_LEVEL))
+
+
+def png_filtered_rows(array: np.ndarray) -> tuple[bytes, np.ndarray]:
+    """The two inputs of a PNG: its IHDR payload and the filtered rows
+    (H, 1 + W·C·B) uint8 that the IDAT chunk deflates (zlib-wrapped)."""
     colour = array.ndim == 3 and array.shape[2] == 3
     if not (array.ndim == 2 or colour) or array.dtype.kind != "u" or array.dtype.itemsize not in (1, 2):
         raise ValueError(f"expected uint8/uint16 (H, W) or (H, W, 3), got {array.dtype} {array.shape}")
@@ -159,8 +166,13 @@ def encode_png(array: np.ndarray) -> bytes:
         np.subtract(raw[1:], raw[:-1], out=out[1:])
     ihdr = struct.pack(">IIBBBBB", w, h, depth, _PNG_COLOUR_RGB if colour else _PNG_COLOUR_GREY,
                        0, 0, 0)  # deflate, filter method 0, no interlace
-    return b"".join((_PNG_SIGNATURE, _png_chunk(b"IHDR", ihdr),
-                     _png_chunk(b"IDAT", isal_zlib.compress(rows, _PNG_DEFLATE_LEVEL)), _png_chunk(b"IEND", b"")))
+    return ihdr, rows
+
+
+def png_from_parts(ihdr: bytes, zlib_stream: bytes) -> bytes:
+    """The PNG file: signature, IHDR, one IDAT holding ``zlib_stream``, IEND."""
+    return b"".join((_PNG_SIGNATURE, _png_chunk(b"IHDR", ihdr), _png_chunk(b"IDAT", zlib_stream),
+                     _png_chunk(b"IEND", b"")))
 
 
 @dataclass

@@ -128,8 +128,8 @@ def test_local_workers_start_with_the_allocator_settings_and_the_users_values_wi
 @pytest.mark.parametrize("dtype", [np.uint8, np.uint16, np.dtype(">u2")])
 @pytest.mark.parametrize("shape", [(54, 96), (1, 1), (1, 37), (29, 1), (540, 960), (54, 96, 3), (1, 1, 3), (7, 1, 3)])
 def test_png_round_trips_exactly_in_opencv_and_pillow(dtype, shape):
-    """Our PNG writer (grey maps Up-filtered, RGB views Sub-filtered, ISA-L
-    deflate) against two independent decoders: libpng through OpenCV and
+    """Our PNG writer (grey maps Up-filtered, RGB views Sub-filtered,
+    libdeflate) against two independent decoders: libpng through OpenCV and
     Pillow's own (which also checks every chunk's CRC in ``verify``).
     Full-range values, runs, and strided input (a column slice)."""
     import io
