@@ -22,7 +22,6 @@ import signal
 import socket
 import subprocess
 import sys
-import tempfile
 import threading
 import time
 import traceback
@@ -34,7 +33,7 @@ from .config import CurateConfig
 from .frame_events import FrameEvent
 from .plan import WorkPlan
 from .run_state import CurationError, ShardBook, all_shard_names
-from .storage import OutputStore
+from .storage import OutputStore, StagingRoot
 from .unit_runner import PROJECT_ROOT, ShardOptions, UnitRunner, gpu_count, worker_malloc_env
 
 _SHUTDOWN_GRACE_S = 5.0
@@ -345,11 +344,11 @@ def run_local(book: ShardBook, threads: int, pin: bool = True) -> None:
     """Run ``book``'s pending shards on ``--workers`` local processes of
     ``threads`` threads each, each on its own ``threads`` CPUs where they
     fit and ``pin`` (:func:`worker_cpu_sets`)."""
-    staging_root = tempfile.mkdtemp(prefix="sde-staging-")
+    staging = StagingRoot()  # also removes what killed runs left in the temporary directory
     cpu_sets = worker_cpu_sets(allowed_cpus(), book.cfg.workers, threads) if pin else None
-    pool = _LocalPool(book.cfg, book.plan, book.store, threads, gpu_count(book.cfg), staging_root, cpu_sets)
+    pool = _LocalPool(book.cfg, book.plan, book.store, threads, gpu_count(book.cfg), str(staging.path), cpu_sets)
     try:
         pool.run(book)
     finally:
         pool.shutdown()
-        shutil.rmtree(staging_root, ignore_errors=True)
+        staging.close()

@@ -34,6 +34,7 @@ once into the cache too (:func:`localize`).
 from __future__ import annotations
 
 import errno
+import fcntl
 import hashlib
 import io
 import logging
@@ -258,6 +259,60 @@ class OutputStore:
         """Upload staged files in the given order (the done marker last)."""
         for name in names:
             self.upload(staging / name, name)
+
+
+STAGING_PREFIX = "sde-staging-"
+_STAGING_LOCK = ".lock"
+
+
+class StagingRoot:
+    """A local folder (in the temporary directory) where shards bound for a
+    remote output are written whole before their upload, held under an
+    exclusive ``flock`` on its ``.lock`` file while the process that made it
+    lives. The kernel drops the lock when that process dies however it dies,
+    so a folder whose lock is free is a dead run's leftover: creating a new
+    root first removes those (a run killed with SIGKILL, by the OOM killer or
+    with its machine leaves its staged shards behind, hundreds of MB each).
+    :meth:`close` removes the folder; its lock file descriptor is not
+    inherited by subprocesses (``O_CLOEXEC``)."""
+
+    def __init__(self) -> None:
+        remove_dead_staging()
+        self.path = Path(tempfile.mkdtemp(prefix=STAGING_PREFIX))
+        # Locked under a temporary name and renamed: a concurrent clean-up
+        # never sees a .lock that is not held yet.
+        self._fd = os.open(self.path / ".lock.new", os.O_CREAT | os.O_RDWR | os.O_CLOEXEC, 0o600)
+        fcntl.flock(self._fd, fcntl.LOCK_EX)
+        os.rename(self.path / ".lock.new", self.path / _STAGING_LOCK)
+
+    def close(self) -> None:
+        if self._fd is None:
+            return
+        shutil.rmtree(self.path, ignore_errors=True)
+        os.close(self._fd)
+        self._fd = None
+
+
+def remove_dead_staging(tmp: Path | None = None) -> list[Path]:
+    """Remove the staging folders in ``tmp`` (default: the temporary
+    directory) whose lock no process holds; returns those removed. A folder
+    without a lock file (one being created, or another tool's) is left."""
+    removed = []
+    for folder in sorted(Path(tmp or tempfile.gettempdir()).glob(STAGING_PREFIX + "*")):
+        try:
+            fd = os.open(folder / _STAGING_LOCK, os.O_RDWR | os.O_CLOEXEC)
+        except OSError:
+            continue
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:  # held: its run is alive
+            continue
+        finally:
+            os.close(fd)  # closing drops the lock taken just now
+        shutil.rmtree(folder, ignore_errors=True)
+        removed.append(folder)
+        log.info("removed %s, left by a run that died", folder)
+    return removed
 
 
 @contextmanager

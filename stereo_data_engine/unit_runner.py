@@ -9,10 +9,10 @@ checkout from :data:`PROJECT_ROOT` when run on this machine.
 
 from __future__ import annotations
 
+import atexit
 import os
 import shutil
 import sys
-import tempfile
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Callable
@@ -23,7 +23,7 @@ from .frame_events import FrameEvent
 from .pipeline import process_shard
 from .plan import WorkPlan
 from .run_state import shard_file_names
-from .storage import OutputStore, UploadError, is_output_full, is_url, localize
+from .storage import OutputStore, StagingRoot, UploadError, is_output_full, is_url, localize
 from .writer import shard_stem
 
 # The folder holding the stereo_data_engine package: put on the workers' PYTHONPATH.
@@ -181,7 +181,19 @@ class UnitRunner:
         self.store = OutputStore(out)
         self.device = worker_device(cfg.device, worker_index, gpus)
         self.backends = build_worker_backends(cfg, self.device)
-        self.staging_root = Path(staging_root or tempfile.gettempdir()) / f"sde-stage-{os.getpid()}"
+        # A pool's workers stage under their parent's locked root; a Ray actor
+        # makes its own on its first remote shard (StagingRoot).
+        self._staging_root = Path(staging_root) if staging_root else None
+        self._own_staging: StagingRoot | None = None
+
+    @property
+    def staging_root(self) -> Path:
+        """This process's staging folder (``sde-stage-PID``) under the staging root."""
+        if self._staging_root is None:
+            self._own_staging = StagingRoot()
+            atexit.register(self._own_staging.close)  # a killed actor's is removed by the next run
+            self._staging_root = self._own_staging.path
+        return self._staging_root / f"sde-stage-{os.getpid()}"
 
     def run(self, task: WorkPlan, shard: ShardOptions | None = None) -> dict:
         (unit,) = task.shards

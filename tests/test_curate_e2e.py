@@ -159,7 +159,10 @@ def test_killed_run_resumes_to_identical_output(curated, clip, tmp_path):
     cmd = [sys.executable, "-m", "cli.main", "curate", str(clip.video), "--out", str(out), "--stride", "1",
            "--fov-deg", str(clip.rig.fov_deg), "--mono", f"files:{clip.mono_dir}", "--mono-output", "inverse",
            "--samples-per-shard", "5"]
-    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    tmp = tmp_path / "tmp"  # the runs' temporary directory, where their staging folders go
+    tmp.mkdir()
+    env = {**os.environ, "TMPDIR": str(tmp)}
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
     deadline = time.time() + 120
     while time.time() < deadline and not list(out.glob("shard-000000.stats.json")):
         time.sleep(0.02)
@@ -167,10 +170,12 @@ def test_killed_run_resumes_to_identical_output(curated, clip, tmp_path):
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
     assert not (out / "index.json").exists()
-    result = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert list(tmp.glob("sde-staging-*"))  # the killed run could not clean up
+    result = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300, env=env)
     assert result.returncode == 0, result.stderr
     assert _digests(out) == _digests(out_ref)
     assert not list(out.glob("*.tmp"))
+    assert not list(tmp.glob("sde-staging-*"))  # the re-run removed the killed run's and its own
     assert validate_output(out)["ok"]
 
 

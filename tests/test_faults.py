@@ -585,3 +585,48 @@ def test_the_book_convicts_a_frame_only_on_a_repeated_death_with_it_alone_in_fli
     book.worker_died(0, "signal SIGKILL")  # a new frame, the third unexplained death: the shard fails whole
     assert book.failed == [0] and not book.pending
     assert book.results[0]["failed"] and book.results[0]["attempts"] == 5
+
+
+_HOLD_STAGING = """
+import sys, time
+from stereo_data_engine.storage import StagingRoot
+root = StagingRoot()
+(root.path / "sde-stage-1").mkdir()
+(root.path / "sde-stage-1" / "shard-000000.tar").write_bytes(b"x" * 4096)  # a staged shard
+print(root.path, flush=True)
+time.sleep(600)
+"""
+
+
+def test_staging_left_by_a_killed_run_is_removed_and_a_live_runs_is_kept(tmp_path):
+    """The folders that shards bound for a remote output are staged in: one
+    whose process was SIGKILLed is removed by the next run's, one whose
+    process lives is left whole, and so is a folder without a lock file."""
+    from stereo_data_engine.storage import STAGING_PREFIX, StagingRoot, remove_dead_staging
+
+    env = {**os.environ, "TMPDIR": str(tmp_path), "PYTHONPATH": str(ROOT)}
+    holders = [subprocess.Popen([sys.executable, "-c", _HOLD_STAGING], env=env, stdout=subprocess.PIPE, text=True)
+               for _ in range(2)]
+    dead, live = (Path(p.stdout.readline().strip()) for p in holders)
+    foreign = tmp_path / (STAGING_PREFIX + "not-ours")
+    foreign.mkdir()
+    try:
+        os.kill(holders[0].pid, signal.SIGKILL)
+        holders[0].wait()
+        assert (dead / "sde-stage-1" / "shard-000000.tar").exists()  # what the kill leaves
+        import tempfile
+        before, tempfile.tempdir = tempfile.tempdir, str(tmp_path)
+        try:
+            ours = StagingRoot()
+        finally:
+            tempfile.tempdir = before
+        assert not dead.exists()
+        assert (live / "sde-stage-1" / "shard-000000.tar").read_bytes() == b"x" * 4096
+        assert foreign.is_dir() and ours.path.parent == tmp_path and ours.path.is_dir()
+        assert remove_dead_staging(tmp_path) == []  # ours and the live one are held
+        ours.close()
+        assert not ours.path.exists()
+    finally:
+        holders[1].kill()
+        holders[1].wait()
+    assert remove_dead_staging(tmp_path) == [live] and foreign.is_dir()
