@@ -7,13 +7,16 @@ Curates a generated 540×960 side-by-side clip twice with ``sde curate``
 back and re-encodes each map two ways, in turn on the same arrays:
 
 - ``engine``: :func:`stereo_data_engine.writer.encode_png` (Up filter,
-  libdeflate level 1), what the engine writes;
+  libdeflate at level 2 for maps and 1 for views), what the engine writes;
 - ``opencv``: ``cv2.imencode`` with the settings the engine used first
   (zlib level 1, run-length strategy, Sub filter for 16-bit and None for
   8-bit maps; libpng and the zlib that OpenCV's wheel bundles);
+- ``other_level``: the same rows deflated by libdeflate at the level the
+  engine did not choose for that kind (1 for maps, 2 for views);
 - ``isal`` (only where python-isal is installed; it is no dependency any
   more): the engine's filtered rows deflated by ISA-L at level 1, what the
-  engine wrote until its bytes were found to vary (see ``writer.py``).
+  engine wrote until its bytes were found to vary (see ``writer.py``), at
+  level 1.
 
 For each teacher and member: the median milliseconds per encode (one
 thread), the bytes, and the engine/opencv and engine/isal ratios;
@@ -35,6 +38,7 @@ import time
 from pathlib import Path
 
 import cv2
+import deflate
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -74,7 +78,13 @@ def _isal_png(array: np.ndarray) -> bytes:
     return png_from_parts(ihdr, isal_zlib.compress(rows, 1))
 
 
-ENCODERS = {"engine": encode_png, "opencv": _opencv_png, **({"isal": _isal_png} if isal_zlib else {})}
+def _other_level_png(array: np.ndarray) -> bytes:
+    ihdr, rows = png_filtered_rows(array)
+    return png_from_parts(ihdr, deflate.zlib_compress(rows, 2 if array.ndim == 3 else 1))
+
+
+ENCODERS = {"engine": encode_png, "opencv": _opencv_png, "other_level": _other_level_png,
+            **({"isal": _isal_png} if isal_zlib else {})}
 
 
 def _curated_maps(clip, out: Path, teacher: str, frames: int) -> list[dict[str, np.ndarray]]:

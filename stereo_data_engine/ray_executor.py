@@ -44,6 +44,7 @@ from .unit_runner import PROJECT_ROOT, ShardOptions, UnitRunner, uses_models, wo
 log = logging.getLogger(__name__)
 
 _EVENT_POLL_S = 0.5  # how often the driver collects per-frame events while shards run
+_CLOSE_TIMEOUT_S = 10.0  # how long the driver waits for idle actors to remove their staging folders
 # No square brackets: the CLI prints messages through rich, which reads them as markup.
 RAY_HINT = "--executor ray needs Ray, which is not installed: pip install 'ray>=2.9' (this project's ray extra)"
 
@@ -103,6 +104,11 @@ class ShardActor:
                 ray.get(ref)
 
         return self.runner.run_outcome(task, ShardOptions(skip, serial, send))
+
+    def close(self) -> None:
+        """Remove this actor's staging folder (before the driver kills it)."""
+        if self.init_error is None:
+            self.runner.close()
 
 
 def actor_resources(cfg, threads: int, cluster_gpus: float) -> dict:
@@ -250,6 +256,11 @@ def run_on_ray(book: ShardBook, threads_per_worker: int | None) -> None:
                         if book.pending:
                             start(slot)
     finally:
+        # Idle actors remove their staging folders first; ray.kill ends an
+        # actor outright, and what a killed one leaves the next run removes.
+        closing = [actors[s].close.remote() for s in list(actors) if s in idle]
+        if closing:
+            ray.wait(closing, num_returns=len(closing), timeout=_CLOSE_TIMEOUT_S)
         for s in list(actors):
             kill(s)
         ray.kill(collector, no_restart=True)

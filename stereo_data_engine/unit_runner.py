@@ -195,6 +195,12 @@ class UnitRunner:
             self._staging_root = self._own_staging.path
         return self._staging_root / f"sde-stage-{os.getpid()}"
 
+    def close(self) -> None:
+        """Remove the staging root this runner made itself (a Ray actor's)."""
+        if self._own_staging is not None:
+            self._own_staging.close()
+            self._own_staging = self._staging_root = None
+
     def run(self, task: WorkPlan, shard: ShardOptions | None = None) -> dict:
         (unit,) = task.shards
         shard = shard or ShardOptions()

@@ -108,14 +108,16 @@ def encode_image(image_rgb: np.ndarray, fmt: str, jpeg_quality: int = 95) -> byt
 # OpenCV's wheel bundles cost 6-15 ms for one 540x960 disp.png, more than
 # the JPEGs, the masks and the stage's bookkeeping together, and ~45 ms
 # for a view with --image-format png. A PNG is three chunks; the deflate is
-# libdeflate's (the `deflate` package) at level 1. One fixed filter per
+# libdeflate's (the `deflate` package). One fixed row filter and level per
 # kind, chosen on measurements (benchmarks/bench_png.py):
-# - maps (disp.png, mask.png, the plane maps): Up. The row above predicts a
-#   disparity, a flag or a cell code about as well as the left neighbour
-#   on smooth labels and better on SGBM's noisy ones.
+# - maps (disp.png, mask.png, the plane maps): Up, level 2. The row above
+#   predicts a disparity, a flag or a cell code about as well as the left
+#   neighbour on smooth labels and better on SGBM's noisy ones. Level 2
+#   against 1: 0.7x the CPU and 0.7x the bytes on smooth labels (a model
+#   teacher's), 1.25x the CPU on SGBM's (2 ms of a 200 ms frame).
 # - RGB views: Sub (the left neighbour; faster to deflate than Up on
-#   natural images), for more bytes than libpng's adaptive filters.
-# Why libdeflate and not ISA-L, 2-3x faster: libdeflate's output is a pure
+#   natural images), level 1 (level 2: 1.5x the CPU for 4 % fewer bytes).
+# Why libdeflate and not ISA-L, 2-4x faster: libdeflate's output is a pure
 # function of its input, level and version, on every CPU. ISA-L picks its
 # code path by CPU features, and once wrote another (valid) stream for the
 # same rows in a two-worker run on one machine, so shards of one run were
@@ -123,7 +125,7 @@ def encode_image(image_rgb: np.ndarray, fmt: str, jpeg_quality: int = 95) -> byt
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 _PNG_FILTER_SUB, _PNG_FILTER_UP = 1, 2
 _PNG_COLOUR_GREY, _PNG_COLOUR_RGB = 0, 2
-_PNG_DEFLATE_LEVEL = 1
+_PNG_LEVEL_MAP, _PNG_LEVEL_VIEW = 2, 1
 
 
 def _png_chunk(tag: bytes, data: bytes) -> bytes:
@@ -139,7 +141,8 @@ def encode_png(array: np.ndarray) -> bytes:
     returns colour as BGR, Pillow, libpng); 16 bits are stored big-endian, as
     PNG requires."""
     ihdr, rows = png_filtered_rows(array)
-    return png_from_parts(ihdr, deflate.zlib_compress(rows, _PNG_DEFLATE_LEVEL))
+    level = _PNG_LEVEL_VIEW if array.ndim == 3 else _PNG_LEVEL_MAP
+    return png_from_parts(ihdr, deflate.zlib_compress(rows, level))
 
 
 def png_filtered_rows(array: np.ndarray) -> tuple[bytes, np.ndarray]:
