@@ -73,7 +73,7 @@ def curate(
     max_retries: int = typer.Option(2, "--max-retries", help="Retries of a shard whose worker died or timed out, before its frames are recorded as errors."),
     unit_timeout: Optional[float] = typer.Option(None, "--unit-timeout", help="Seconds a shard may take before its worker is killed and the shard retried [default: no limit]."),
     threads_per_worker: Optional[int] = typer.Option(None, "--threads-per-worker", help="OpenCV/torch threads per worker (default: the CPUs this process may use / workers)."),
-    pin_workers: bool = typer.Option(True, "--pin-workers/--no-pin-workers", help="Run each local worker on its own --threads-per-worker CPUs where they fit (a frame's stages then share one core's caches: 11-14% less CPU per frame); --no-pin-workers leaves placement to the kernel (several runs sharing one machine)."),
+    pin_workers: bool = typer.Option(True, "--pin-workers/--no-pin-workers", help="Run each local worker on its own --threads-per-worker CPUs where they fit (a frame's stages then share one core's caches: 9-14% less CPU per frame); --no-pin-workers leaves placement to the kernel (several runs sharing one machine)."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Delete this tool's files in OUT and start afresh."),
     as_json: bool = typer.Option(False, "--json", help="Print the run summary as JSON on stdout."),
     progress_every: float = typer.Option(2.0, "--progress-every", help="Seconds between plain progress lines when stderr is not a terminal (a cluster job's log; raise it for quieter logs); a terminal gets a live bar."),

@@ -64,7 +64,7 @@ def worker_cpu_sets(cpus: list[int], workers: int, threads: int) -> list[tuple[i
     Why pin: a frame's three stages run in three threads; free, the kernel
     spreads them over the machine and every hand-off moves the frame's
     arrays to another core's cache. On one worker's own cores they stay in
-    that core's cache: 11-14 % less CPU per frame (benchmarks/bench_curate.py,
+    that core's cache: 9-14 % less CPU per frame (benchmarks/bench_curate.py,
     ``pinning``)."""
     if workers < 1 or threads < 1 or workers * threads > len(cpus) or (workers == 1 and threads >= len(cpus)):
         return None
