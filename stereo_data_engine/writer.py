@@ -113,10 +113,10 @@ def encode_image(image_rgb: np.ndarray, fmt: str, jpeg_quality: int = 95) -> byt
 # - maps (disp.png, mask.png, the plane maps): Up, level 2. The row above
 #   predicts a disparity, a flag or a cell code about as well as the left
 #   neighbour on smooth labels and better on SGBM's noisy ones. Level 2
-#   against 1: 0.7x the CPU and 0.7x the bytes on smooth labels (a model
-#   teacher's), 1.25x the CPU on SGBM's (2 ms of a 200 ms frame).
+#   against 1: 0.65x the CPU and 0.7x the bytes on smooth labels (a model
+#   teacher's), 1.2x the CPU on SGBM's (1.6 ms of a 200 ms frame).
 # - RGB views: Sub (the left neighbour; faster to deflate than Up on
-#   natural images), level 1 (level 2: 1.5x the CPU for 4 % fewer bytes).
+#   natural images), level 1 (level 2: 1.4x the CPU for 3.5 % fewer bytes).
 # Why libdeflate and not ISA-L, 2-4x faster: libdeflate's output is a pure
 # function of its input, level and version, on every CPU. ISA-L picks its
 # code path by CPU features, and once wrote another (valid) stream for the
