@@ -68,7 +68,6 @@ import json
 import os
 import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -77,6 +76,7 @@ import pyarrow.dataset as ds
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+from scratch import scratch_dir  # noqa: E402 - benchmarks/ is the script's folder
 
 from stereo_data_engine.synthetic import write_demo_clip  # noqa: E402
 
@@ -228,7 +228,7 @@ def _stage_cpu(clip, teacher: str, frames: int, mono: bool = True) -> dict:
                 setattr(mod, name, TimedWriter)
             else:
                 setattr(mod, name, timed(stage, saved[(mod, name)]))
-        out = Path(tempfile.mkdtemp(prefix="sde-bench-stages-"))
+        out = scratch_dir("sde-bench-stages-")
         t0 = time.thread_time()
         stats = pipeline.process_shard(plan.shards[0], plan, timed_backends, cfg, out, serial=True)
         total = time.thread_time() - t0
@@ -258,9 +258,10 @@ specs = list(resolve_sources([video], layout="sbs", right=None, swap_eyes=False,
 plan = make_plan(specs, cfg)
 backends = unit_runner.build_worker_backends(cfg, "cpu")
 def shard(serial):
-    t0 = time.process_time()
-    pipeline.process_shard(plan.shards[0], plan, backends, cfg, Path(tempfile.mkdtemp()), serial=serial)
-    return time.process_time() - t0
+    with tempfile.TemporaryDirectory(prefix="sde-bench-overlap-") as out:
+        t0 = time.process_time()
+        pipeline.process_shard(plan.shards[0], plan, backends, cfg, Path(out), serial=serial)
+        return time.process_time() - t0
 shard(False)  # the heap grows to its threaded size once, as in a worker's first shard
 print(json.dumps([(shard(False), shard(True)) for _ in range(int(reps))]))
 """
@@ -408,7 +409,7 @@ def _sgbm_in_process(clip, kept_out: Path, frames: int, reps: int) -> dict:
 
     def shard() -> float:
         t0 = time.process_time()
-        pipeline.process_shard(plan.shards[0], plan, backends, cfg, Path(tempfile.mkdtemp(prefix="sde-bench-ip-")),
+        pipeline.process_shard(plan.shards[0], plan, backends, cfg, scratch_dir("sde-bench-ip-"),
                                serial=True)
         return time.process_time() - t0
 
@@ -442,7 +443,7 @@ def main() -> None:
     if args.markdown is not None:
         print(cpu_markdown(json.loads(args.markdown.read_text())))
         return
-    work = args.out or Path(tempfile.mkdtemp(prefix="sde-bench-"))
+    work = args.out or scratch_dir("sde-bench-")
     work.mkdir(parents=True, exist_ok=True)
 
     no_gates = dict(duplicate_frames=(), blurred_frames=())  # every frame reaches the teacher

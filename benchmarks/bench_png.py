@@ -33,7 +33,6 @@ import json
 import subprocess
 import sys
 import tarfile
-import tempfile
 import time
 from pathlib import Path
 
@@ -43,6 +42,7 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+from scratch import scratch_dir  # noqa: E402 - benchmarks/ is the script's folder
 
 from stereo_data_engine.synthetic import write_demo_clip  # noqa: E402
 from stereo_data_engine.writer import encode_png, png_filtered_rows, png_from_parts  # noqa: E402
@@ -161,7 +161,7 @@ def main() -> None:
     ap.add_argument("--reps", type=int, default=7, help="rounds of alternating encodes over all samples")
     args = ap.parse_args()
     cv2.setNumThreads(1)
-    work = Path(tempfile.mkdtemp(prefix="sde-bench-png-"))
+    work = scratch_dir("sde-bench-png-")
     clip = write_demo_clip(work / "clip", width=960, height=540, num_frames=args.frames, seed=1,
                            duplicate_frames=(), blurred_frames=())
     result = {"frames": args.frames, "size": "540x960", "reps": args.reps}

@@ -22,12 +22,12 @@ import json
 import os
 import statistics
 import sys
-import tempfile
 import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+from scratch import scratch_dir  # noqa: E402 - benchmarks/ is the script's folder
 
 from stereo_data_engine.config import CurateConfig  # noqa: E402
 from stereo_data_engine.executor import run_curation  # noqa: E402
@@ -51,7 +51,7 @@ def main() -> None:
     args = ap.parse_args()
     import ray
 
-    work = Path(tempfile.mkdtemp(prefix="sde-bench-ray-"))
+    work = scratch_dir("sde-bench-ray-")
     clip = write_demo_clip(work / "clip", width=args.width, height=args.height, num_frames=args.frames, seed=1,
                            duplicate_frames=(), blurred_frames=())
     specs = list(resolve_sources([str(clip.video)]))

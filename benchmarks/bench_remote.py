@@ -30,12 +30,12 @@ import argparse
 import json
 import os
 import sys
-import tempfile
 from dataclasses import replace
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+from scratch import scratch_dir  # noqa: E402 - benchmarks/ is the script's folder
 sys.path.insert(0, str(ROOT / "tests"))
 
 from s3_server import BUCKET, loopback_s3  # noqa: E402
@@ -55,7 +55,7 @@ def main() -> None:
     ap.add_argument("--shards", type=int, default=4)
     ap.add_argument("--out", type=Path, default=None)
     args = ap.parse_args()
-    work = args.out or Path(tempfile.mkdtemp(prefix="sde-bench-remote-"))
+    work = args.out or scratch_dir("sde-bench-remote-")
     clip = write_demo_clip(work / "clip", width=960, height=540, num_frames=args.frames, seed=1,
                            duplicate_frames=(), blurred_frames=())
     size = Path(clip.video).stat().st_size

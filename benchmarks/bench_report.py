@@ -19,7 +19,6 @@ import os
 import shutil
 import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -29,6 +28,7 @@ import pyarrow.parquet as pq
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+from scratch import scratch_dir  # noqa: E402 - benchmarks/ is the script's folder
 
 from stereo_data_engine.writer import FRAMES_SCHEMA  # noqa: E402
 
@@ -104,7 +104,7 @@ def main() -> None:
     ap.add_argument("--reps", type=int, default=3)
     ap.add_argument("--work", type=Path, default=None, help="working folder, reused between runs (default: a temp folder)")
     args = ap.parse_args()
-    work = args.work or Path(tempfile.mkdtemp(prefix="sde-bench-report-"))
+    work = args.work or scratch_dir("sde-bench-report-")
     work.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     out = make_output(work, args.shards, args.rows)

@@ -19,7 +19,6 @@ import json
 import os
 import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -29,6 +28,7 @@ import pyarrow.parquet as pq
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+from scratch import scratch_dir  # noqa: E402 - benchmarks/ is the script's folder
 
 from stereo_data_engine.writer import FRAMES_SCHEMA  # noqa: E402
 
@@ -153,7 +153,7 @@ def main() -> None:
     ap.add_argument("--skip-plan", action="store_true")
     ap.add_argument("--skip-stats", action="store_true")
     args = ap.parse_args()
-    work = args.work or Path(tempfile.mkdtemp(prefix="sde-bench-scale-"))
+    work = args.work or scratch_dir("sde-bench-scale-")
     work.mkdir(parents=True, exist_ok=True)
     result = {"machine": {"cpus": os.cpu_count(), "note": "2 shared cores: other jobs run beside it"}}
     if not args.skip_plan:

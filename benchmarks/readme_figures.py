@@ -24,12 +24,12 @@ import os
 import re
 import subprocess
 import sys
-import tempfile
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 README = ROOT / "README.md"
 sys.path.insert(0, str(ROOT))
+from scratch import scratch_dir  # noqa: E402 - benchmarks/ is the script's folder
 
 LABEL_ROWS = (("all_teacher_valid", "all teacher-valid"), ("lr_consistent", "left-right consistent"),
               ("normal_consistent", "normal-consistent"))
@@ -124,7 +124,7 @@ def main() -> None:
     unknown = set(only) - {"demo", "summary", "report"}
     if unknown:
         raise SystemExit(f"--only: unknown block(s) {sorted(unknown)}")
-    work = args.work or Path(tempfile.mkdtemp(prefix="sde-readme-"))
+    work = args.work or scratch_dir("sde-readme-")
     text = README.read_text(encoding="utf-8")
     blocks = {}
     demo_out = None
