@@ -29,10 +29,10 @@ from pathlib import Path
 from typing import Any
 
 import cv2
+import deflate
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
-import deflate
 
 import schemas
 
