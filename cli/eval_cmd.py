@@ -60,6 +60,7 @@ def eval_cmd(
     max_disparity: Optional[float] = typer.Option(None, "--max-disparity", help="SGBM search range in px where the benchmark gives none (Middlebury's calib.txt ndisp is used when present) (default: 256)."),
     limit: Optional[int] = typer.Option(None, "--limit", help="Evaluate only the first N pairs (sorted by name)."),
     as_json: bool = typer.Option(False, "--json", help="Print the summary (all regions, both averagings, definitions) as JSON on stdout instead of the table."),
+    allow_seen: bool = typer.Option(False, "--allow-seen", help="Score a student checkpoint even on pairs its training_data.json says it was trained on (benchmark pairs imported into its training shards); refused otherwise. The summary's seen_in_training counts them."),
 ) -> None:
     """Zero-shot evaluation of one or several models on a stereo benchmark:
     EPE (px), BP-0.5/1/2/3/4 (%), D1 (%) on non-occluded and on all pixels,
@@ -82,7 +83,7 @@ def eval_cmd(
             result = evaluate(
                 models, dataset, resolution=resolution, device=device, iters=iters, amp=amp,
                 max_disparity=max_disparity, limit=limit, out_dir=out, worst=worst, rank_by=rank_by,
-                region=region, progress=on_image,
+                region=region, progress=on_image, allow_seen=allow_seen,
             )
     except _user_errors() as exc:
         fail(str(exc))

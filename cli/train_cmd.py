@@ -45,6 +45,7 @@ def distill(
     hidden_weight: float = typer.Option(0.1, "--hidden-weight", help="lambda of the hidden-state term, sum over iterations of squared channel norms (the method: 0.1)."),
     init_loss: bool = typer.Option(True, "--init-loss/--no-init-loss", help="Supervise the initial (soft-argmin) disparity; the method's pruning retrain leaves it out."),
     gamma: float = typer.Option(0.9, "--gamma", help="Iteration weight decay: iteration k of K weighs gamma^(K-k) (the method: 0.9)."),
+    mix: Optional[List[str]] = typer.Option(None, "--mix", help="Other shards mixed in, as SHARDS=WEIGHT (repeatable; e.g. an `sde import fsd` folder=0.3): each sample comes from that set with probability WEIGHT, from --shards with the rest (the weights, with --synthetic-weight, sum to < 1)."),
     synthetic: Optional[Path] = typer.Option(None, "--synthetic", help="Folder of ground-truth pairs (left/, right/, disparity/) mixed with the curated pseudo-labels."),
     synthetic_weight: float = typer.Option(0.5, "--synthetic-weight", help="Probability that a sample comes from --synthetic rather than the shards, in (0, 1)."),
     backbone_weights: Optional[Path] = typer.Option(None, "--backbone-weights", help="Local timm backbone weights (.safetensors or weights-only .pt/.pth)."),
@@ -74,6 +75,8 @@ def distill(
     keep_checkpoints: int = typer.Option(3, "--keep-checkpoints", help="Keep the newest N checkpoints."),
     log_every: int = typer.Option(50, "--log-every", help="Append averaged metrics to metrics.jsonl every N steps."),
     val_shards: Optional[str] = typer.Option(None, "--val-shards", help="Validation shards (same syntax as --shards), evaluated at full size."),
+    val_split: Optional[str] = typer.Option(None, "--val-split", help="Instead of --val-shards, hold out whole sources (source: videos, folders, imported scenes) or shots (shot) of --shards for validation; never trained on."),
+    val_fraction: float = typer.Option(0.1, "--val-fraction", help="Fraction of the sources (or shots) --val-split holds out, in (0, 1); at least one."),
     val_every: int = typer.Option(0, "--val-every", help="Validate every N steps (0 = never)."),
     val_samples: int = typer.Option(64, "--val-samples", help="At most this many validation samples per evaluation."),
     seed: int = typer.Option(0, "--seed", help="Seed of the initialisation, the data order and the augmentation."),
@@ -94,7 +97,7 @@ def distill(
             shards=shards, out=str(out), student=config, feature_teacher=feature_teacher, feature_weight=feature_weight,
             init=str(init) if init else None, train_only=tuple(train_only or ()),
             hidden_teacher=str(hidden_teacher) if hidden_teacher else None, hidden_weight=hidden_weight,
-            init_loss=init_loss, gamma=gamma, synthetic=str(synthetic) if synthetic else None,
+            init_loss=init_loss, gamma=gamma, mix=parse_mix(mix), synthetic=str(synthetic) if synthetic else None,
             synthetic_weight=synthetic_weight,
             backbone_weights=str(backbone_weights) if backbone_weights else None, steps=steps, batch_size=batch_size,
             crop=tuple(crop), train_iters=iters, max_disparity=max_disparity, lr=lr, weight_decay=weight_decay,
@@ -102,7 +105,8 @@ def distill(
             augment=augment, spatial=spatial, scale_log2=tuple(scale_log2), asymmetric_prob=asymmetric_prob, vflip_prob=vflip_prob,
             supervision=SupervisionConfig(use_consistency=consistency, use_lr=lr_check, supervise_sky=sky),
             shuffle_buffer=shuffle_buffer, num_workers=num_workers, ckpt_every=ckpt_every,
-            keep_checkpoints=keep_checkpoints, log_every=log_every, val_shards=val_shards, val_every=val_every,
+            keep_checkpoints=keep_checkpoints, log_every=log_every, val_shards=val_shards, val_split=val_split,
+            val_fraction=val_fraction, val_every=val_every,
             val_samples=val_samples, seed=seed, device=device, deterministic=deterministic, resume=resume,
         )
     except ValueError as exc:
@@ -130,13 +134,28 @@ def distill(
 
     try:
         with progress:
-            summary = train(cfg, on_progress=on_progress)
+            summary = train(cfg, on_progress=on_progress, log=lambda m: console.print(
+                m, highlight=False, markup=False, style="bold yellow"))
     except (ValueError, FileNotFoundError, FileExistsError, ImportError) as exc:
         fail(str(exc))
     if as_json:
         sys.stdout.write(json.dumps(summary, indent=1) + "\n")
     else:
         console.print(f"done: {summary['step']} steps; student → {summary['student']}", highlight=False)
+
+
+def parse_mix(values: Optional[List[str]]) -> tuple[tuple[str, float], ...]:
+    """``--mix SHARDS=WEIGHT`` values -> ``((shards, weight), ...)`` (the last ``=`` splits)."""
+    out = []
+    for value in values or ():
+        urls, sep, weight = value.rpartition("=")
+        try:
+            out.append((urls, float(weight)))
+        except ValueError:
+            sep = ""
+        if not sep or not urls:
+            raise ValueError(f"--mix {value!r}: expected SHARDS=WEIGHT, e.g. /data/fsd-shards=0.3")
+    return tuple(out)
 
 
 @train_app.command()

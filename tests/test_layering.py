@@ -73,7 +73,8 @@ LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
         "stereo_data_engine.inspect.refilter", "stereo_data_engine.inspect.frame_view", "stereo_data_engine.run.dedup",
     )),
     ("entry", ("stereo_data_engine.demo",)),
-    ("train-base", ("train", "train.loader", "train.augment", "train.datasets", "train.losses", "train.metrics")),
+    ("train-base", ("train", "train.loader", "train.augment", "train.datasets", "train.losses", "train.metrics",
+                    "train.shard_index", "train.holdout")),
     ("train", ("train.*",)),
     ("cli", ("cli", "cli.*")),
 )

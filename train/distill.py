@@ -111,13 +111,18 @@ from .loader import (
     MixedStream,
     Reader,
     StereoFolderDataset,
+    StereoStream,
     StreamState,
     SupervisionConfig,
+    expand_shards,
     logical_workers,
     make_loader,
 )
 from .distributed import DistEnv, gather_states, init_distributed
 from .feature_teacher import FeatureTeacher, load_feature_teacher
+from .holdout import VAL_SPLITS, Holdout, plan_holdout
+from .leakage import leakage_warnings, read_record, training_record, write_record
+from .shard_index import frames_of
 from .losses import (
     bad_pixel_rate,
     epe,
@@ -172,9 +177,14 @@ class DistillConfig:
     feature MSE, default :data:`FEATURE_WEIGHT`);
     ``hidden_teacher`` (the unpruned checkpoint of a pruned ``init``), ``hidden_weight``;
     ``init_loss`` (the smooth-L1 term on the initial disparity).
-    Mixing: ``synthetic`` (a folder of ground-truth pairs, see
+    Mixing: ``mix`` (other shard sets, e.g. ``sde import fsd`` output, each ``(SHARDS,
+    weight)``: a sample is drawn from a set with probability ``weight``, from ``shards``
+    with the rest) and ``synthetic`` (a folder of ground-truth pairs, see
     :class:`train.loader.StereoFolderDataset`) drawn with probability
-    ``synthetic_weight`` against the curated shards (:class:`train.loader.MixedStream`).
+    ``synthetic_weight``; both through :class:`train.loader.MixedStream`.
+    Validation: ``val_shards``, or ``val_split`` ``source``/``shot`` (hold out
+    ``val_fraction`` of ``shards``' sources or shots, never trained on:
+    :mod:`train.holdout`).
     Optimisation: see the module doc. ``grad_clip`` 0 disables clipping;
     ``amp`` applies on CUDA only (bf16 where supported, else fp16 + GradScaler).
     Bookkeeping: ``ckpt_every``, ``keep_checkpoints`` (older ones are deleted),
@@ -195,6 +205,7 @@ class DistillConfig:
     hidden_teacher: str | None = None
     hidden_weight: float = 0.1
     init_loss: bool = True
+    mix: tuple[tuple[str, float], ...] = ()
     synthetic: str | None = None
     synthetic_weight: float = 0.5
     steps: int = 100_000
@@ -225,6 +236,8 @@ class DistillConfig:
     keep_checkpoints: int = 3
     log_every: int = 50
     val_shards: str | None = None
+    val_split: str | None = None
+    val_fraction: float = 0.1
     val_every: int = 0
     val_samples: int = 64
     seed: int = 0
@@ -235,6 +248,7 @@ class DistillConfig:
         self.crop = tuple(int(c) for c in self.crop)
         self.scale_log2 = tuple(float(v) for v in self.scale_log2)
         self.train_only = tuple(self.train_only)
+        self.mix = tuple((str(urls), float(weight)) for urls, weight in self.mix)
         if isinstance(self.supervision, dict):
             self.supervision = SupervisionConfig(**self.supervision)
         problems = []
@@ -258,6 +272,16 @@ class DistillConfig:
             problems.append("hidden_weight must be >= 0")
         if not 0 < self.synthetic_weight < 1:
             problems.append(f"synthetic_weight must be in (0, 1), got {self.synthetic_weight}")
+        drawn = sum(w for _, w in self.mix) + (self.synthetic_weight if self.synthetic else 0.0)
+        if any(not 0 < w < 1 for _, w in self.mix) or drawn >= 1:
+            problems.append(f"mix weights must be in (0, 1) and leave the curated shards a share (with "
+                            f"synthetic_weight they sum to {drawn:g}, must be < 1)")
+        if self.val_split is not None and self.val_split not in VAL_SPLITS[1:]:
+            problems.append(f"val_split must be one of {VAL_SPLITS[1:]} or None, got {self.val_split!r}")
+        if self.val_split is not None and self.val_shards is not None:
+            problems.append("give val_shards or val_split, not both")
+        if not 0 < self.val_fraction < 1:
+            problems.append(f"val_fraction must be in (0, 1), got {self.val_fraction}")
         unknown = [p for p in self.train_only if p not in PARTS]
         if unknown:
             problems.append(f"train_only: unknown part(s) {unknown}; expected some of {sorted(PARTS)}")
@@ -402,16 +426,58 @@ class HiddenTeacher(nn.Module):
         return [h[:, self.kept] for h in hs.states]
 
 
-def training_stream(cfg: DistillConfig) -> tuple[CuratedShards | MixedStream, CuratedShards]:
-    """``(stream, curated)``: the curated shards, or with ``cfg.synthetic`` a
-    :class:`train.loader.MixedStream` drawing each sample from the synthetic set with
-    probability ``synthetic_weight`` (same augmentation, crop and seed)."""
-    curated = CuratedShards(cfg.shards, supervision=cfg.supervision, augment=cfg.augment_config(),
-                            shuffle_buffer=cfg.shuffle_buffer, seed=cfg.seed)
-    if not cfg.synthetic:
-        return curated, curated
-    synthetic = StereoFolderDataset(cfg.synthetic).stream(augment=cfg.augment_config(), seed=cfg.seed)
-    return MixedStream([curated, synthetic], [1 - cfg.synthetic_weight, cfg.synthetic_weight], seed=cfg.seed), curated
+def training_stream(cfg: DistillConfig, holdout: Holdout | None = None
+                    ) -> tuple[CuratedShards | MixedStream, list[CuratedShards]]:
+    """``(stream, shard_streams)``: the curated shards (without the ``holdout``'s
+    held-out samples), or with ``cfg.mix`` / ``cfg.synthetic`` a
+    :class:`train.loader.MixedStream` drawing each sample from a mixed-in set with its
+    weight and from the curated shards with the rest (same augmentation, crop and seed).
+    ``shard_streams``: every shard-backed component, ``cfg.shards``' first."""
+    def shards(urls: str, split: Holdout | None = None) -> CuratedShards:
+        return CuratedShards(urls, supervision=cfg.supervision, augment=cfg.augment_config(),
+                             shuffle_buffer=cfg.shuffle_buffer, seed=cfg.seed, holdout=split)
+
+    curated = shards(cfg.shards, holdout)
+    parts: list[StereoStream] = [curated] + [shards(urls) for urls, _ in cfg.mix]
+    weights = [w for _, w in cfg.mix]
+    if cfg.synthetic:
+        parts.append(StereoFolderDataset(cfg.synthetic).stream(augment=cfg.augment_config(), seed=cfg.seed))
+        weights.append(cfg.synthetic_weight)
+    shard_streams = [p for p in parts if isinstance(p, CuratedShards)]
+    if len(parts) == 1:
+        return curated, shard_streams
+    return MixedStream(parts, [1 - sum(weights), *weights], seed=cfg.seed), shard_streams
+
+
+def data_record(cfg: DistillConfig, shard_streams: list[CuratedShards], val: CuratedShards | None,
+                holdout: Holdout | None) -> dict:
+    """What this run trains on (:func:`train.leakage.training_record`): every shard-backed
+    component's samples (less the held-out ones), the validation's sources, and the
+    record of ``init``'s checkpoint (a fine-tune inherits what its start was trained on)."""
+    train_frames: dict = {}
+    for part in shard_streams:
+        for url, refs in frames_of(part.urls).items():
+            keep = [r for r in refs if part.holdout is None or part.holdout.keep(r.key, part.held_out)]
+            train_frames.setdefault(url, []).extend(keep)
+    val_frames = None
+    if val is not None:
+        val_frames = {url: [r for r in refs if val.holdout is None or val.holdout.keep(r.key, True)]
+                      for url, refs in frames_of(val.urls).items()}
+    record = training_record(train_frames, val_frames, read_record(cfg.init) if cfg.init else None)
+    if holdout is not None:
+        record["holdout"] = holdout.describe()
+    return record
+
+
+def validation_stream(cfg: DistillConfig, holdout: Holdout | None) -> CuratedShards | None:
+    """The held-out samples (``val_shards``, or the ``holdout``'s side of ``shards``), full size."""
+    if cfg.val_shards:
+        return CuratedShards(cfg.val_shards, supervision=cfg.supervision, augment=AugmentConfig.off(crop=None),
+                             shuffle_buffer=0, seed=cfg.seed)
+    if holdout is not None:
+        return CuratedShards(cfg.shards, supervision=cfg.supervision, augment=AugmentConfig.off(crop=None),
+                             shuffle_buffer=0, seed=cfg.seed, holdout=holdout, held_out=True)
+    return None
 
 
 class DistillModule(nn.Module):
@@ -493,10 +559,12 @@ def find_latest_checkpoint(run: str | Path) -> Path | None:
     return max(found)[1] if found else None
 
 
-def _save_atomic(student: StudentStereo, final: Path, training_state: dict | None) -> Path:
+def _save_atomic(student: StudentStereo, final: Path, training_state: dict | None, record: dict | None = None) -> Path:
     tmp = final.with_name(final.name + ".tmp")
     shutil.rmtree(tmp, ignore_errors=True)
     save_student(student, tmp, training_state)
+    if record is not None:
+        write_record(tmp, record)  # what it was trained on: `sde eval` reads it (leakage guard)
     if final.exists():
         shutil.rmtree(final)
     os.replace(tmp, final)  # a checkpoint directory is complete or absent
@@ -691,19 +759,22 @@ class _Logger:
             self.tb.close()
 
 
-def train(cfg: DistillConfig, on_progress: Callable[[int, dict | None], None] | None = None) -> dict:
+def train(cfg: DistillConfig, on_progress: Callable[[int, dict | None], None] | None = None,
+          log: Callable[[str], None] | None = None) -> dict:
     """Run (or resume) a distillation run; returns a summary (run, step, checkpoint,
-    student, last metrics). ``on_progress(step, metrics_or_None)`` is called on rank 0
-    once at the start step and after every step (metrics on log steps)."""
+    student, last metrics, warnings). ``on_progress(step, metrics_or_None)`` is called on rank 0
+    once at the start step and after every step (metrics on log steps); ``log`` gets
+    rank 0's warnings about the data (:func:`train.leakage.leakage_warnings`) before training."""
+    owns_group = not dist.is_initialized()  # a caller's group (sde train recipe) outlives this run
     env, device = init_distributed(cfg.device)
     try:
-        return _train(cfg, env, device, on_progress)
+        return _train(cfg, env, device, on_progress, log)
     finally:
-        if env.distributed and dist.is_initialized():
+        if owns_group and env.distributed and dist.is_initialized():
             dist.destroy_process_group()
 
 
-def _train(cfg: DistillConfig, env: DistEnv, device: torch.device, on_progress) -> dict:
+def _train(cfg: DistillConfig, env: DistEnv, device: torch.device, on_progress, log) -> dict:
     run = Path(cfg.out)
     if cfg.deterministic:
         torch.use_deterministic_algorithms(True, warn_only=True)
@@ -715,13 +786,22 @@ def _train(cfg: DistillConfig, env: DistEnv, device: torch.device, on_progress) 
     torch.manual_seed(cfg.seed)  # identical initialisation on every rank
 
     # Inputs first: a bad path fails before anything is built or written.
-    stream, curated = training_stream(cfg)
+    holdout = plan_holdout(expand_shards(cfg.shards), cfg.val_split, cfg.val_fraction, cfg.seed) \
+        if cfg.val_split else None
+    stream, shard_streams = training_stream(cfg, holdout)
     readers = env.world_size * logical_workers(cfg.num_workers)
-    if len(curated.urls) < readers:
-        raise ValueError(
-            f"{len(curated.urls)} shard(s) for {readers} readers ({env.world_size} rank(s) x "
-            f"{logical_workers(cfg.num_workers)} worker(s)); every reader needs a shard: use fewer --num-workers"
-        )
+    for part in shard_streams:
+        if len(part.urls) < readers:
+            raise ValueError(
+                f"{len(part.urls)} shard(s) in {part.urls[0]}... for {readers} readers ({env.world_size} rank(s) x "
+                f"{logical_workers(cfg.num_workers)} worker(s)); every reader needs a shard: use fewer --num-workers"
+            )
+    val_source = validation_stream(cfg, holdout)
+    trained_on = data_record(cfg, shard_streams, val_source, holdout) if env.is_main else None
+    data_warnings = leakage_warnings(trained_on) if trained_on is not None else []
+    for line in data_warnings:
+        if log is not None:
+            log(line)
     teacher = load_feature_teacher(cfg.feature_teacher, str(device)).to(device) if cfg.feature_teacher else None
 
     if cfg.init:
@@ -759,6 +839,7 @@ def _train(cfg: DistillConfig, env: DistEnv, device: torch.device, on_progress) 
     if env.is_main:
         run.mkdir(parents=True, exist_ok=True)
         (run / "run.json").write_text(json.dumps(cfg.to_dict(), indent=1) + "\n")
+        write_record(run, trained_on)
     logger = _Logger(run, start_step if latest is not None else None) if env.is_main else None
 
     if env.distributed:
@@ -787,7 +868,7 @@ def _train(cfg: DistillConfig, env: DistEnv, device: torch.device, on_progress) 
             "inputs": digests,
         }
         checkpoint_dir(run).mkdir(parents=True, exist_ok=True)
-        path = _save_atomic(raw.student, checkpoint_dir(run) / f"step-{step:08d}", state)
+        path = _save_atomic(raw.student, checkpoint_dir(run) / f"step-{step:08d}", state, trained_on)
         _prune(run, cfg.keep_checkpoints)
         return path
 
@@ -798,7 +879,6 @@ def _train(cfg: DistillConfig, env: DistEnv, device: torch.device, on_progress) 
     sums: dict[str, torch.Tensor] = {}
     counts: dict[str, torch.Tensor] = {}
     interval_steps, interval_start, last, last_ckpt = 0, time.perf_counter(), {}, latest
-    val_stream = None
     for step in range(start_step, cfg.steps):
         batch = next(batches)
         metrics = train_one_step(module, teacher, batch, optimizer, scheduler, scaler, cfg, device, amp_dtype,
@@ -822,11 +902,9 @@ def _train(cfg: DistillConfig, env: DistEnv, device: torch.device, on_progress) 
                       "samples_per_s": interval_steps * cfg.batch_size * env.world_size / max(elapsed, 1e-9)}
             record["skipped"] = round(record["skipped"] * interval_steps * env.world_size)  # a count, not a mean
             sums, counts, interval_steps, interval_start = {}, {}, 0, time.perf_counter()
-        if cfg.val_shards and cfg.val_every and (done % cfg.val_every == 0 or done == cfg.steps) and env.is_main:
-            if val_stream is None:
-                val_stream = CuratedShards(cfg.val_shards, supervision=cfg.supervision,
-                                           augment=AugmentConfig.off(crop=None), shuffle_buffer=0, seed=cfg.seed)
-            val = evaluate(_unwrap(module).student, validation_batches(val_stream), device, cfg.train_iters,
+        if val_source is not None and cfg.val_every and (done % cfg.val_every == 0 or done == cfg.steps) \
+                and env.is_main:
+            val = evaluate(_unwrap(module).student, validation_batches(val_source), device, cfg.train_iters,
                            cfg.val_samples)
             set_train_mode(_unwrap(module), frozen)  # evaluate() put every part back in train mode
             record = {**(record or {"step": done}), **val}
@@ -842,7 +920,7 @@ def _train(cfg: DistillConfig, env: DistEnv, device: torch.device, on_progress) 
         last_ckpt = latest
     student_dir = run / "student"
     if env.is_main:
-        _save_atomic(_unwrap(module).student, student_dir, None)
+        _save_atomic(_unwrap(module).student, student_dir, None, trained_on)
         logger.close()
     if env.distributed:
         # The ranks leave together, and the last collective is one with no
@@ -854,7 +932,8 @@ def _train(cfg: DistillConfig, env: DistEnv, device: torch.device, on_progress) 
         dist.barrier()
     del batches  # stops the loader's workers
     return {"run": str(run), "step": cfg.steps, "checkpoint": str(last_ckpt) if last_ckpt else None,
-            "student": str(student_dir), "metrics": last}
+            "student": str(student_dir), "metrics": last, "warnings": data_warnings,
+            "holdout": holdout.describe() if holdout is not None else None}
 
 
 def _resume(path: Path, cfg: DistillConfig, env: DistEnv, device: torch.device, module: DistillModule,

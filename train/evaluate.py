@@ -48,6 +48,7 @@ from stereo_data_engine.conventions import sanitize_name
 from stereo_data_engine.inspect.panel import colorize_disparity
 
 from .datasets import BenchmarkDataset, BenchmarkSample, open_dataset
+from .leakage import RECORD_FILE, read_record, seen_pairs
 from .metrics import (
     BAD_PIXEL_THRESHOLDS_PX,
     METRIC_DEFINITIONS,
@@ -62,6 +63,10 @@ from .metrics import (
 DEFAULT_MAX_DISPARITY = 256  # px; SGBM's search range when a sample has no hint
 TEACHER_SPEC_KINDS = ("sgbm", "files", "onnx", "torch")
 SGBM_STEP = 16  # OpenCV's num_disparities granularity
+
+
+class SeenPairsError(ValueError):
+    """A model asked to be scored zero-shot on benchmark pairs it was trained on."""
 
 
 class ModelSpecError(ValueError):
@@ -84,6 +89,7 @@ class EvalModel:
     kind: str
     backend: Teacher
     params: dict = field(default_factory=dict)
+    training_record: dict | None = None  # a student checkpoint's training_data.json (train.leakage)
 
     @property
     def identity(self) -> dict:
@@ -164,7 +170,8 @@ def load_model(
         from stereo_data_engine.label.backends.torch_teacher import TorchTeacher
 
         backend = TorchTeacher(ckpt, device=device, iters=iters, amp=amp, batch_size=batch_size, spec=spec)
-        return EvalModel(label, "student", backend, {"iters": backend.iters, "amp": amp, "device": device})
+        return EvalModel(label, "student", backend, {"iters": backend.iters, "amp": amp, "device": device},
+                         read_record(ckpt))
     if is_spec:
         backend = build_teacher(spec, device=device, batch_size=batch_size)
         return EvalModel(label, backend.identity.kind, backend, {"device": device})
@@ -308,6 +315,7 @@ def evaluate(
     rank_by: str = "epe_px",
     region: str | None = None,
     progress: Callable[[int, int, str], None] | None = None,
+    allow_seen: bool = False,
 ) -> EvalResult:
     """Evaluate one or several models on one benchmark.
 
@@ -329,6 +337,10 @@ def evaluate(
         region: region of ``rank_by`` (default: ``nonocc`` if the dataset has
             non-occluded masks, else ``all``).
         progress: called as ``progress(done, total, image_name)`` after each pair.
+        allow_seen: score a student checkpoint on pairs its ``training_data.json`` says it
+            was trained on (imported into its training shards); without it that is refused
+            (:class:`SeenPairsError`). The summary's ``seen_in_training`` counts them
+            (None: the checkpoint keeps no record, so leakage could not be checked).
     """
     if worst < 0:
         raise ValueError(f"worst must be >= 0, got {worst}")
@@ -355,6 +367,15 @@ def evaluate(
     else:
         raise TypeError("models must all be MODEL strings or all EvalModel objects")
     thresholds = tuple(float(t) for t in thresholds_px)
+    seen = {m.label: seen_pairs(m.training_record, ds.kind, ds.names) for m in built}
+    for model in built:
+        if seen[model.label] and not allow_seen:
+            names = seen[model.label]
+            raise SeenPairsError(
+                f"{model.label} was trained on {len(names)} of the {len(ds)} {ds.kind} pairs evaluated "
+                f"({', '.join(names[:4])}{', ...' if len(names) > 4 else ''}; its {RECORD_FILE}): the numbers would "
+                "not be zero-shot. Evaluate on other pairs, or pass --allow-seen to score it anyway (the summary "
+                "then counts the seen pairs)")
 
     rows: list[dict] = []
     counts: dict[str, list[dict[str, ErrorCounts | None]]] = {m.label: [] for m in built}
@@ -406,6 +427,9 @@ def evaluate(
             **{r: aggregate(c.get(r) for c in counts[model.label]) for r in REGIONS},
             "n_failed": failed[model.label],
             "time_ms_median": statistics.median(times[model.label]) if times[model.label] else None,
+            # None: a trained model that keeps no record (an ONNX file, an older checkpoint): unchecked.
+            "seen_in_training": None if model.kind in ("student", "onnx") and model.training_record is None
+            else len(seen[model.label]),
         }
     info = ds.describe()
     info["nonocc_masks"] = any_mask

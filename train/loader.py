@@ -68,6 +68,7 @@ from stereo_data_engine.mapio import KITTI_DISP_SCALE, MAP_EXTENSIONS, find_map,
 from stereo_data_engine.output.sample_format import SampleDecodeError, decode_sample
 
 from .augment import DEFAULT_CROP, AugmentConfig, augment_pair
+from .holdout import Holdout
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
 
@@ -306,6 +307,10 @@ def expand_shards(urls: str | Sequence[str]) -> list[str]:
     return out
 
 
+def _on_side(holdout: Holdout, held_out: bool, raw: dict) -> bool:
+    return holdout.keep(raw["__key__"], held_out)
+
+
 class CuratedShards(StereoStream):
     """Curated shards (``sde curate`` output) as a training stream (module doc).
 
@@ -317,6 +322,9 @@ class CuratedShards(StereoStream):
             raw samples, so budget about the encoded size of a sample each.
         seed: non-negative.
         skip_broken: skip (with a warning) samples that do not decode instead of raising.
+        holdout: a split by source or shot (:class:`train.holdout.Holdout`): the stream
+            takes only the held-out samples (``held_out`` True: validation) or only the
+            others (training). Filtered on the sample key, before any decode.
     """
 
     def __init__(
@@ -328,6 +336,8 @@ class CuratedShards(StereoStream):
         shuffle_buffer: int = 256,
         seed: int = 0,
         skip_broken: bool = False,
+        holdout: Holdout | None = None,
+        held_out: bool = False,
     ) -> None:
         super().__init__()
         if seed < 0 or shuffle_buffer < 0:
@@ -335,9 +345,11 @@ class CuratedShards(StereoStream):
         self.urls = expand_shards(urls)
         self.supervision, self.augment = supervision, augment
         self.shuffle_buffer, self.seed, self.skip_broken = shuffle_buffer, seed, skip_broken
+        self.holdout, self.held_out = holdout, held_out
 
     def fingerprint(self) -> str:
-        return hashlib.sha256("\n".join(self.urls).encode()).hexdigest()[:16]
+        split = "" if self.holdout is None else f"\n{self.holdout.digest()}:{self.held_out}"
+        return hashlib.sha256(("\n".join(self.urls) + split).encode()).hexdigest()[:16]
 
     def epoch_shards(self, epoch: int) -> list[str]:
         """The shard order of an epoch, the same on every rank and worker."""
@@ -354,6 +366,8 @@ class CuratedShards(StereoStream):
             seed=self.seed,
             empty_check=False,  # an empty reader is reported below, with the reason
         )
+        if self.holdout is not None:
+            pipeline = pipeline.select(functools.partial(_on_side, self.holdout, self.held_out))
         if self.shuffle_buffer:
             seed = derive_seed(self.seed, _SHUFFLE, epoch, reader.rank, reader.worker)
             pipeline = pipeline.shuffle(self.shuffle_buffer, initial=self.shuffle_buffer, seed=seed)
