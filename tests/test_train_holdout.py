@@ -197,6 +197,13 @@ def test_training_on_benchmark_pairs_is_said_recorded_and_refused_by_eval(tmp_pa
     assert scored.summary[summary["student"]]["seen_in_training"] == 1
     clean = evaluate(summary["student"], f"eth3d:{tmp_path / 'eth3d'}", device="cpu")  # another benchmark: zero-shot
     assert clean.summary[summary["student"]]["seen_in_training"] == 0
+    # The record travels into the ONNX export.
+    from train.export import export_onnx
+
+    onnx_file = tmp_path / "student.onnx"
+    export_onnx(summary["student"], onnx_file, iters=1, check=False)
+    with pytest.raises(SeenPairsError, match="trained on 1 of the 2"):
+        evaluate(str(onnx_file), spec, device="cpu")
     # A fine-tune from it inherits the record: still refused.
     plain = tmp_path / "plain"
     write_shards(plain, plane_samples(2, 32, 48, 4), per_shard=1)

@@ -181,7 +181,7 @@ def load_model(
         from stereo_data_engine.label.backends.onnx_teacher import OnnxTeacher
 
         backend = OnnxTeacher(path, device=device, batch_size=batch_size, spec=spec)
-        return EvalModel(label, "onnx", backend, {"device": device})
+        return EvalModel(label, "onnx", backend, {"device": device}, read_record(path))
     raise ModelSpecError(
         f"MODEL {spec!r}: not a student checkpoint folder (config.json + model.safetensors), an .onnx file, "
         f"or a teacher SPEC ({', '.join(k if k == 'sgbm' else k + ':PATH' for k in TEACHER_SPEC_KINDS)})"
@@ -337,9 +337,9 @@ def evaluate(
         region: region of ``rank_by`` (default: ``nonocc`` if the dataset has
             non-occluded masks, else ``all``).
         progress: called as ``progress(done, total, image_name)`` after each pair.
-        allow_seen: score a student checkpoint on pairs its ``training_data.json`` says it
-            was trained on (imported into its training shards); without it that is refused
-            (:class:`SeenPairsError`). The summary's ``seen_in_training`` counts them
+        allow_seen: score a student checkpoint (or its ONNX export) on pairs its
+            ``training_data.json`` says it was trained on (imported into its training
+            shards); without it that is refused (:class:`SeenPairsError`). The summary's ``seen_in_training`` counts them
             (None: the checkpoint keeps no record, so leakage could not be checked).
     """
     if worst < 0:

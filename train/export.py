@@ -45,6 +45,7 @@ from __future__ import annotations
 
 import contextlib
 import hashlib
+import json
 import math
 import os
 import time
@@ -59,6 +60,8 @@ from torch import nn
 
 from stereo_data_engine.student.checkpoint import WEIGHTS_FILE, load_student
 from stereo_data_engine.student.model import PAD_MULTIPLE, StudentStereo
+
+from .leakage import ONNX_RECORD_KEY, read_record
 
 INPUT_NAMES = ("left", "right")
 OUTPUT_NAME = "disp"
@@ -249,6 +252,9 @@ def export_onnx(
         "sde.config": model.config.to_json(indent=None),
         "sde.torch": torch.__version__,
     }
+    record = read_record(ckpt)
+    if record is not None:  # what the checkpoint was trained on travels with it (train.leakage)
+        meta[ONNX_RECORD_KEY] = json.dumps(record, separators=(",", ":"))
     del proto.metadata_props[:]
     for k, v in meta.items():
         entry = proto.metadata_props.add()

@@ -11,7 +11,7 @@ sources of its shards (:mod:`train.shard_index`, no image decoded) and
   run and in every student checkpoint it writes (a fine-tune from ``--init``
   adds its init's record to its own).
 
-``sde eval`` then refuses to score a checkpoint on pairs it was trained on
+``sde export`` copies it into the ONNX file's metadata. ``sde eval`` then refuses to score a checkpoint on pairs it was trained on
 (:func:`seen_pairs`), unless ``--allow-seen`` is given, and the summary says so
 (the numbers are then not zero-shot).
 """
@@ -25,6 +25,7 @@ from pathlib import Path
 from .shard_index import FrameRef
 
 RECORD_FILE = "training_data.json"
+ONNX_RECORD_KEY = "sde.training_data"  # the record in an exported ONNX file's metadata_props (sde export)
 # The families ``sde import`` writes (``source = family/name``); all but FSD are evaluation benchmarks.
 IMPORTED_FAMILIES = ("fsd", "sceneflow", "middlebury", "eth3d", "kitti2012", "kitti2015")
 BENCHMARK_FAMILIES = ("sceneflow", "middlebury", "eth3d", "kitti2012", "kitti2015")
@@ -100,8 +101,15 @@ def leakage_warnings(record: dict) -> list[str]:
 
 
 def read_record(checkpoint: str | Path) -> dict | None:
-    """The training record of a student checkpoint folder (None: none kept, e.g. an older run)."""
-    path = Path(checkpoint) / RECORD_FILE
+    """The training record of a student checkpoint folder, or of an ONNX file exported from
+    one (None: none kept, e.g. an older run or another project's model)."""
+    path = Path(checkpoint)
+    if path.suffix.lower() == ".onnx" and path.is_file():
+        import onnx
+
+        props = {p.key: p.value for p in onnx.load(str(path), load_external_data=False).metadata_props}
+        return json.loads(props[ONNX_RECORD_KEY]) if ONNX_RECORD_KEY in props else None
+    path = path / RECORD_FILE
     return json.loads(path.read_text()) if path.is_file() else None
 
 
@@ -121,5 +129,5 @@ def seen_pairs(record: dict | None, dataset_kind: str, names: list[str]) -> list
     return [n for n in names if n in trained]
 
 
-__all__ = ["BENCHMARK_FAMILIES", "IMPORTED_FAMILIES", "RECORD_FILE", "dataset_family", "family_of",
+__all__ = ["BENCHMARK_FAMILIES", "IMPORTED_FAMILIES", "ONNX_RECORD_KEY", "RECORD_FILE", "dataset_family", "family_of",
            "leakage_warnings", "read_record", "seen_pairs", "training_record", "write_record"]
