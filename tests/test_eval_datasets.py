@@ -294,6 +294,42 @@ def test_folder_with_masks_and_errors(tmp_path):
         open_dataset(f"folder:{tmp_path / 'other'}")
 
 
+# --- SceneFlow --------------------------------------------------------------------------
+
+
+def test_sceneflow_subsets_passes_names_and_published_focal(tmp_path):
+    """Released layout: frames_<pass>pass/<path>/{left,right}/<id>.png + disparity/<path>/left/<id>.pfm."""
+    from train.datasets import sceneflow_focal_px
+
+    pairs = {("FlyingThings3D", "TRAIN/A/0000", "0006"): 0, ("Driving", "15mm_focallength/scene_forwards/fast", "0001"): 5}
+    for (subset, path, frame), seed in pairs.items():
+        for frames_pass in ("clean", "final"):
+            for i, eye in enumerate(("left", "right")):
+                _write_rgb(tmp_path / subset / f"frames_{frames_pass}pass" / path / eye / f"{frame}.png",
+                           _img(seed + i + (10 if frames_pass == "final" else 0)))
+        (tmp_path / subset / "disparity" / path / "left").mkdir(parents=True)
+        write_pfm(tmp_path / subset / "disparity" / path / "left" / f"{frame}.pfm", _gt() + seed)
+    ds = open_dataset(f"sceneflow:{tmp_path}")
+    assert ds.kind == "sceneflow-clean"
+    assert ds.names == ["Driving/15mm_focallength/scene_forwards/fast/0001", "FlyingThings3D/TRAIN/A/0000/0006"]
+    s = ds.load("FlyingThings3D/TRAIN/A/0000/0006")
+    np.testing.assert_array_equal(s.left, _img(0))
+    np.testing.assert_array_equal(s.gt[1:], _gt()[1:])  # rows top to bottom (the PFM stores them bottom-up)
+    assert np.isnan(s.gt[0, 0]) and s.nonocc is None  # inf = unknown; SceneFlow has no non-occluded mask
+    final = open_dataset(f"sceneflow-final:{tmp_path / 'FlyingThings3D'}")  # one subset folder itself
+    assert final.names == ["FlyingThings3D/TRAIN/A/0000/0006"]
+    np.testing.assert_array_equal(final.load(final.names[0]).left, _img(10))
+    assert [sceneflow_focal_px(n) for n in ds.names] == [450.0, 1050.0]
+    assert parse_dataset_spec(f"sceneflow:{tmp_path}") == ("sceneflow", tmp_path, "clean")
+    (tmp_path / "Driving" / "disparity" / "15mm_focallength" / "scene_forwards" / "fast" / "left" / "0001.pfm").unlink()
+    with pytest.raises(DatasetError, match="missing Driving/disparity/15mm_focallength"):
+        open_dataset(f"sceneflow:{tmp_path}")
+    with pytest.raises(DatasetError, match="not a SceneFlow folder"):
+        open_dataset(f"sceneflow:{tmp_path / 'Driving' / 'disparity'}")
+    with pytest.raises(DatasetError, match="only Middlebury"):
+        parse_dataset_spec(f"sceneflow:{tmp_path}", resolution="H")
+
+
 # --- SPEC -------------------------------------------------------------------------------
 
 

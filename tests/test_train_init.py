@@ -163,8 +163,8 @@ def test_synthetic_ground_truth_is_mixed_in_with_its_weight(shards, tmp_path):
     assert 0.2 < len(synthetic) / len(samples) < 0.4
     for s in synthetic:  # the folder's label (11 px), not a curated one (6 px)
         assert torch.all(s["disparity"][s["valid"]] == 11.0)
-    plain, curated = training_stream(_cfg(shards, tmp_path / "r2"))
-    assert plain is curated  # no --synthetic: the shards alone
+    plain, parts = training_stream(_cfg(shards, tmp_path / "r2"))
+    assert parts == [plain]  # no --synthetic: the shards alone
     summary = train(cfg)
     assert summary["step"] == 2 and json.loads((tmp_path / "run" / "run.json").read_text())["synthetic_weight"] == 0.3
     with pytest.raises(ValueError, match="synthetic_weight"):

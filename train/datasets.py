@@ -29,6 +29,15 @@ Layouts (``DIR`` is what the dataset SPEC names):
   (+ ``disp_noc_0/``). ``DIR`` or ``DIR/training``. Disparity is 16-bit PNG /
   256, 0 unknown; ground truth is the ``occ`` map (all pixels with a label),
   the non-occluded mask is where the ``noc`` map has a label.
+- ``sceneflow:DIR`` (``sceneflow-final:DIR`` for the final pass) -- SceneFlow
+  (FlyingThings3D, Driving, Monkaa) as released: ``frames_cleanpass/<path>/left/<id>.png``
+  (or ``frames_finalpass/``), the right view at ``.../right/<id>.png`` and
+  ``disparity/<path>/left/<id>.pfm`` under the same sub-path. ``DIR`` holds
+  ``frames_<pass>pass/`` and ``disparity/`` itself, or subset folders that do
+  (``FlyingThings3D/``, ``Driving/``, ``Monkaa/``). A pair is named
+  ``<subset folder>/<path>/<id>`` (e.g. ``FlyingThings3D/TRAIN/A/0000/0006``), the
+  same for both passes; there is no non-occluded mask. The camera is the
+  published one (:func:`sceneflow_focal_px`).
 - ``folder:DIR`` -- ``left/, right/, disparity/`` matched by file stem;
   disparity ``.pfm`` (also ``.npy`` or 16-bit ``.png`` / 256), optional
   ``nonocc/<stem>.png|.npy`` masks (nonzero = non-occluded).
@@ -60,7 +69,9 @@ from stereo_data_engine.mapio import (
 )
 
 RESOLUTIONS = {"F": 1, "H": 2, "Q": 4}  # Middlebury: full, half, quarter
-DATASET_KINDS = ("middlebury", "middlebury-F", "middlebury-H", "middlebury-Q", "eth3d", "kitti2012", "kitti2015", "folder")
+SCENEFLOW_PASSES = ("clean", "final")
+DATASET_KINDS = ("middlebury", "middlebury-F", "middlebury-H", "middlebury-Q", "eth3d", "kitti2012", "kitti2015",
+                 "sceneflow", "sceneflow-clean", "sceneflow-final", "folder")
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".bmp", ".ppm", ".tif", ".tiff")
 
 
@@ -73,7 +84,8 @@ class DatasetError(ValueError):
 class BenchmarkSample:
     """One evaluation pair. Unpacks as ``name, left, right, gt, nonocc``.
 
-    name: scene or frame id, unique in its dataset (a plain file name).
+    name: scene or frame id, unique in its dataset (a plain file name; for
+        SceneFlow a relative path, ``<subset>/<path>/<id>``).
     left, right: uint8 ``(H, W, 3)`` RGB, rectified.
     gt: float32 ``(H, W)`` left disparity (px of ``left``), ``NaN`` unknown.
     nonocc: bool ``(H, W)`` non-occluded pixels, or None (no mask).
@@ -136,7 +148,9 @@ class BenchmarkDataset:
 
 def parse_dataset_spec(spec: str, resolution: str | None = None) -> tuple[str, Path, str | None]:
     """``"middlebury-H:/data/MiddEval3"`` → ``("middlebury", Path, "H")``;
-    ``"kitti2015:/d"`` → ``("kitti2015", Path, None)``.
+    ``"kitti2015:/d"`` → ``("kitti2015", Path, None)``; ``"sceneflow:/d"`` →
+    ``("sceneflow", Path, "clean")`` (``sceneflow-final`` → ``"final"``): the
+    third item is the variant, Middlebury's resolution or SceneFlow's pass.
 
     ``resolution`` (F, H or Q) is for Middlebury only; it must agree with a
     ``middlebury-<R>`` kind when both are given.
@@ -161,6 +175,8 @@ def parse_dataset_spec(spec: str, resolution: str | None = None) -> tuple[str, P
         return "middlebury", Path(arg), res
     if res is not None:
         raise DatasetError(f"--resolution {res}: only Middlebury datasets have F/H/Q resolutions (got {kind})")
+    if lowered.startswith("sceneflow"):
+        return "sceneflow", Path(arg), lowered.partition("-")[2] or "clean"
     return lowered, Path(arg), None
 
 
@@ -177,6 +193,8 @@ def open_dataset(spec: str, *, resolution: str | None = None) -> BenchmarkDatase
         return kitti(root, 2012)
     if kind == "kitti2015":
         return kitti(root, 2015)
+    if kind == "sceneflow":
+        return sceneflow(root, res)
     return folder(root)
 
 
@@ -385,6 +403,78 @@ def kitti(root: str | os.PathLike, year: int) -> BenchmarkDataset:
 
 
 # ---------------------------------------------------------------------------
+# SceneFlow (FlyingThings3D, Driving, Monkaa)
+
+# The published virtual camera: a 35 mm lens is 1050 px at 960x540; Driving's
+# "15mm_focallength" scenes are 450 px. Principal point at the image centre.
+SCENEFLOW_FOCAL_PX = 1050.0
+SCENEFLOW_FOCAL_15MM_PX = 450.0
+
+
+def sceneflow_focal_px(name: str) -> float:
+    """The published focal length (px) of a SceneFlow pair, from its name (:func:`sceneflow`)."""
+    return SCENEFLOW_FOCAL_15MM_PX if "15mm_focallength" in name.split("/") else SCENEFLOW_FOCAL_PX
+
+
+@dataclass(frozen=True)
+class SceneFlowPair:
+    """The files of one SceneFlow pair: left and right views, the left disparity PFM."""
+
+    left: Path
+    right: Path
+    disparity: Path
+
+
+def sceneflow_pairs(root: str | os.PathLike, frames_pass: str = "clean") -> dict[str, SceneFlowPair]:
+    """Every pair under ``root`` (module docstring) by name, in sorted name order;
+    :class:`DatasetError` for a folder that is not SceneFlow or misses a file."""
+    root = Path(root)
+    if frames_pass not in SCENEFLOW_PASSES:
+        raise DatasetError(f"{root}: SceneFlow pass must be clean or final, got {frames_pass!r}")
+    if not root.is_dir():
+        raise DatasetError(f"{root}: {'is not a folder' if root.exists() else 'does not exist'} (SceneFlow)")
+    frames = f"frames_{frames_pass}pass"
+    children = sorted(p for p in root.iterdir() if p.is_dir())
+    subsets = [root] if (root / frames).is_dir() else [p for p in children if (p / frames).is_dir()]
+    if not subsets:
+        other = f"frames_{'final' if frames_pass == 'clean' else 'clean'}pass"
+        has_other = any((p / other).is_dir() for p in (root, *children))
+        hint = f" (it has {other}/: choose that pass)" if has_other else ""
+        raise DatasetError(f"{root}: not a SceneFlow folder (no {frames}/ with disparity/ here nor in a subset folder "
+                           f"such as FlyingThings3D/){hint}")
+    pairs: dict[str, SceneFlowPair] = {}
+    missing: list[str] = []
+    for subset in subsets:
+        if not (subset / "disparity").is_dir():
+            raise DatasetError(f"{subset}: a SceneFlow {frames}/ without its disparity/ folder")
+        subset_name = subset.resolve().name
+        for left in sorted((subset / frames).rglob("left/*.png")):
+            rel = left.relative_to(subset / frames)  # <path>/left/<id>.png
+            right = left.parent.parent / "right" / left.name
+            disparity = subset / "disparity" / rel.with_suffix(".pfm")
+            missing += [str(p.relative_to(root)) for p in (right, disparity) if not p.is_file()]
+            pairs["/".join((subset_name, *rel.parts[:-2], left.stem))] = SceneFlowPair(left, right, disparity)
+    if not pairs:
+        raise DatasetError(f"{root}: no SceneFlow pairs ({frames}/<path>/left/<id>.png)")
+    if missing:
+        raise DatasetError(f"{root}: not a complete SceneFlow folder: missing {_few(missing)}")
+    return dict(sorted(pairs.items()))
+
+
+def sceneflow(root: str | os.PathLike, frames_pass: str | None = "clean") -> BenchmarkDataset:
+    """SceneFlow pairs of the clean or final pass (see the module docstring); no non-occluded mask."""
+    frames_pass = frames_pass or "clean"
+    pairs = sceneflow_pairs(root, frames_pass)
+
+    def load(name: str) -> BenchmarkSample:
+        pair = pairs[name]
+        left, right = read_image(pair.left), read_image(pair.right)
+        return BenchmarkSample(name, left, right, _read_gt_pfm(pair.disparity, left.shape), None)
+
+    return BenchmarkDataset(f"sceneflow-{frames_pass}", Path(root), list(pairs), load, {"pass": frames_pass})
+
+
+# ---------------------------------------------------------------------------
 # Generic folder
 
 
@@ -523,4 +613,7 @@ __all__ = [
     "read_image",
     "read_middlebury_calib",
     "read_nonocc_png",
+    "sceneflow",
+    "sceneflow_focal_px",
+    "sceneflow_pairs",
 ]

@@ -27,7 +27,8 @@ The metadata says honestly what is known: the images' size, K from an
 *assumed* 60° field of view (``intrinsics_source: assumed_fov``: FSD ships no
 intrinsics with the pairs), no baseline, the teacher ``{"kind": "imported",
 "spec": "fsd"}`` (ground truth of a renderer, not a model) and no monocular
-model (``normal_check: skipped``).
+model (``normal_check: skipped``). :func:`import_fsd` writes the shards through
+:mod:`train.shard_import`, the engine every ``sde import`` shares.
 """
 
 from __future__ import annotations
@@ -39,21 +40,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from stereo_data_engine.config import CurateConfig
 from stereo_data_engine.conventions import intrinsics_from_fov, sample_key
-from stereo_data_engine.output.codecs import encode_png
-from stereo_data_engine.output.sample_format import (
-    DISP,
-    MASK,
-    SCHEMA_VERSION,
-    MaskFlag,
-    Sample,
-    encode_disparity,
-    max_encodable_disparity,
-    sample_metadata,
-    view_member,
-)
-from stereo_data_engine.output.writer import ShardWriter, shard_paths
+from stereo_data_engine.output.sample_format import Sample, view_member
+
+from .shard_import import Camera, ImportedSample, ImportSource, imported_sample, import_shards
 
 RGB24_BASE = 255  # the published code: R·255² + G·255 + B (not 256)
 RGB24_UNITS_PER_PX = 1000.0
@@ -128,60 +118,47 @@ def _read_rgb(path: Path) -> np.ndarray:
     return np.ascontiguousarray(img[..., ::-1])
 
 
-def fsd_sample(pair: FsdPair, frame_index: int, disp_scale: float = 64.0) -> tuple[Sample, dict]:
-    """One FSD pair as a shard sample (module doc) and counts ``{"labelled", "clipped"}``.
-
-    The views are stored as the released JPEG bytes (no re-encoding); the mask marks
-    every labelled pixel ``TEACHER_VALID`` (ground truth needs no consistency check)."""
+def _fsd_imported(pair: FsdPair, frame_index: int, disp_scale: float) -> ImportedSample:
     left, right = _read_rgb(pair.left), _read_rgb(pair.right)
     disparity = read_rgb24_disparity_png(pair.disparity)
     h, w = disparity.shape
     if left.shape[:2] != (h, w) or right.shape[:2] != (h, w):
         raise ValueError(f"{pair.disparity}: {w}x{h}, but the views are {left.shape[1]}x{left.shape[0]} and "
                          f"{right.shape[1]}x{right.shape[0]}")
-    code = encode_disparity(disparity, disp_scale)
-    labelled = np.isfinite(disparity)
-    clipped = int((labelled & (disparity > max_encodable_disparity(disp_scale))).sum())
-    flags = np.where(code > 0, int(MaskFlag.TEACHER_VALID), 0).astype(np.uint8)
-    source = f"fsd/{pair.scene}"
-    key = sample_key(pair.scene, frame_index)
-    members = {view_member("left", "jpg"): pair.left.read_bytes(), view_member("right", "jpg"): pair.right.read_bytes(),
-               DISP: encode_png(code), MASK: encode_png(flags)}
-    n = h * w
-    defaults = CurateConfig()
-    meta = dict(**{
-        "key": key, "source": source, "frame_index": frame_index, "timestamp_s": None, "width": w, "height": h,
-        "K": intrinsics_from_fov(w, h, ASSUMED_FOV_DEG).round(6).tolist(), "baseline_m": None,
-        "fov_deg": ASSUMED_FOV_DEG, "intrinsics_source": "assumed_fov",
-        "disp_scale": disp_scale, "disp_shift_px": 0, "sky_disparity_px": None,
-        "teacher": {"kind": "imported", "spec": "fsd", "path": str(pair.disparity),
-                    "content_hash": hashlib.sha256(pair.disparity.read_bytes()).hexdigest()[:16],
-                    "params": {"code": "(R*255^2 + G*255 + B) / 1000", "frame": pair.frame}},
-        "mono": {"kind": "none", "spec": "none"}, "sky": {"kind": "none", "spec": "none"},
-        # No normal check ran (ground truth needs none); the format still carries the
-        # thresholds a later ``sde refilter`` would apply: curation's defaults.
-        "normal_check": "skipped", "normal_window_px": defaults.normal_window_px, "num_checked_px": 0,
-        "plane_cell_px": None, "normal_threshold_deg": float(defaults.normal_threshold_deg),
-        "normal_tolerance_px": float(defaults.normal_tolerance_px),
-        "normal_residual_px": float(defaults.normal_residual_px), "vertical_error_px": None,
-        "valid_fraction": float((code > 0).sum() / n), "sky_fraction": 0.0, "consistent_fraction": None,
-        "lr_consistent_fraction": None, "schema_version": SCHEMA_VERSION,
-    })
-    return Sample(key, members, sample_metadata(**meta)), {"labelled": int(labelled.sum()), "clipped": clipped}
+    camera = Camera(intrinsics_from_fov(w, h, ASSUMED_FOV_DEG), None, ASSUMED_FOV_DEG, "assumed_fov")
+    teacher = {"spec": "fsd", "path": str(pair.disparity),
+               "content_hash": hashlib.sha256(pair.disparity.read_bytes()).hexdigest()[:16],
+               "params": {"code": "(R*255^2 + G*255 + B) / 1000", "frame": pair.frame}}
+    views = {view_member("left", "jpg"): pair.left.read_bytes(), view_member("right", "jpg"): pair.right.read_bytes()}
+    return imported_sample(key=sample_key(pair.scene, frame_index), source=f"fsd/{pair.scene}",
+                           frame_index=frame_index, views=views, disparity=disparity, disp_scale=disp_scale,
+                           camera=camera, teacher=teacher)
 
 
-def _write_shard(job: tuple[list[FsdPair], int, int, str, float]) -> dict:
-    pairs, shard_id, first_index, out, disp_scale = job
-    counts = {"samples": 0, "labelled": 0, "clipped": 0}
-    with ShardWriter(Path(out), shard_id) as writer:
-        for i, pair in enumerate(pairs):
-            sample, c = fsd_sample(pair, first_index + i, disp_scale)
-            writer.add_sample(sample)
-            counts["samples"] += 1
-            counts["labelled"] += c["labelled"]
-            counts["clipped"] += c["clipped"]
-        writer.finish({"source": "fsd", **counts})
-    return counts
+def fsd_sample(pair: FsdPair, frame_index: int, disp_scale: float = 64.0) -> tuple[Sample, dict]:
+    """One FSD pair as a shard sample (module doc) and counts ``{"labelled", "clipped"}``.
+
+    The views are stored as the released JPEG bytes (no re-encoding); the mask marks
+    every labelled pixel ``TEACHER_VALID`` (ground truth needs no consistency check)."""
+    imported = _fsd_imported(pair, frame_index, disp_scale)
+    return imported.sample, {"labelled": imported.labelled, "clipped": imported.clipped}
+
+
+@dataclass(frozen=True)
+class FsdSource(ImportSource):
+    """FSD under ``root`` for :func:`~train.shard_import.import_shards`."""
+
+    root: Path
+    family = "fsd"
+
+    def items(self) -> list[FsdPair]:
+        return fsd_pairs(self.root)
+
+    def item_name(self, item: FsdPair) -> str:
+        return f"{item.scene}/{item.frame}"
+
+    def convert(self, item: FsdPair, frame_index: int, disp_scale: float) -> ImportedSample:
+        return _fsd_imported(item, frame_index, disp_scale)
 
 
 def import_fsd(root: str | Path, out: str | Path, *, per_shard: int = 1000, disp_scale: float = 64.0,
@@ -191,32 +168,8 @@ def import_fsd(root: str | Path, out: str | Path, *, per_shard: int = 1000, disp
     Deterministic: pairs in :func:`fsd_pairs` order, shard ``i`` holds pairs
     ``i·per_shard …``, frame index = the pair's position. Resumable: a shard whose
     stats file (the writer's done marker) exists is skipped. Parallel: ``workers``
-    processes, one shard each at a time. Returns counts (pairs, shards written and
-    skipped, labelled and clipped pixels of the shards written now)."""
-    if per_shard < 1 or workers < 1 or not disp_scale > 0:
-        raise ValueError("per_shard and workers must be >= 1, disp_scale > 0")
-    pairs = fsd_pairs(root)
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    jobs, skipped = [], 0
-    for shard_id, start in enumerate(range(0, len(pairs), per_shard)):
-        if shard_paths(out, shard_id)["stats"].is_file():
-            skipped += 1
-            continue
-        jobs.append((pairs[start:start + per_shard], shard_id, start, str(out), float(disp_scale)))
-    totals = {"samples": 0, "labelled": 0, "clipped": 0}
-    if workers > 1 and len(jobs) > 1:
-        from concurrent.futures import ProcessPoolExecutor
-
-        with ProcessPoolExecutor(min(workers, len(jobs))) as pool:
-            results = pool.map(_write_shard, jobs)
-            for job, counts in zip(jobs, results):
-                log(f"shard {job[1]:06d}: {counts['samples']} pairs")
-                totals = {k: totals[k] + counts[k] for k in totals}
-    else:
-        for job in jobs:
-            counts = _write_shard(job)
-            log(f"shard {job[1]:06d}: {counts['samples']} pairs")
-            totals = {k: totals[k] + counts[k] for k in totals}
-    return {"pairs": len(pairs), "shards_written": len(jobs), "shards_skipped": skipped, "out": str(out),
-            "disp_scale": disp_scale, **totals}
+    processes, one shard each at a time (:func:`~train.shard_import.import_shards`).
+    Returns counts (pairs, shards written and skipped, labelled and clipped pixels
+    of the shards written now)."""
+    return import_shards(FsdSource(Path(root)), out, per_shard=per_shard, disp_scale=disp_scale, workers=workers,
+                         log=log)
