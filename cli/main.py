@@ -348,11 +348,13 @@ def demo(
 from cli.eval_cmd import bench_cmd, eval_cmd, export_cmd  # noqa: E402
 from cli.import_cmd import import_app  # noqa: E402
 from cli.probe_cmd import probe_cmd  # noqa: E402
+from cli.teacher_cmd import teacher_app  # noqa: E402
 from cli.train_cmd import train_app  # noqa: E402
 
 app.command("probe")(probe_cmd)
 app.add_typer(import_app, name="import")
 app.add_typer(train_app, name="train")
+app.add_typer(teacher_app, name="teacher")
 app.command("eval")(eval_cmd)
 app.command("export")(export_cmd)
 app.command("bench")(bench_cmd)

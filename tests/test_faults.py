@@ -367,7 +367,11 @@ def test_hostile_shard_members_are_reported_never_extracted_or_unpickled(clip, r
 
 def test_no_reader_in_the_project_unpickles():
     """Source scan: no pickle/marshal loads, torch.load only with
-    weights_only=True, numpy loads never allow pickles, YAML only safe."""
+    weights_only=True, numpy loads never allow pickles, YAML only safe. One load is
+    allowed by design: ``sde teacher export-foundation`` unpickles the user's own
+    FoundationStereo checkpoint when the safe reader refuses it (said in its help and log)."""
+    allowed = {("train/foundation_teacher.py", 'torch.load(ckpt, map_location="cpu", weights_only=False)')}
+    seen = set()
     bad = []
     patterns = [r"\bpickle\.loads?\(", r"\bmarshal\.loads?\(", r"\bdill\.", r"allow_pickle\s*=\s*True",
                 r"yaml\.load\((?![^)]*SafeLoader)", r"\bjoblib\.load\("]
@@ -377,9 +381,13 @@ def test_no_reader_in_the_project_unpickles():
             for pat in patterns:
                 bad += [f"{path.relative_to(ROOT)}: {m.group(0)}" for m in re.finditer(pat, text)]
             for m in re.finditer(r"torch\.load\(([^)]*)\)", text):
-                if "weights_only=True" not in m.group(1):
+                found = (path.relative_to(ROOT).as_posix(), m.group(0))
+                if found in allowed and found not in seen:
+                    seen.add(found)
+                elif "weights_only=True" not in m.group(1):
                     bad.append(f"{path.relative_to(ROOT)}: {m.group(0)}")
     assert not bad, bad
+    assert seen == allowed, "the allowed unpickling load moved: update this test"
 
 
 # ------------------------------------------------ a frame that crashes its worker

@@ -8,7 +8,10 @@ pyramid is the target, as the method distils the stereo teacher's features.
 named ``features_4``, ``features_8``, ``features_16``, ``features_32`` (any
 non-empty subset; :data:`ONNX_FEATURE_OUTPUTS`): the left image's features,
 [B, C_s, H/s, W/s] with a static C_s, at stride s = 4 … 32 (FoundationStereo's
-own pyramid is 1/4 … 1/32).
+own pyramid is 1/4 … 1/32). A feature network alone (input ``left`` only, the
+same convention) is accepted too: ``sde teacher export-foundation`` writes
+FoundationStereo's that way (:mod:`train.foundation_teacher`). A graph with a
+static H, W (that one) takes exactly that size.
 ``hf:DIR`` — Depth Anything V2's neck (the fallback when no stereo teacher in a
 loadable form is at hand).
 """
@@ -16,6 +19,8 @@ loadable form is at hand).
 from __future__ import annotations
 
 import json
+import warnings
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -97,6 +102,29 @@ class StereoFeatureTeacher(nn.Module):
 
 
 ONNX_FEATURE_OUTPUTS = {4: "features_4", 8: "features_8", 16: "features_16", 32: "features_32"}
+# The output types the GPU path can bind to torch tensors: (torch dtype, numpy dtype).
+ONNX_OUTPUT_DTYPES = {"tensor(float)": (torch.float32, np.float32), "tensor(float16)": (torch.float16, np.float16)}
+CPU_PROVIDER, CUDA_PROVIDER = "CPUExecutionProvider", "CUDAExecutionProvider"
+
+
+def onnx_feature_providers(device: str, available: Sequence[str]) -> tuple[list, str | None]:
+    """onnxruntime providers for a feature teacher on the training ``device``, given
+    the ``available`` ones (``ort.get_available_providers()``), and a note when the
+    device is not the CPU but the teacher has to run there.
+
+    ``cuda`` / ``cuda:N`` -> the CUDA provider on GPU N (the CPU behind it for any
+    operator it lacks) when this onnxruntime has it; anything else -> the CPU. Unlike
+    a curation backend's ``--device cuda``, a missing CUDA provider is not an error:
+    training still works, with the features copied to the GPU every step."""
+    target = torch.device(device)
+    if target.type == "cpu":
+        return [CPU_PROVIDER], None
+    if target.type == "cuda" and CUDA_PROVIDER in available:
+        return [(CUDA_PROVIDER, {"device_id": target.index or 0}), CPU_PROVIDER], None
+    why = ("this onnxruntime has no CUDAExecutionProvider (install onnxruntime-gpu)" if target.type == "cuda"
+           else f"onnxruntime has no provider for {target.type}")
+    return [CPU_PROVIDER], (f"the onnx: feature teacher runs on the CPU: {why}; its features are copied to {device} "
+                            "every step")
 
 
 class OnnxFeatureTeacher(nn.Module):
@@ -107,23 +135,34 @@ class OnnxFeatureTeacher(nn.Module):
     alone (shared weights), before the two meet in the cost volume, so swapping
     the inputs gives the right view's features. Both pairs go in *one* batch
     (left = [L; R], right = [R; L]), so the teacher runs once per training step;
-    only the feature outputs are fetched. Each output's stride is checked against
-    its name on a 64×64 probe. Runs in onnxruntime on the training device
-    (the CUDA provider for ``cuda``); no gradient.
+    only the feature outputs are fetched. A feature network (input ``left`` alone)
+    gets [L; R]. Each output's stride is checked against its name on a probe
+    (64×64, or the graph's static size). Runs in onnxruntime on the training device:
+    on ``cuda`` with the CUDA provider, the torch tensors are bound to the session
+    in place (IO binding: no copy through host memory); else on the CPU, saying so
+    once (:func:`onnx_feature_providers`). No gradient.
     """
 
     def __init__(self, path: Path, device: str = "cpu") -> None:
         super().__init__()
         import onnxruntime as ort
 
-        from stereo_data_engine.label.backends.device import onnx_providers
-
         self.path = path
-        self.session = ort.InferenceSession(str(path), providers=onnx_providers(device))
-        inputs = [i.name for i in self.session.get_inputs()]
+        providers, note = onnx_feature_providers(device, ort.get_available_providers())
+        self.session = ort.InferenceSession(str(path), providers=providers)
+        on_cuda = CUDA_PROVIDER in self.session.get_providers()
+        if providers[0] != CPU_PROVIDER and not on_cuda:
+            note = (f"the onnx: feature teacher runs on the CPU: onnxruntime could not start CUDA (providers in use: "
+                    f"{', '.join(self.session.get_providers())}); its features are copied to {device} every step")
+        if note:
+            warnings.warn(note, RuntimeWarning, stacklevel=2)  # the teacher is built once per run: said once
+        self.cuda_device_id = (torch.device(device).index or 0) if on_cuda else None
+        inputs = {i.name: i for i in self.session.get_inputs()}
         outputs = {o.name: o for o in self.session.get_outputs()}
-        if sorted(inputs) != ["left", "right"]:
-            raise ValueError(f"feature teacher {path}: inputs {inputs}, expected left and right")
+        if sorted(inputs) not in (["left", "right"], ["left"]):
+            raise ValueError(f"feature teacher {path}: inputs {sorted(inputs)}, expected left and right (a stereo "
+                             "teacher) or left alone (a feature network)")
+        self.pair_inputs = "right" in inputs
         named = {s: n for s, n in ONNX_FEATURE_OUTPUTS.items() if n in outputs}
         if not named:
             hint = " (rename 'features' to features_<stride>)" if "features" in outputs else ""
@@ -137,14 +176,20 @@ class OnnxFeatureTeacher(nn.Module):
             self.channels[stride] = channels
         self.strides = tuple(self.channels)
         self.output_names = [named[s] for s in self.strides]
+        self.output_dtypes = [ONNX_OUTPUT_DTYPES.get(outputs[n].type) for n in self.output_names]
+        height, width = inputs["left"].shape[2:]
+        # A graph traced at one size (FoundationStereo's resizes for its ViT are) takes only that size.
+        self.input_size = (height, width) if isinstance(height, int) and isinstance(width, int) else None
         self._probe()
 
     def _probe(self) -> None:
-        x = np.zeros((1, 3, 64, 64), np.float32)
-        for stride, feat in zip(self.strides, self.session.run(self.output_names, {"left": x, "right": x})):
-            if feat.shape[-2:] != (64 // stride, 64 // stride):
+        h, w = self.input_size or (64, 64)
+        x = np.zeros((1, 3, h, w), np.float32)
+        feeds = {"left": x, "right": x} if self.pair_inputs else {"left": x}
+        for stride, feat in zip(self.strides, self.session.run(self.output_names, feeds)):
+            if feat.shape[-2:] != (h // stride, w // stride):
                 raise ValueError(f"feature teacher {self.path}: 'features_{stride}' is {feat.shape[-2:]} for a "
-                                 f"64x64 input, not at stride {stride}")
+                                 f"{h}x{w} input, not at stride {stride}")
 
     def train(self, mode: bool = True) -> "OnnxFeatureTeacher":
         return super().train(False)
@@ -152,12 +197,45 @@ class OnnxFeatureTeacher(nn.Module):
     @torch.no_grad()
     def forward(self, images: torch.Tensor) -> dict[int, torch.Tensor]:
         """(2B, 3, H, W): left images first, then right -> ``{stride: (2B, C_s, H/s, W/s)}``."""
+        if self.input_size is not None and tuple(images.shape[-2:]) != self.input_size:
+            h, w = self.input_size
+            raise ValueError(f"feature teacher {self.path} takes {h}x{w} images (its graph has that static size), "
+                             f"got {images.shape[-2]}x{images.shape[-1]} (the training crop, padded to 32): export it "
+                             f"at --height {images.shape[-2]} --width {images.shape[-1]}, or train with --crop {h} {w}")
         b = images.shape[0] // 2
+        if self.cuda_device_id is not None and images.is_cuda:
+            return self._run_bound(images.detach().float().contiguous())
         x = images.detach().float().cpu().numpy()
-        left = np.ascontiguousarray(x)  # [L; R]
-        right = np.ascontiguousarray(np.concatenate([x[b:], x[:b]]))  # [R; L]
-        feats = self.session.run(self.output_names, {"left": left, "right": right})
+        feeds = {"left": np.ascontiguousarray(x)}  # [L; R]
+        if self.pair_inputs:
+            feeds["right"] = np.ascontiguousarray(np.concatenate([x[b:], x[:b]]))  # [R; L]
+        feats = self.session.run(self.output_names, feeds)
         return {s: torch.from_numpy(f).to(images.device) for s, f in zip(self.strides, feats)}
+
+    def _run_bound(self, left: torch.Tensor) -> dict[int, torch.Tensor]:
+        """One session run on the GPU: the (2B, 3, H, W) float32 CUDA tensor [L; R] (and [R; L]) bound as
+        inputs, the outputs written straight into new CUDA tensors."""
+        b, h, w = left.shape[0] // 2, left.shape[2], left.shape[3]
+        device = self.cuda_device_id
+        binding = self.session.io_binding()
+        inputs = {"left": left}
+        if self.pair_inputs:
+            inputs["right"] = torch.cat([left[b:], left[:b]]).contiguous()
+        for name, tensor in inputs.items():
+            binding.bind_input(name, "cuda", device, np.float32, tuple(tensor.shape), tensor.data_ptr())
+        feats = {}
+        for stride, name, dtypes in zip(self.strides, self.output_names, self.output_dtypes):
+            if dtypes is None:
+                raise ValueError(f"feature teacher {self.path}: {name!r} must be float32 or float16 on the GPU")
+            out = torch.empty((2 * b, self.channels[stride], h // stride, w // stride), dtype=dtypes[0],
+                              device=left.device)
+            binding.bind_output(name, "cuda", device, dtypes[1], tuple(out.shape), out.data_ptr())
+            feats[stride] = out
+        # onnxruntime works on its own CUDA stream: the inputs torch queued must be written first.
+        torch.cuda.current_stream(left.device).synchronize()
+        self.session.run_with_iobinding(binding)
+        binding.synchronize_outputs()  # the outputs are written before torch reads them
+        return feats
 
 
 def load_feature_teacher(spec: str, device: str = "cpu") -> FeatureTeacher | StereoFeatureTeacher | OnnxFeatureTeacher:
