@@ -223,3 +223,34 @@ def test_validation_sharing_sources_with_training_is_said():
     assert record["val_shared_sources"] == ["/v/a.mp4"]
     assert any("1 source(s) feed both training and validation" in w for w in leakage_warnings(record))
     assert leakage_warnings(training_record(train_frames, {"v.tar": [FrameRef("c-0", "/v/c.mp4", 0)]})) == []
+
+
+def test_imported_benchmark_mixed_in_through_the_cli_is_caught_by_eval(tmp_path, one_torch_thread):
+    """`sde import middlebury` -> `sde train distill --mix` -> `sde eval`: refused on the imported pair."""
+    from typer.testing import CliRunner
+
+    from cli.main import app
+
+    runner = CliRunner()
+    _benchmark_scene(tmp_path / "imported" / "trainingQ", "Seen", 1)
+    result = runner.invoke(app, ["import", "middlebury", str(tmp_path / "imported"), "--resolution", "Q",
+                                 "--out", str(tmp_path / "mb-shards")])
+    assert result.exit_code == 0, result.output
+    curated = tmp_path / "curated"
+    write_shards(curated, plane_samples(2, 32, 48, 4), per_shard=1)
+    run = tmp_path / "run"
+    result = runner.invoke(app, ["train", "distill", "--shards", str(curated), "--mix", f"{tmp_path / 'mb-shards'}=0.5",
+                                 "--out", str(run), "--config", "tiny", "--steps", "1", "--batch-size", "1",
+                                 "--crop", "32", "48", "--num-workers", "0", "--warmup-steps", "0", "--device", "cpu"])
+    assert result.exit_code == 0, result.output
+    assert "1 middlebury pair(s) (Seen)" in " ".join(result.output.split())
+    bench = tmp_path / "bench" / "trainingQ"
+    _benchmark_scene(bench, "Seen", 1)
+    _benchmark_scene(bench, "Other", 3)
+    result = runner.invoke(app, ["eval", str(run / "student"), "--dataset", f"middlebury-Q:{bench}", "--device", "cpu"])
+    assert result.exit_code == 2 and "trained on 1 of the 2 middlebury-Q pairs" in " ".join(result.output.split())
+    result = runner.invoke(app, ["eval", str(run / "student"), "--dataset", f"middlebury-Q:{bench}", "--device", "cpu",
+                                 "--allow-seen", "--json"])
+    assert result.exit_code == 0, result.output
+    summary = json.loads(result.stdout)
+    assert summary["models"][0]["summary"]["seen_in_training"] == 1
