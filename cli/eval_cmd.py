@@ -47,7 +47,7 @@ def _user_errors() -> tuple[type[BaseException], ...]:
 
 def eval_cmd(
     models: List[str] = typer.Argument(..., help=_MODEL_HELP),
-    dataset: str = typer.Option(..., "--dataset", "-d", help="Benchmark as KIND:DIR; KIND: middlebury-F, middlebury-H, middlebury-Q (or middlebury with --resolution), eth3d, kitti2012, kitti2015, folder (left/, right/, disparity/ PFM)."),
+    dataset: str = typer.Option(..., "--dataset", "-d", help="Benchmark as KIND:DIR; KIND: middlebury-F, middlebury-H, middlebury-Q (or middlebury with --resolution), eth3d, kitti2012, kitti2015, sceneflow (sceneflow-final: the final pass), folder (left/, right/, disparity/ PFM)."),
     resolution: Optional[str] = typer.Option(None, "--resolution", help="Middlebury resolution for middlebury:DIR: F (full), H (half) or Q (quarter); full-resolution scenes are downscaled when the folder of that resolution is absent."),
     out: Optional[Path] = typer.Option(None, "--out", "-o", help="Folder for per_image.parquet (one row per image per model), summary.json and panels/."),
     worst: int = typer.Option(0, "--worst", help="Write panels (left | ground truth | prediction | error) of the N worst images per model to OUT/panels/ (needs --out)."),
