@@ -39,6 +39,9 @@ ROOT = Path(__file__).resolve().parents[1]
 PROJECT = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
 OWN_PACKAGES = {"stereo_data_engine", "train", "cli", "schemas", "benchmarks", "tests"}
 TEST_HELPERS = {p.stem for p in (ROOT / "tests").glob("*.py")}  # conftest, s3_server, ...
+# Packages a test writes into its tmp_path and imports from there: the stand-in
+# FoundationStereo checkout of tests/test_foundation_teacher.py (core/extractor.py).
+TEST_HELPERS |= {"core"}
 # Package code -> the sections its module-level imports may come from.
 MODULE_LEVEL_SECTIONS = {"stereo_data_engine": {"core"}, "cli": {"core"}, "train": {"core", "train"}}
 # Distributions the code never imports because fsspec imports them for a URL
@@ -205,8 +208,8 @@ def test_the_check_fails_on_a_deleted_a_moved_and_an_unused_declaration():
     extras = {**PROJECT["optional-dependencies"], "arrays": ["numpy>=1.24"]}
     moved = dependency_problems({**_without(PROJECT, "numpy"), "optional-dependencies": extras})
     assert any("imports 'numpy' at module level, but it is declared only in an extra (arrays)" in p for p in moved)
-    unused = dependency_problems({**PROJECT, "dependencies": PROJECT["dependencies"] + ["pyyaml>=6"]})
-    assert "pyproject.toml dependencies: 'pyyaml' is declared but nothing in stereo_data_engine/, train/ or cli/ " \
+    unused = dependency_problems({**PROJECT, "dependencies": PROJECT["dependencies"] + ["tabulate>=0.9"]})
+    assert "pyproject.toml dependencies: 'tabulate' is declared but nothing in stereo_data_engine/, train/ or cli/ " \
            "imports it" in unused
 
 

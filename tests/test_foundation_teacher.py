@@ -100,7 +100,7 @@ def save_checkpoint(repo: Path, folder: Path, vit_size: str = "vits", **extra) -
     from train.foundation_teacher import ModelArgs
 
     with checkout_on_path(repo):
-        from core.extractor import Feature
+        from core.extractor import Feature  # the stand-in checkout's, on sys.path now
 
         torch.manual_seed(0)
         net = StandInStereo(Feature(ModelArgs(vit_size=vit_size)))
