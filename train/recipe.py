@@ -26,6 +26,10 @@ scratch: they are short). Held-out data (``val_shards``, else the last tenth of
 ``shards``) is never trained on; it gives the search its Δerror, every stage its EPE
 and the two trainer stages their validation at every checkpoint (``val_epe`` in
 their ``metrics.jsonl``).
+
+Under torchrun every rank runs :func:`run_recipe`; :data:`STAGE_RANKS` says where each
+stage runs (docs/training-recipe.md, "Under torchrun"). Rank 0 alone writes recipe.json,
+every stage.json and summary.json; the other ranks get its records.
 """
 
 from __future__ import annotations
@@ -39,14 +43,18 @@ from pathlib import Path
 from typing import Callable
 
 import torch
+import torch.distributed as dist
 
 from stereo_data_engine.student.checkpoint import load_student
 
 from .distill import DistillConfig, config_from_dict, train
-from .distributed import resolve_device
+from .distributed import Ranks, init_distributed
 from .loader import AugmentConfig, CuratedShards, expand_shards, make_loader
 
 STAGES = ("distill", "search", "prune", "finetune", "export")
+# Under torchrun: "every" rank runs the stage (the trainers are data-parallel, the search
+# splits its candidates' training itself), or rank 0 alone ("main") while the others wait.
+STAGE_RANKS = {"distill": "every", "search": "every", "prune": "main", "finetune": "every", "export": "main"}
 STAGE_FILE = "stage.json"
 # May change between a run and its resumption (they do not change what is computed).
 BOOKKEEPING = frozenset({"out", "device", "num_workers", "search_workers", "log_every", "ckpt_every"})
@@ -246,20 +254,43 @@ def feature_teacher_warning(cfg: RecipeConfig) -> str | None:
             "give --feature-teacher onnx:FILE (e.g. FoundationStereo's features_4..features_32) or torch:CKPT")
 
 
+def _require_shared(run: Path) -> None:
+    if not (run / "recipe.json").is_file():
+        raise FileNotFoundError(f"{run / 'recipe.json'}, written by rank 0, is not visible on this rank: under "
+                                "torchrun --out must be on storage every rank sees")
+
+
 def run_recipe(cfg: RecipeConfig, log: Log = _quiet) -> dict:
     """Run (or resume) the chain; returns the summary also written to ``RUN/summary.json``.
 
     Without ``feature_teacher`` the chain still runs, but says so first
-    (:func:`feature_teacher_warning`) and records it in ``summary["warnings"]``."""
+    (:func:`feature_teacher_warning`) and records it in ``summary["warnings"]``.
+    Under torchrun every rank calls it and gets the same summary; rank 0 alone logs,
+    but for the other ranks' own search training lines."""
+    train_urls, val_urls = split_shards(cfg.shards, cfg.val_shards)  # bad inputs fail before anything is written
+    owns_group = not dist.is_initialized()
+    env, device = init_distributed(cfg.device)  # once, for every stage (train() keeps a group it did not make)
+    try:
+        ranks = Ranks(env)
+        summary = _run_stages(cfg, train_urls, val_urls, str(device), ranks, log)
+        ranks.close()
+        return summary
+    finally:
+        if owns_group and env.distributed and dist.is_initialized():
+            dist.destroy_process_group()
+
+
+def _run_stages(cfg: RecipeConfig, train_urls: list[str], val_urls: list[str], device: str, ranks: Ranks,
+                log: Log) -> dict:
     from .search import SearchSettings, evaluate_epe, run_search
 
     run = Path(cfg.out)
-    train_urls, val_urls = split_shards(cfg.shards, cfg.val_shards)  # bad inputs fail before anything is written
-    device = str(resolve_device(cfg.device))
-    _check_config(run, cfg)
+    say = log if ranks.is_main else _quiet  # one copy of every line
+    ranks.on_main(lambda: _check_config(run, cfg), "the recipe.json check")
+    ranks.on_every(lambda: _require_shared(run), "the shared-storage check")
     warnings = [w for w in (feature_teacher_warning(cfg),) if w]
     for warning in warnings:
-        log(warning)
+        say(warning)
     records: dict[str, dict] = {}
     shards = "::".join(train_urls)
 
@@ -281,14 +312,18 @@ def run_recipe(cfg: RecipeConfig, log: Log = _quiet) -> dict:
             budget_ms=cfg.budget_ms, budget_fraction=cfg.budget_fraction if cfg.budget_ms is None else None,
             time_size=cfg.time_size, warmup=cfg.time_warmup, repeats=cfg.time_repeats, seed=cfg.seed,
         )
-        train_b = fixed_batches(train_urls, cfg.search_train_batches, cfg.search_batch_size, cfg.search_crop, cfg.seed)
-        val_b = fixed_batches(val_urls, cfg.search_val_batches, cfg.search_batch_size, cfg.search_crop, cfg.seed)
+        train_b = val_b = None  # rank 0 alone stores them; the other ranks read the stored file
+        if ranks.is_main:
+            train_b = fixed_batches(train_urls, cfg.search_train_batches, cfg.search_batch_size, cfg.search_crop,
+                                    cfg.seed)
+            val_b = fixed_batches(val_urls, cfg.search_val_batches, cfg.search_batch_size, cfg.search_crop, cfg.seed)
         restriction = None
         if cfg.search_restriction is not None:  # the --candidates file format, block keys as strings
             restriction = {**cfg.search_restriction}
             if "blocks" in restriction:
                 restriction["blocks"] = {int(k): v for k, v in restriction["blocks"].items()}
-        summary = run_search(records["distill"]["student"], run / "search", train_b, val_b, settings, restriction, log)
+        summary = run_search(records["distill"]["student"], run / "search", train_b, val_b, settings, restriction, log,
+                             ranks)
         summary.pop("rows")
         return {"student": summary["checkpoint"], "chosen": summary["chosen"], "plot": summary.get("plot"),
                 "table": summary["table"], "timing_device": summary["timing_device"]}
@@ -317,37 +352,53 @@ def run_recipe(cfg: RecipeConfig, log: Log = _quiet) -> dict:
         report = export_onnx(records["finetune"]["student"], path, iters=iters if iters is not None else DEFAULT_ITERS)
         return {"onnx": str(path), "parity_max_abs_diff_px": report.max_abs_diff_px, "iters": iters}
 
+    def run_stage(stage: str, work: Callable[[], dict]) -> dict:
+        """``work`` timed, on the ranks :data:`STAGE_RANKS` names; rank 0 writes its
+        stage.json (:func:`_mark`); every rank returns rank 0's record."""
+        def timed() -> dict:
+            if ranks.is_main:
+                (run / stage).mkdir(parents=True, exist_ok=True)
+            start = time.perf_counter()
+            record = work()
+            record["seconds"] = round(time.perf_counter() - start, 2)
+            return record
+
+        if STAGE_RANKS[stage] == "main":
+            return ranks.on_main(lambda: _mark(run, stage, timed()), f"the {stage} stage")
+        record = timed()
+        return ranks.on_main(lambda: _mark(run, stage, record), f"the {stage} stage")
+
     steps = {"distill": stage_distill, "search": stage_search, "prune": stage_prune, "finetune": stage_finetune,
              "export": stage_export}
     for stage in STAGES:
-        done = _done(run, stage)
+        done = ranks.on_main(lambda: _done(run, stage), f"reading {stage}/{STAGE_FILE}")  # one decision for all
         if done is not None:
-            log(f"{stage}: done ({run / stage / STAGE_FILE})")
+            say(f"{stage}: done ({run / stage / STAGE_FILE})")
             records[stage] = done
             continue
-        log(f"{stage}: running")
-        (run / stage).mkdir(parents=True, exist_ok=True)
-        start = time.perf_counter()
-        record = steps[stage]()
-        record["seconds"] = round(time.perf_counter() - start, 2)
-        records[stage] = _mark(run, stage, record)
-        log(f"{stage}: finished in {record['seconds']:.1f} s")
+        say(f"{stage}: running")
+        records[stage] = run_stage(stage, steps[stage])
+        say(f"{stage}: finished in {records[stage]['seconds']:.1f} s")
 
-    held_out = fixed_batches(val_urls, cfg.search_val_batches, cfg.search_batch_size, cfg.search_crop, cfg.seed)
-    models = {stage: records[stage]["student"] for stage in ("distill", "search", "prune", "finetune")}
-    epe = {}
-    for stage, path in models.items():
-        model = load_student(path, map_location=device)
-        epe[stage] = evaluate_epe(model, held_out)
-        del model
-    summary = {"run": str(run), "stages": records, "held_out_epe_px": epe, "warnings": warnings,
-               "feature_teacher": cfg.feature_teacher,
-               "parameters": {s: sum(p.numel() for p in load_student(p).parameters()) for s, p in models.items()}}
-    (run / "summary.json").write_text(json.dumps(to_portable(summary, run), indent=1) + "\n")
+    def evaluate_held_out() -> dict:
+        held_out = fixed_batches(val_urls, cfg.search_val_batches, cfg.search_batch_size, cfg.search_crop, cfg.seed)
+        models = {stage: records[stage]["student"] for stage in ("distill", "search", "prune", "finetune")}
+        epe = {}
+        for stage, path in models.items():
+            model = load_student(path, map_location=device)
+            epe[stage] = evaluate_epe(model, held_out)
+            del model
+        summary = {"run": str(run), "stages": records, "held_out_epe_px": epe, "warnings": warnings,
+                   "feature_teacher": cfg.feature_teacher,
+                   "parameters": {s: sum(p.numel() for p in load_student(p).parameters()) for s, p in models.items()}}
+        (run / "summary.json").write_text(json.dumps(to_portable(summary, run), indent=1) + "\n")
+        return summary
+
+    summary = ranks.on_main(evaluate_held_out, "the held-out evaluation")
     if torch.cuda.is_available():
         torch.cuda.empty_cache()
     return summary
 
 
-__all__ = ["BOOKKEEPING", "STAGES", "STAGE_FILE", "RecipeConfig", "feature_teacher_warning", "fixed_batches",
-           "from_portable", "run_recipe", "split_shards", "to_portable"]
+__all__ = ["BOOKKEEPING", "STAGES", "STAGE_FILE", "STAGE_RANKS", "RecipeConfig", "feature_teacher_warning",
+           "fixed_batches", "from_portable", "run_recipe", "split_shards", "to_portable"]

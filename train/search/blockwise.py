@@ -174,7 +174,8 @@ def run_candidate_task(task: Mapping[str, Any]) -> dict:
 
     ``task`` keys: ``reference`` (checkpoint dir), ``reference_sha256``, ``data``
     (a :func:`save_batches` file), ``data_sha256``, ``block``, ``spec`` (BlockSpec
-    fields), ``out_dir``, ``steps``, ``lr``, ``device``, ``seed``, ``threads`` (0 = keep).
+    fields), ``out_dir``, ``steps``, ``lr``, ``device``, ``seed``, ``threads`` (0 = keep);
+    optionally ``trainer_rank`` (the torchrun rank given the task, kept in the record).
     Returns the candidate's ``spec.json`` content plus ``"trained_now"``.
     """
     spec = BlockSpec(**task["spec"])
@@ -206,6 +207,8 @@ def run_candidate_task(task: Mapping[str, Any]) -> dict:
         "reference_sha256": task["reference_sha256"],
         "data_sha256": task["data_sha256"],
     }
+    if "trainer_rank" in task:
+        payload["trainer_rank"] = int(task["trainer_rank"])
     save_candidate(task["out_dir"], int(task["block"]), spec, module, payload)
     return {**read_candidate_record(task["out_dir"]), "trained_now": True}
 

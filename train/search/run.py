@@ -16,6 +16,7 @@ from stereo_data_engine.inspect import svgplot
 from stereo_data_engine.student.checkpoint import WEIGHTS_FILE, load_student, save_student
 from stereo_data_engine.student.model import StudentStereo
 
+from ..distributed import Ranks
 from .batches import Batch, batches_fingerprint, file_sha256, load_batches, save_batches
 from .blockwise import build_candidate, train_candidates
 from .knapsack import Selection, pareto_front, select_architecture
@@ -122,27 +123,29 @@ def plot_pareto(points: Sequence[Selection], rows: Sequence[Mapping], path: str 
     return Path(path)
 
 
-def run_search(
-    reference: str | Path,
-    out: str | Path,
-    train_batches: Sequence[Batch] | None,
-    val_batches: Sequence[Batch] | None,
-    settings: SearchSettings = SearchSettings(),
-    restriction: Mapping | None = None,
-    log: Log = _quiet,
-) -> dict:
-    """The whole search (module doc), resumable: re-running with the same ``out`` reuses
-    stored data, timings, trained candidates and measurements.
+@dataclass
+class _Plan:
+    """What rank 0 knows after timing (:func:`_time_and_plan`), for :func:`_measure_and_select`."""
 
-    Args:
-        reference: the reference student checkpoint directory.
-        out: the run directory.
-        train_batches, val_batches: fixed lists of batches (None: those stored in ``out``).
-    Returns:
-        A summary dict (reference EPE, counts, chosen architecture if ``budget_ms`` is set,
-        paths of everything written).
-    """
-    run = Path(out)
+    model: StudentStereo
+    ref_path: Path
+    val: list[Batch]
+    val_fp: str
+    candidates: list[Candidate]
+    times: dict[str, dict]
+    reference_filter_ms: float
+    budget_ms: float | None
+    precision: str
+    tasks: list[dict]
+
+    def delta_t(self, c: Candidate) -> float:
+        return self.times[c.key]["block_ms"] - self.times[c.key]["reference_block_ms"]
+
+
+def _time_and_plan(reference: str | Path, run: Path, train_batches: Sequence[Batch] | None,
+                   val_batches: Sequence[Batch] | None, settings: SearchSettings, restriction: Mapping | None,
+                   log: Log) -> _Plan:
+    """Store the data, time every candidate (resumable) and list the training tasks."""
     run.mkdir(parents=True, exist_ok=True)
     device = torch.device(settings.device)
     ref_path = Path(reference)
@@ -175,9 +178,6 @@ def run_search(
         log(f"timed {n}/{len(candidates)} {cand.key}: {paired.delta_ms:+.3f} ms "
             f"(pairs' quartiles {paired.delta_q25_ms:+.3f} .. {paired.delta_q75_ms:+.3f})")
 
-    def delta_t(c: Candidate) -> float:
-        return times[c.key]["block_ms"] - times[c.key]["reference_block_ms"]
-
     # Each block's own time in the reference (median over its paired measurements).
     reference_ms = {}
     for cand in candidates:
@@ -189,8 +189,9 @@ def run_search(
         log(f"budget: {settings.budget_fraction:.0%} of the searched blocks' {reference_filter_ms:.3f} ms "
             f"-> Δτ = {budget_ms:+.3f} ms")
 
-    eligible = [c for c in candidates if not settings.require_faster or delta_t(c) < 0]
-    tasks = [
+    plan = _Plan(model, ref_path, val, val_fp, candidates, times, reference_filter_ms, budget_ms, precision, [])
+    eligible = [c for c in candidates if not settings.require_faster or plan.delta_t(c) < 0]
+    plan.tasks = [
         {
             "reference": str(ref_path), "reference_sha256": ref_sha, "data": str(train_file), "data_sha256": train_fp,
             "block": c.block, "spec": dataclasses.asdict(c.spec), "out_dir": str(candidate_dir(run, c)),
@@ -199,20 +200,35 @@ def run_search(
         }
         for c in eligible
     ]
-    log(f"training {len(tasks)} candidates{' faster than their block' if settings.require_faster else ''} "
-        f"({settings.workers} worker(s))")
-    records = train_candidates(tasks, settings.workers, log)
+    return plan
 
+
+def _train_share(tasks: list[dict], settings: SearchSettings, ranks: Ranks, log: Log) -> list[dict]:
+    """This rank's share of the tasks, trained: the i-th task by rank i % world size (each
+    into its own candidate folder); all of them in one process."""
+    env = ranks.env
+    if not env.distributed:
+        return train_candidates(tasks, settings.workers, log)
+    share = [{**t, "trainer_rank": env.rank} for t in tasks[env.rank::env.world_size]]
+    return train_candidates(share, settings.workers, lambda m: log(f"rank {env.rank}: {m}"))
+
+
+def _measure_and_select(plan: _Plan, records: list[dict], run: Path, settings: SearchSettings) -> dict:
+    """Δerror of every trained candidate (resumable), the table, the Pareto family and,
+    with a budget, the chosen architecture assembled; returns the summary."""
+    model, val, candidates, times = plan.model, plan.val, plan.candidates, plan.times
+    device = torch.device(settings.device)
     ref_epe = evaluate_epe(model, val, settings.eval_iters)
-    measure_key = {"val_sha256": val_fp, "eval_iters": settings.eval_iters}
+    measure_key = {"val_sha256": plan.val_fp, "eval_iters": settings.eval_iters}
     rows: list[dict] = []
     for i, spec in enumerate(model.config.cost_filter):
         rows.append({"block": i, "name": REFERENCE, "kind": spec.kind, "spec": json.dumps(dataclasses.asdict(spec)),
                      "status": "reference", "delta_error": 0.0, "delta_time_ms": 0.0, "epe": ref_epe})
-    by_key = {Path(t["out_dir"]).name: rec for t, rec in zip(tasks, records)}
+    by_key = {Path(t["out_dir"]).name: rec for t, rec in zip(plan.tasks, records)}
     for cand in candidates:
         row = {"block": cand.block, "name": cand.name, "kind": cand.spec.kind,
-               "spec": json.dumps(dataclasses.asdict(cand.spec)), "delta_time_ms": delta_t(cand), **times[cand.key]}
+               "spec": json.dumps(dataclasses.asdict(cand.spec)), "delta_time_ms": plan.delta_t(cand),
+               **times[cand.key]}
         if cand.key not in by_key:
             rows.append({**row, "status": "slower", "delta_error": None})
             continue
@@ -232,17 +248,17 @@ def run_search(
     front = pareto_front(selectable, num_blocks=len(model.config.cost_filter))
     (run / "pareto.json").write_text(json.dumps([p.as_dict() for p in front], indent=2) + "\n")
     summary: dict[str, Any] = {
-        "reference": str(ref_path),
+        "reference": str(plan.ref_path),
         "reference_epe": ref_epe,
         "device": _device_name(device),
         "timing_device": device.type,  # timings are only valid for the device they were measured on
-        "timing": f"{'CUDA events' if device.type == 'cuda' else 'CPU perf_counter'}, {precision}, "
+        "timing": f"{'CUDA events' if device.type == 'cuda' else 'CPU perf_counter'}, {plan.precision}, "
                   f"median of {settings.repeats} alternating pairs after {settings.model_warmup} whole-model "
                   f"warm-up passes and {settings.warmup} warm-up pairs per candidate; cuDNN autotuner on",
-        "reference_blocks_ms": reference_filter_ms,
+        "reference_blocks_ms": plan.reference_filter_ms,
         "time_size": list(settings.time_size),
         "candidates": len(candidates),
-        "trained": len(tasks),
+        "trained": len(plan.tasks),
         "trained_now": sum(bool(r["trained_now"]) for r in records),
         "pareto_points": len(front),
         "table": str(run / "candidates.parquet"),
@@ -252,8 +268,8 @@ def run_search(
         r["chosen"] = None
     write_table(rows, run / "candidates.parquet")  # before selecting: an infeasible budget keeps the table
     chosen = None
-    if budget_ms is not None:
-        chosen = select_architecture(selectable, budget_ms, num_blocks=len(model.config.cost_filter))
+    if plan.budget_ms is not None:
+        chosen = select_architecture(selectable, plan.budget_ms, num_blocks=len(model.config.cost_filter))
         picked = set(zip(chosen.blocks, chosen.choice))
         for r in rows:
             r["chosen"] = (r["block"], r["name"]) in picked
@@ -267,3 +283,50 @@ def run_search(
     summary["plot"] = str(plot_pareto(front, rows, run / "pareto.svg", chosen))
     summary["rows"] = rows
     return summary
+
+
+def run_search(
+    reference: str | Path,
+    out: str | Path,
+    train_batches: Sequence[Batch] | None,
+    val_batches: Sequence[Batch] | None,
+    settings: SearchSettings = SearchSettings(),
+    restriction: Mapping | None = None,
+    log: Log = _quiet,
+    ranks: Ranks | None = None,
+) -> dict:
+    """The whole search (module doc), resumable: re-running with the same ``out`` reuses
+    stored data, timings, trained candidates and measurements.
+
+    Under torchrun every rank calls it with the same ``ranks``
+    (:class:`train.distributed.Ranks`; None: one process): rank 0 alone stores the data
+    and times every candidate (one device, one clock: Δtimes that compare), the ranks
+    split the training (:func:`_train_share`), and rank 0 alone measures Δerror, selects
+    and assembles while the others wait. Only rank 0 needs the batches and logs, but for
+    the other ranks' own training lines (``rank N: ...``).
+
+    Args:
+        reference: the reference student checkpoint directory.
+        out: the run directory.
+        train_batches, val_batches: fixed lists of batches (None: those stored in ``out``).
+    Returns:
+        A summary dict (reference EPE, counts, chosen architecture if ``budget_ms`` is set,
+        paths of everything written); rank 0's on every rank.
+    """
+    ranks = ranks or Ranks()
+    run = Path(out)
+    plan: _Plan | None = None
+
+    def time_candidates() -> list[dict]:
+        nonlocal plan
+        plan = _time_and_plan(reference, run, train_batches, val_batches, settings, restriction, log)
+        per_rank = f" on each of {ranks.env.world_size} ranks" if ranks.env.distributed else ""
+        log(f"training {len(plan.tasks)} candidates{' faster than their block' if settings.require_faster else ''} "
+            f"({settings.workers} worker(s){per_rank})")
+        return plan.tasks
+
+    tasks = ranks.on_main(time_candidates, "search timing")
+    shares = ranks.on_every(lambda: _train_share(tasks, settings, ranks, log), "search training")
+    world_size = ranks.env.world_size
+    records = [shares[i % world_size][i // world_size] for i in range(len(tasks))]  # back in task order
+    return ranks.on_main(lambda: _measure_and_select(plan, records, run, settings), "search selection")
