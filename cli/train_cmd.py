@@ -160,14 +160,18 @@ def parse_mix(values: Optional[List[str]]) -> tuple[tuple[str, float], ...]:
 
 @train_app.command()
 def recipe(
-    shards: str = typer.Option(..., "--shards", help="Curated shards (same syntax as distill). The last tenth is held out unless --val-shards is given."),
-    out: Path = typer.Option(..., "--out", "-o", help="Run folder: recipe.json, distill/, search/, prune/, finetune/, export/student.onnx, summary.json. Re-running resumes at the first unfinished stage."),
+    shards: str = typer.Option(..., "--shards", help="Curated shards (same syntax as distill). The last tenth is held out unless --val-shards or --val-split is given."),
+    out: Path = typer.Option(..., "--out", "-o", help="Run folder: recipe.json, distill/, search/, tune/, prune/, finetune/, export/student.onnx, summary.json. Re-running resumes at the first unfinished stage."),
     val_shards: Optional[str] = typer.Option(None, "--val-shards", help="Held-out shards for the search's delta-error and every stage's EPE; must not overlap --shards."),
+    val_split: str = typer.Option("shards", "--val-split", help="What is held out of --shards when --val-shards is not given: shards (the last tenth), source (whole videos, folders, imported scenes) or shot (whole shots)."),
+    val_fraction: float = typer.Option(0.1, "--val-fraction", help="Fraction of the sources or shots --val-split source|shot holds out, in (0, 1)."),
+    mix: Optional[List[str]] = typer.Option(None, "--mix", help="Other shards every trainer stage mixes in, as SHARDS=WEIGHT (repeatable; e.g. sde import fsd output=0.3): drawn with probability WEIGHT, --shards with the rest."),
     preset: str = typer.Option("full", "--preset", help="full (the GPU recipe, defaults below) or tiny (the whole chain in one to two minutes on a CPU; for trying it out)."),
     reference: Optional[str] = typer.Option(None, "--reference", help="Config of the heavy reference trained first (default: heavy; tiny preset: tiny-heavy)."),
     backbone_weights: Optional[Path] = typer.Option(None, "--backbone-weights", help="Local timm weights of the reference's backbone (.safetensors or weights-only .pt/.pth)."),
     feature_teacher: Optional[str] = typer.Option(None, "--feature-teacher", help="Feature teacher of the distill stage: onnx:FILE (outputs features_4..features_32, e.g. FoundationStereo's), torch:CKPT or hf:DIR (see distill). Without one the reference is trained without feature distillation, and a warning says so."),
     distill_steps: Optional[int] = typer.Option(None, "--distill-steps", help="Steps of the reference's distillation (full: 100000)."),
+    tune_steps: Optional[int] = typer.Option(None, "--tune-steps", help="Steps of end-to-end training of the searched student before pruning (full: 10000; 0 skips it; our choice, the paper is silent)."),
     finetune_steps: Optional[int] = typer.Option(None, "--finetune-steps", help="Steps of the pruning retrain (full: 20000)."),
     search_steps: Optional[int] = typer.Option(None, "--search-steps", help="Training steps per search candidate (full: 300)."),
     search_workers: int = typer.Option(1, "--search-workers", help="Search candidates trained in parallel (local processes)."),
@@ -181,8 +185,9 @@ def recipe(
     as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON on stdout."),
 ) -> None:
     """The whole student chain: distill the heavy reference -> blockwise search down to the
-    time budget -> prune the refiner -> retrain it (distill --init --train-only refiner)
-    -> export to ONNX. Every stage's output is in OUT; a re-run resumes."""
+    time budget -> tune the searched student end to end -> prune the refiner -> retrain it
+    (distill --init --train-only refiner) -> export to ONNX. Every stage's output is in OUT;
+    a re-run resumes. Multi-GPU: torchrun --nproc-per-node N $(which sde) train recipe ..."""
     from train.recipe import RecipeConfig, run_recipe
     from train.search import InfeasibleBudget
 
@@ -190,14 +195,16 @@ def recipe(
         fail(f"--preset must be full or tiny, got {preset!r}")
     given = {"reference": reference, "backbone_weights": str(backbone_weights) if backbone_weights else None,
              "feature_teacher": feature_teacher, "distill_steps": distill_steps,
-             "finetune_steps": finetune_steps, "search_steps": search_steps, "budget_fraction": budget_fraction,
+             "tune_steps": tune_steps, "finetune_steps": finetune_steps, "search_steps": search_steps, "budget_fraction": budget_fraction,
              "budget_ms": budget_ms, "prune_ratio": prune_ratio, "batch_size": batch_size, "num_workers": num_workers,
              "device": device}
     kw = {k: v for k, v in given.items() if v is not None}
     if budget_ms is not None and budget_fraction is None:
         kw["budget_fraction"] = None
-    kw.update(val_shards=val_shards, search_workers=search_workers, seed=seed)
+    kw.update(val_shards=val_shards, search_workers=search_workers, seed=seed, val_split=val_split,
+              val_fraction=val_fraction)
     try:
+        kw["mix"] = parse_mix(mix)
         cfg = (RecipeConfig.tiny(shards, str(out), **kw) if preset == "tiny"
                else RecipeConfig(shards=shards, out=str(out), **kw))
         summary = run_recipe(cfg, log=lambda m: console.print(

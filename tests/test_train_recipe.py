@@ -61,6 +61,14 @@ def test_the_recipe_writes_every_stage_and_chains_them(recipe_run):
         trained = load_file(str(run / "search" / "candidates" / f"{block:02d}_{name}" / "block.safetensors"))
         mine = searched.cost_filter.blocks[block].state_dict()
         assert trained.keys() == mine.keys() and all(torch.equal(trained[k], mine[k]) for k in trained)
+    # The tune stage trained the assembled student end to end, every part, from the searched weights.
+    tune_run = json.loads((run / "tune" / "run.json").read_text())
+    assert tune_run["init"] == stages["search"]["student"] and tune_run["train_only"] == []
+    tuned_whole = load_student(stages["tune"]["student"])
+    assert tuned_whole.config == searched.config
+    moved = {k.split(".")[0] for k, v in searched.state_dict().items()
+             if v.is_floating_point() and not torch.equal(v, tuned_whole.state_dict()[k])}
+    assert {"features", "cost_filter", "context", "update"} <= moved, moved
     pruned = load_student(stages["prune"]["student"])
     assert pruned.config.refiner.hidden < searched.config.refiner.hidden
     assert pruned.config.cost_filter == searched.config.cost_filter
@@ -72,12 +80,12 @@ def test_the_recipe_writes_every_stage_and_chains_them(recipe_run):
     assert changed == {"context", "update"}
     finetune = json.loads((run / "finetune" / "run.json").read_text())
     assert finetune["init"] == stages["prune"]["student"] and finetune["init_loss"] is False
-    assert finetune["hidden_teacher"] == stages["search"]["student"] and finetune["train_only"] == ["refiner"]
+    assert finetune["hidden_teacher"] == stages["tune"]["student"] and finetune["train_only"] == ["refiner"]
     assert (run / "export" / "student.onnx").is_file() and stages["export"]["parity_max_abs_diff_px"] < 0.05
-    for stage in ("distill", "finetune"):  # validated on the held-out shard at every checkpoint
+    for stage in ("distill", "tune", "finetune"):  # validated on the held-out shard at every checkpoint
         records = [json.loads(line) for line in (run / stage / "metrics.jsonl").read_text().splitlines()]
         assert records[-1]["val_pixels"] > 0 and records[-1]["val_epe"] is not None
-    assert set(summary["held_out_epe_px"]) == {"distill", "search", "prune", "finetune"}
+    assert set(summary["held_out_epe_px"]) == {"distill", "search", "tune", "prune", "finetune"}
     assert json.loads((run / "summary.json").read_text())["held_out_epe_px"] == summary["held_out_epe_px"]
 
 
@@ -87,7 +95,10 @@ def test_the_recipe_warns_loudly_without_a_feature_teacher(recipe_run):
     cfg, _, summary, logs = recipe_run
     assert cfg.feature_teacher is None
     assert logs[0].startswith("warning: no --feature-teacher") and "WITHOUT feature distillation" in logs[0]
-    assert summary["warnings"] == [logs[0]] and summary["feature_teacher"] is None
+    assert summary["warnings"][0] == logs[0] and summary["feature_teacher"] is None
+    # All the planes come from one source: the held-out shard shares it with training, and that is said too.
+    assert any("feed both training and validation" in w for w in summary["warnings"][1:])
+    assert all(w in logs for w in summary["warnings"])
     assert feature_teacher_warning(dataclasses.replace(cfg, feature_teacher="onnx:teacher.onnx")) is None
 
 
