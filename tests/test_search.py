@@ -527,3 +527,18 @@ def test_search_and_prune_commands_reject_an_unknown_device(reference_dir, tmp_p
                                           "--device", device])
         assert result.exit_code == 2, result.output
         assert message in " ".join(result.output.split()), result.output
+
+
+def test_the_solver_s_stray_debug_line_is_dropped_and_nothing_else(tmp_path):
+    """HiGHS writes a debugging line to fd 2 whatever its options say; the solve's other output is kept."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    code = ("import os\nfrom train.search.knapsack import _HIGHS_CHATTER, _without_highs_chatter\n"
+            "with _without_highs_chatter():\n"
+            "    os.write(2, b'before\\n' + _HIGHS_CHATTER + b'\\n' + b'a real warning\\n')\n"
+            "os.write(2, b'after\\n')\n")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, cwd=Path(__file__).resolve().parents[1])
+    assert done.returncode == 0, done.stderr
+    assert done.stderr == b"before\na real warning\nafter\n"

@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
+import contextlib
 import math
+import os
+import sys
+import tempfile
 from dataclasses import dataclass
 
 import numpy as np
@@ -75,6 +79,35 @@ def _knapsack_arrays(table, num_blocks: int | None):
     return rows, blocks, cost, weight, member
 
 
+# A debugging line the HiGHS build inside SciPy writes to the process's stderr now and then,
+# whatever its output options say (ERGO-Code/HiGHS's, seen by jump-dev/HiGHS.jl#312 too).
+_HIGHS_CHATTER = b"HighsMipSolverData::transformNewIntegerFeasibleSolution tmpSolver.run();"
+
+
+@contextlib.contextmanager
+def _without_highs_chatter():
+    """Capture file descriptor 2 during a solve and write back everything but :data:`_HIGHS_CHATTER`
+    (nothing else is lost, the order within the solve is kept)."""
+    try:
+        fd = sys.stderr.fileno()
+    except (AttributeError, OSError, ValueError):  # no real stderr (captured by a test runner): nothing to clean
+        yield
+        return
+    sys.stderr.flush()
+    saved = os.dup(fd)
+    with tempfile.TemporaryFile() as capture:
+        os.dup2(capture.fileno(), fd)
+        try:
+            yield
+        finally:
+            os.dup2(saved, fd)
+            os.close(saved)
+            capture.seek(0)
+            kept = [line for line in capture.read().splitlines(keepends=True) if line.strip() != _HIGHS_CHATTER]
+            if kept:
+                os.write(fd, b"".join(kept))
+
+
 def _solve(cost, weight, member, budget, error_cap=None, objective="error"):
     """HiGHS through ``scipy.optimize.milp`` (in-process), with a zero optimality gap.
 
@@ -87,13 +120,14 @@ def _solve(cost, weight, member, budget, error_cap=None, objective="error"):
     constraints = [LinearConstraint(member, 1.0, 1.0), LinearConstraint(weight[None], -np.inf, float(budget))]
     if error_cap is not None:
         constraints.append(LinearConstraint(cost[None], -np.inf, error_cap))
-    res = milp(
-        cost if objective == "error" else weight,
-        constraints=constraints,
-        integrality=np.ones_like(cost),
-        bounds=Bounds(0.0, 1.0),
-        options={"mip_rel_gap": 0.0},  # the default 1e-4 gap would allow a near-optimal answer
-    )
+    with _without_highs_chatter():
+        res = milp(
+            cost if objective == "error" else weight,
+            constraints=constraints,
+            integrality=np.ones_like(cost),
+            bounds=Bounds(0.0, 1.0),
+            options={"mip_rel_gap": 0.0},  # the default 1e-4 gap would allow a near-optimal answer
+        )
     if res.status != 0 or res.x is None:
         return None
     return np.round(res.x).astype(bool)
