@@ -63,6 +63,15 @@ def _reference(path: Path):
         fail(f"--reference: {err}")
 
 
+def _single_process(command: str) -> None:
+    """Refuse to run under torchrun: every rank would do the whole work and write the same files."""
+    import os
+
+    if int(os.environ.get("WORLD_SIZE", "1")) > 1:
+        fail(f"sde train {command} runs in one process (WORLD_SIZE={os.environ['WORLD_SIZE']}): under torchrun use "
+             f"sde train recipe, whose {command} stage uses every rank; or run this command without torchrun")
+
+
 def search(
     reference: Path = typer.Option(..., "--reference", help="Reference student checkpoint folder (config.json + model.safetensors): the trained, full-size model whose cost-filter blocks are replaced."),
     shards: str = typer.Option(..., "--shards", help="Curated shards: a brace pattern (OUT/shard-{000000..000099}.tar), a glob, a curation folder, or URLs joined by '::'. The last tenth is held out unless --val-shards is given."),
@@ -91,6 +100,7 @@ def search(
     budget (exact multiple-choice knapsack). Re-running the same command resumes."""
     from train.search import InfeasibleBudget, SearchSettings, load_restriction, run_search
 
+    _single_process("search")
     if min(steps, workers, batch_size, train_batches, val_batches, repeats) < 1 or warmup < 0:
         fail("--steps, --workers, --batch-size, --train-batches, --val-batches and --repeats must be >= 1")
     _reference(reference)
@@ -166,6 +176,7 @@ def prune(
     """Structured pruning of the ConvGRU refiner (Torch-Pruning dependency graph plus the
     recurrence constraints, first-order Taylor importance, global ranking), then
     refiner-only retraining. The result loads like any other student checkpoint."""
+    _single_process("prune")
     import torch
 
     from stereo_data_engine.student.checkpoint import load_student

@@ -542,3 +542,17 @@ def test_the_solver_s_stray_debug_line_is_dropped_and_nothing_else(tmp_path):
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, cwd=Path(__file__).resolve().parents[1])
     assert done.returncode == 0, done.stderr
     assert done.stderr == b"before\na real warning\nafter\n"
+
+
+@pytest.mark.parametrize("command", ["search", "prune"])
+def test_search_and_prune_alone_refuse_torchrun(command, tmp_path, monkeypatch):
+    """Under torchrun every rank would redo the whole command into the same OUT: refused, naming the recipe."""
+    from typer.testing import CliRunner
+
+    from cli.train_cmd import train_app
+
+    monkeypatch.setenv("WORLD_SIZE", "2")
+    result = CliRunner().invoke(train_app, [command, "--reference", str(tmp_path), "--shards", str(tmp_path),
+                                            "--out", str(tmp_path / "o")])
+    assert result.exit_code == 2 and "under torchrun use sde train recipe" in " ".join(result.output.split())
+    assert not (tmp_path / "o").exists()
