@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import json
 import tarfile
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import pyarrow.parquet as pq
@@ -74,9 +75,13 @@ def shard_frames(url: str) -> list[FrameRef]:
     return found if found is not None else _from_tar(url)
 
 
-def frames_of(urls: list[str]) -> dict[str, list[FrameRef]]:
-    """``{url: its samples}`` for every shard."""
-    return {url: shard_frames(url) for url in urls}
+def frames_of(urls: list[str], threads: int = 16) -> dict[str, list[FrameRef]]:
+    """``{url: its samples}`` for every shard, read by ``threads`` threads (object
+    storage answers each small read slowly; thousands of shards are read in parallel)."""
+    if len(urls) <= 1 or threads <= 1:
+        return {url: shard_frames(url) for url in urls}
+    with ThreadPoolExecutor(min(threads, len(urls))) as pool:
+        return dict(zip(urls, pool.map(shard_frames, urls)))
 
 
 __all__ = ["FrameRef", "frames_of", "frames_table_of", "shard_frames"]
