@@ -71,7 +71,7 @@ def plan_holdout(urls: list[str], by: str, fraction: float = 0.1, seed: int = 0)
     units = sorted({_unit(ref, by) for ref in frames}, key=lambda u: _rank(u, seed))
     if len(units) < 2:
         raise ValueError(f"--val-split {by}: the shards hold {len(units)} {by}(s) ({len(frames)} frames); nothing "
-                         "can be held out by " + by + ": give --val-shards, or --val-split shards")
+                         "can be held out by " + by + ": give --val-shards from other footage instead")
     held = set(units[: min(len(units) - 1, max(1, math.ceil(fraction * len(units))))])
     keys = frozenset(ref.key for ref in frames if _unit(ref, by) in held)
     return Holdout(by, keys, len(held), len(units))
