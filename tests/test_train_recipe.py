@@ -16,7 +16,7 @@ from stereo_data_engine.student.checkpoint import load_student
 from stereo_data_engine.student.config import StudentConfig
 from train.recipe import STAGE_FILE, STAGES, RecipeConfig, run_recipe
 from train.search import REFERENCE
-from train_shards import plane_samples, write_shards
+from train_shards import recipe_shards
 
 pytest.importorskip("torch_pruning")
 pytest.importorskip("onnxruntime")
@@ -27,10 +27,7 @@ pytestmark = [pytest.mark.slow, pytest.mark.usefixtures("one_torch_thread")]  # 
 
 @pytest.fixture(scope="module")
 def shards(tmp_path_factory) -> Path:
-    """3 training shards + 1 held out: planes at varying disparity (2..9 px)."""
-    out = tmp_path_factory.mktemp("shards")
-    write_shards(out, plane_samples(8, 48, 64, [2, 9, 4, 7, 3, 8, 5, 6], image_format="jpg"), per_shard=2)
-    return out
+    return recipe_shards(tmp_path_factory.mktemp("shards"))
 
 
 @pytest.fixture(scope="module")

@@ -17,7 +17,7 @@ import pytest
 
 from stereo_data_engine.student.checkpoint import load_training_state
 from train.recipe import STAGE_FILE, STAGES, RecipeConfig
-from train_shards import plane_samples, write_shards
+from train_shards import recipe_shards
 
 pytest.importorskip("torch_pruning")
 pytest.importorskip("onnxruntime")
@@ -83,10 +83,7 @@ def _trained_lines(output: str) -> list[tuple[str, str]]:
 
 @pytest.fixture(scope="module")
 def shards(tmp_path_factory) -> Path:
-    """3 training shards (one reader per rank needs 2) + 1 held out."""
-    out = tmp_path_factory.mktemp("shards")
-    write_shards(out, plane_samples(8, 48, 64, [2, 9, 4, 7, 3, 8, 5, 6], image_format="jpg"), per_shard=2)
-    return out
+    return recipe_shards(tmp_path_factory.mktemp("shards"))
 
 
 @pytest.fixture(scope="module")

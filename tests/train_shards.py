@@ -129,3 +129,10 @@ def plane_samples(n: int, h: int, w: int, disparity, source: str = "plane", **kw
         flags = np.where(np.isfinite(label), ALL_GOOD, 0).astype(np.uint8)
         out.append(curated_sample(source, i, left, right, label, flags, **kw))
     return out
+
+
+def recipe_shards(out_dir: Path) -> Path:
+    """The recipe tests' data: 4 shards x 2 samples of 48x64 planes at 2..9 px (JPEG views, as
+    curated); the first 3 train (one reader per rank of a 2-rank run needs 2), the last is held out."""
+    write_shards(out_dir, plane_samples(8, 48, 64, [2, 9, 4, 7, 3, 8, 5, 6], image_format="jpg"), per_shard=2)
+    return out_dir

@@ -122,7 +122,7 @@ from .distributed import DistEnv, gather_states, init_distributed
 from .feature_teacher import FeatureTeacher, load_feature_teacher
 from .holdout import VAL_SPLITS, Holdout, plan_holdout
 from .leakage import leakage_warnings, read_record, training_record, write_record
-from .shard_index import frames_of
+from .shard_index import FrameIndex
 from .losses import (
     bad_pixel_rate,
     epe,
@@ -450,19 +450,19 @@ def training_stream(cfg: DistillConfig, holdout: Holdout | None = None
 
 
 def data_record(cfg: DistillConfig, shard_streams: list[CuratedShards], val: CuratedShards | None,
-                holdout: Holdout | None) -> dict:
+                holdout: Holdout | None, index: FrameIndex) -> dict:
     """What this run trains on (:func:`train.leakage.training_record`): every shard-backed
     component's samples (less the held-out ones), the validation's sources, and the
     record of ``init``'s checkpoint (a fine-tune inherits what its start was trained on)."""
     train_frames: dict = {}
     for part in shard_streams:
-        for url, refs in frames_of(part.urls).items():
+        for url, refs in index.of(part.urls).items():
             keep = [r for r in refs if part.holdout is None or part.holdout.keep(r.key, part.held_out)]
             train_frames.setdefault(url, []).extend(keep)
     val_frames = None
     if val is not None:
         val_frames = {url: [r for r in refs if val.holdout is None or val.holdout.keep(r.key, True)]
-                      for url, refs in frames_of(val.urls).items()}
+                      for url, refs in index.of(val.urls).items()}
     record = training_record(train_frames, val_frames, read_record(cfg.init) if cfg.init else None)
     if holdout is not None:
         record["holdout"] = holdout.describe()
@@ -786,7 +786,8 @@ def _train(cfg: DistillConfig, env: DistEnv, device: torch.device, on_progress, 
     torch.manual_seed(cfg.seed)  # identical initialisation on every rank
 
     # Inputs first: a bad path fails before anything is built or written.
-    holdout = plan_holdout(expand_shards(cfg.shards), cfg.val_split, cfg.val_fraction, cfg.seed) \
+    index = FrameIndex()  # the shards' frames, read once for the split and the record
+    holdout = plan_holdout(expand_shards(cfg.shards), cfg.val_split, cfg.val_fraction, cfg.seed, index) \
         if cfg.val_split else None
     stream, shard_streams = training_stream(cfg, holdout)
     readers = env.world_size * logical_workers(cfg.num_workers)
@@ -797,7 +798,7 @@ def _train(cfg: DistillConfig, env: DistEnv, device: torch.device, on_progress, 
                 f"{logical_workers(cfg.num_workers)} worker(s)); every reader needs a shard: use fewer --num-workers"
             )
     val_source = validation_stream(cfg, holdout)
-    trained_on = data_record(cfg, shard_streams, val_source, holdout) if env.is_main else None
+    trained_on = data_record(cfg, shard_streams, val_source, holdout, index) if env.is_main else None
     data_warnings = leakage_warnings(trained_on) if trained_on is not None else []
     for line in data_warnings:
         if log is not None:

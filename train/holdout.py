@@ -22,7 +22,7 @@ import hashlib
 import math
 from dataclasses import dataclass
 
-from .shard_index import FrameRef, frames_of
+from .shard_index import FrameIndex, FrameRef
 
 VAL_SPLITS = ("shards", "source", "shot")
 
@@ -59,7 +59,8 @@ class Holdout:
                 "frames_held_out": len(self.keys)}
 
 
-def plan_holdout(urls: list[str], by: str, fraction: float = 0.1, seed: int = 0) -> Holdout:
+def plan_holdout(urls: list[str], by: str, fraction: float = 0.1, seed: int = 0,
+                 index: FrameIndex | None = None) -> Holdout:
     """The split of the samples of ``urls`` by ``by`` (``source`` or ``shot``), holding out
     ``fraction`` of the units (module doc). Raises ValueError, naming ``--val-split``,
     when the shards hold a single unit (nothing can be held out)."""
@@ -67,7 +68,7 @@ def plan_holdout(urls: list[str], by: str, fraction: float = 0.1, seed: int = 0)
         raise ValueError(f"--val-split {by!r}: expected one of {', '.join(VAL_SPLITS)}")
     if not 0 < fraction < 1:
         raise ValueError(f"--val-fraction must be in (0, 1), got {fraction}")
-    frames = [ref for refs in frames_of(urls).values() for ref in refs]
+    frames = [ref for refs in (index or FrameIndex()).of(urls).values() for ref in refs]
     units = sorted({_unit(ref, by) for ref in frames}, key=lambda u: _rank(u, seed))
     if len(units) < 2:
         raise ValueError(f"--val-split {by}: the shards hold {len(units)} {by}(s) ({len(frames)} frames); nothing "

@@ -84,4 +84,16 @@ def frames_of(urls: list[str], threads: int = 16) -> dict[str, list[FrameRef]]:
         return dict(zip(urls, pool.map(shard_frames, urls)))
 
 
-__all__ = ["FrameRef", "frames_of", "frames_table_of", "shard_frames"]
+class FrameIndex:
+    """:func:`frames_of`, each shard read once however many times it is asked for (a run's
+    split and its training record read the same shards)."""
+
+    def __init__(self) -> None:
+        self._known: dict[str, list[FrameRef]] = {}
+
+    def of(self, urls: list[str]) -> dict[str, list[FrameRef]]:
+        self._known.update(frames_of([u for u in dict.fromkeys(urls) if u not in self._known]))
+        return {url: self._known[url] for url in urls}
+
+
+__all__ = ["FrameIndex", "FrameRef", "frames_of", "frames_table_of", "shard_frames"]
