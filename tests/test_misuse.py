@@ -333,13 +333,19 @@ def test_eye_files_of_different_lengths_warn_naming_both_counts(tmp_path):
 def test_ctrl_c_exits_130_and_says_rerunning_resumes(tmp_path):
     import signal
 
-    longer = write_demo_clip(tmp_path / "clip", width=256, height=160, num_frames=40, seed=5,
+    longer = write_demo_clip(tmp_path / "clip", width=256, height=160, num_frames=120, seed=5,
                              duplicate_frames=(), blurred_frames=())
     cmd = [sys.executable, "-m", "cli.main", "curate", str(longer.video), "--out", str(tmp_path / "out"),
            "--stride", "1", "--fov-deg", "60", "--mono", "none", "--samples-per-shard", "8"]
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             start_new_session=True)  # its own group: Ctrl-C in a terminal signals the whole group
-    time.sleep(3.0)
+    # Ctrl-C once the first shard is finished, with 14 to go: never before the run works, never after it ends
+    # (a fixed sleep was both, on a busy and on a quiet machine).
+    deadline = time.monotonic() + 90
+    while not (tmp_path / "out" / "shard-000000.stats.json").exists() and proc.poll() is None:
+        assert time.monotonic() < deadline, "the run wrote no shard in 90 s"
+        time.sleep(0.05)
+    assert proc.poll() is None, "the run ended before it could be interrupted"
     os.killpg(proc.pid, signal.SIGINT)
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == 130, err
